@@ -1,0 +1,176 @@
+"""The local closed loop of one agent: plant sys:agent + interface + abstraction.
+
+Every controller of the paper makes the local state ``s_i = (x_i, xi_i, z_i)``
+evolve linearly in ``s_i`` and the consensus input ``v_i``::
+
+    ds_i/dt = M_i s_i + N_i v_i
+
+with ``v_i = (1/w_i) sum_j a_ij (z_j - z_i)`` (ctr:abs, rem:weighted).  Written
+out per controller (``Ub = U - K X``):
+
+* ``ctr:state``:  u = K (x - X z) + U z + R v
+  -> dx = (A + B K) x + B Ub z + B R v,                    dz = v
+* ``ctr:output``: u = K (xi - X z) + U z + R v,  dxi = A xi + B u - L (y - C xi)
+  -> dx = A x + B K xi + B Ub z + B R v
+     dxi = -L C x + (A + B K + L C) xi + B Ub z + B R v,   dz = v
+* ``thm:static-output``: u = K (y - z) + U z + R v
+  -> dx = (A + B K C) x + B (U - K) z + B R v,             dz = v
+
+This module needs only numpy, so that an agent process stays light: it gets
+the numbers of its design (computed elsewhere, see ``design.py``) and builds
+``M``, ``N`` here.  ``LocalDynamics`` is immutable; the state lives in the
+caller (the reference simulation or the agent process).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+CONTROLLERS = ("state", "output", "static")
+
+
+def _frozen(a: Any) -> np.ndarray:
+    arr = np.array(a, dtype=float)
+    arr.flags.writeable = False
+    return arr
+
+
+@dataclass(frozen=True)
+class LocalDynamics:
+    """The numbers an agent needs to step: its closed loop and its read-outs.
+
+    ``s = [x (n), xi (n if output feedback else 0), z (m)]``.
+    ``y = C x``; ``u = Cu s + Du v``; the simulation function of
+    lem:ab:integrator is ``V = c_hat (x - X z)^T P (x - X z)`` (state feedback).
+    """
+
+    agent_id: int
+    controller: str
+    n: int
+    m: int
+    M: np.ndarray
+    N: np.ndarray
+    C: np.ndarray
+    Cu: np.ndarray
+    Du: np.ndarray
+    X: np.ndarray
+    P: np.ndarray
+    c_hat: float
+    gamma: float
+
+    @property
+    def size(self) -> int:
+        return self.M.shape[0]
+
+    @property
+    def z_slice(self) -> slice:
+        return slice(self.size - self.m, self.size)
+
+    @property
+    def has_observer(self) -> bool:
+        return self.controller == "output"
+
+    # --- construction -----------------------------------------------------
+    @classmethod
+    def from_design(cls, agent_id: int, plant: Any, design: Any) -> "LocalDynamics":
+        """Assemble ``M``, ``N`` from a plant (A, B, C) and a design (X, U, K, L, R)."""
+        A, B, C = (np.asarray(a, dtype=float) for a in (plant.A, plant.B, plant.C))
+        X, U, K, R = (np.asarray(a, dtype=float) for a in (design.X, design.U, design.K, design.R))
+        n, m = B.shape
+        kind = design.controller
+        if kind not in CONTROLLERS:
+            raise ValueError(f"agent {agent_id}: unknown controller {kind!r}, expected one of {CONTROLLERS}")
+        if kind == "state":
+            Ub = U - K @ X
+            M = np.block([[A + B @ K, B @ Ub], [np.zeros((m, n)), np.zeros((m, m))]])
+            Cu = np.hstack([K, Ub])
+        elif kind == "output":
+            L = np.asarray(design.L, dtype=float)
+            Ub = U - K @ X
+            M = np.block([
+                [A, B @ K, B @ Ub],
+                [-L @ C, A + B @ K + L @ C, B @ Ub],
+                [np.zeros((m, n)), np.zeros((m, n)), np.zeros((m, m))],
+            ])
+            Cu = np.hstack([np.zeros((m, n)), K, Ub])
+        else:  # static output feedback: K acts on y - z
+            M = np.block([[A + B @ K @ C, B @ (U - K)], [np.zeros((m, n)), np.zeros((m, m))]])
+            Cu = np.hstack([K @ C, U - K])
+        size = M.shape[0]
+        N = np.zeros((size, m))
+        N[:n] = B @ R
+        if kind == "output":
+            N[n:2 * n] = B @ R
+        N[size - m:] = np.eye(m)
+        return cls(
+            agent_id=agent_id, controller=kind, n=n, m=m,
+            M=_frozen(M), N=_frozen(N), C=_frozen(C), Cu=_frozen(Cu), Du=_frozen(R),
+            X=_frozen(X), P=_frozen(design.P), c_hat=float(design.c_hat), gamma=float(design.gamma),
+        )
+
+    # --- the right-hand side and read-outs --------------------------------
+    def rhs(self, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """ds/dt = M s + N v."""
+        return self.M @ s + self.N @ v
+
+    def initial_state(self, x0: np.ndarray, xi0: np.ndarray | None = None) -> np.ndarray:
+        """(x(0), xi(0), z(0)) with z(0) = y(0) = C x(0), the paper's initialisation."""
+        x0 = np.asarray(x0, dtype=float).reshape(self.n)
+        parts = [x0]
+        if self.has_observer:
+            parts.append(np.zeros(self.n) if xi0 is None else np.asarray(xi0, dtype=float).reshape(self.n))
+        parts.append(self.C @ x0)
+        return np.concatenate(parts)
+
+    def output(self, s: np.ndarray) -> np.ndarray:
+        return self.C @ s[: self.n]
+
+    def abstraction(self, s: np.ndarray) -> np.ndarray:
+        return s[self.size - self.m:]
+
+    def control(self, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return self.Cu @ s + self.Du @ v
+
+    def simulation_value(self, s: np.ndarray) -> float:
+        """V of lem:ab:integrator, c_hat xbar^T P xbar with xbar = x - X z."""
+        xbar = s[: self.n] - self.X @ self.abstraction(s)
+        return self.c_hat * float(xbar @ self.P @ xbar)
+
+    def gain_of(self, v: np.ndarray) -> float:
+        """gamma(|v|) = g |v|^2 of lem:ab:integrator: V is pushed below this level."""
+        return self.gamma * float(v @ v)
+
+    # --- transport between the design process and the stepping process ---
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"agent_id": self.agent_id, "controller": self.controller,
+                             "n": self.n, "m": self.m, "c_hat": self.c_hat, "gamma": self.gamma}
+        for name in ("M", "N", "C", "Cu", "Du", "X", "P"):
+            d[name] = getattr(self, name).tolist()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "LocalDynamics":
+        arrays = {name: _frozen(d[name]) for name in ("M", "N", "C", "Cu", "Du", "X", "P")}
+        for name in ("M", "N", "C", "Cu", "Du", "X", "P"):
+            if arrays[name].ndim != 2:
+                arrays[name] = arrays[name].reshape(len(d[name]), -1)
+        return cls(agent_id=int(d["agent_id"]), controller=str(d["controller"]), n=int(d["n"]),
+                   m=int(d["m"]), c_hat=float(d["c_hat"]), gamma=float(d["gamma"]), **arrays)
+
+
+def consensus_input(z_self: np.ndarray, neighbours: Sequence[tuple[float, np.ndarray]],
+                    weight: float = 1.0) -> np.ndarray:
+    """v_i = (1/w_i) sum_j a_ij (z_j - z_i)  (ctr:abs; rem:weighted for w_i != 1).
+
+    ``neighbours`` are ``(a_ij, z_j)`` in increasing j: the summation order is
+    fixed so that every process computes the same bits.
+    """
+    acc = np.zeros_like(z_self)
+    for a_ij, z_j in neighbours:
+        acc = acc + a_ij * (z_j - z_self)
+    if weight != 1.0:
+        acc = acc / weight
+    return acc
