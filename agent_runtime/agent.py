@@ -69,7 +69,7 @@ class AgentConfig:
     telemetry: bool = True
     wait_for_monitor: bool = True
     result: str | None = None
-    express: bool = True
+    express: bool = False
 
 
 @dataclass
@@ -122,6 +122,9 @@ class _Presence:
     """What the liveliness tokens say: who is alive (with which digest), ready, gone."""
 
     def __init__(self, run: str) -> None:
+        import zenoh
+
+        self._PUT = zenoh.SampleKind.PUT
         self.run = run
         self.lock = threading.Lock()
         self.alive: dict[int, str] = {}
@@ -132,7 +135,7 @@ class _Presence:
 
     def on_token(self, sample) -> None:
         key = str(sample.key_expr)
-        put = sample.kind.name == "PUT" if hasattr(sample.kind, "name") else str(sample.kind).endswith("PUT")
+        put = sample.kind == self._PUT
         parts = key.split("/")
         with self.lock:
             if len(parts) >= 4 and parts[2] == "monitor":

@@ -115,7 +115,7 @@ def cmd_agent(args) -> int:
         zenoh=options_from_args(args), controller=args.controller, t_final=args.t_final,
         stage_timeout=args.stage_timeout, barrier_timeout=args.barrier_timeout, realtime=args.realtime,
         telemetry=not args.no_telemetry, wait_for_monitor=not args.no_monitor and not args.no_telemetry,
-        result=args.result, express=not args.no_express)
+        result=args.result, express=args.express)
     return run_agent(cfg)
 
 
@@ -126,7 +126,8 @@ def _default_run_id(args) -> str:
 
 def cmd_monitor(args) -> int:
     from viewer.monitor import Monitor
-    from viewer.recording import AgentInfo, Recording, sinks_from_args
+    from viewer.recording import AgentInfo, Recording
+    from viewer.sinks import sinks_from_args
 
     spec = _load(args)
     run_id = args.run_id or _default_run_id(args)
@@ -168,7 +169,7 @@ def cmd_run(args) -> int:
         viewer_args=tuple(viewer_args), controller=args.controller, t_final=args.t_final, zenoh=zopts,
         realtime=args.realtime, telemetry=not args.no_telemetry, monitor=not args.no_monitor and not args.no_telemetry,
         stage_timeout=args.stage_timeout, barrier_timeout=args.barrier_timeout,
-        check_reference=not args.no_check, agent_mode=args.mode if args.mode != "router" else "peer")
+        check_reference=not args.no_check, agent_mode=args.agent_mode)
     return launch(opts, spec)
 
 
@@ -214,7 +215,7 @@ def cmd_plot(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from viewer.recording import add_viewer_arguments
+    from viewer.sinks import add_viewer_arguments
 
     ap = argparse.ArgumentParser(
         prog="consensus", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EPILOG,
@@ -237,6 +238,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-telemetry", action="store_true", help="no telemetry and no monitor (benchmarks)")
     p.add_argument("--no-monitor", action="store_true", help="do not start the monitor (no recording)")
     p.add_argument("--no-check", action="store_true", help="skip the comparison with the in-process reference")
+    p.add_argument("--agent-mode", choices=("auto", "peer", "client"), default="auto",
+                   help="zenoh mode of the agents when the launcher starts the router: peers linked directly "
+                        "(one hop) or clients of the router (one hop more, scales further); auto = peer up "
+                        "to 8 agents, client beyond (default)")
     p.add_argument("--stage-timeout", type=float, default=5.0, metavar="S",
                    help="an agent stops when a neighbour's stage value is S seconds late (default 5)")
     p.add_argument("--barrier-timeout", type=float, default=60.0, metavar="S",
@@ -266,7 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", type=float, nargs="?", const=1.0, metavar="FACTOR")
     p.add_argument("--no-telemetry", action="store_true")
     p.add_argument("--no-monitor", action="store_true", help="start without waiting for a monitor")
-    p.add_argument("--no-express", action="store_true", help="let zenoh batch stage messages")
+    p.add_argument("--express", action="store_true",
+                   help="send each stage message at once instead of through zenoh's batching "
+                        "(measured no faster here: benchmarks/)")
     p.add_argument("--stage-timeout", type=float, default=5.0, metavar="S")
     p.add_argument("--barrier-timeout", type=float, default=60.0, metavar="S")
     p.add_argument("--result", metavar="FILE", help="write a JSON result (status, final state, counters)")

@@ -31,6 +31,11 @@ from agent_runtime.zenoh_session import ZenohOptions, open_session
 
 log = logging.getLogger("consensus.run")
 
+# Up to this many agents, peers that find each other through the router (gossip) and link
+# directly: one hop per exchange.  Beyond it the full mesh costs more than it saves and gossip
+# discovery was seen not to complete at N = 64 (benchmarks/README.md): clients of the router.
+AUTO_PEER_MAX = 8
+
 
 @dataclass(frozen=True)
 class LaunchOptions:
@@ -49,7 +54,7 @@ class LaunchOptions:
     barrier_timeout: float = 60.0
     check_reference: bool = True
     progress: bool = True
-    agent_mode: str = "peer"
+    agent_mode: str = "auto"
     extra_agent_args: dict[int, tuple[str, ...]] = field(default_factory=dict)
 
 
@@ -145,12 +150,15 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
     """Run the scenario as separate processes; return the exit code (0 = every agent done)."""
     opts.out_dir.mkdir(parents=True, exist_ok=True)
     router = None
+    agent_mode = opts.agent_mode
+    if agent_mode == "auto":
+        agent_mode = "peer" if len(spec.agents) <= AUTO_PEER_MAX else "client"
     if opts.zenoh is None:
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
         router = open_session(ZenohOptions(mode="router", connect=(), listen=(endpoint,)))
-        child_z = ZenohOptions(mode=opts.agent_mode, connect=(endpoint,),
-                               listen=("tcp/127.0.0.1:0",) if opts.agent_mode == "peer" else ())
+        child_z = ZenohOptions(mode=agent_mode, connect=(endpoint,),
+                               listen=("tcp/127.0.0.1:0",) if agent_mode == "peer" else ())
         own = router
         log.info("zenoh router on %s (loopback only, multicast scouting off)", endpoint)
     else:

@@ -27,7 +27,7 @@ from agent_runtime.errors import ConsensusError, ScenarioError
 from agent_runtime.options import DesignOptions, GainSpec
 from agent_runtime.plant import Plant, check_assumptions, make_plant
 from topology import presets
-from topology.graph import Digraph, digraph, undirected
+from topology.graph import Digraph, balance_problems, check_graph, digraph, undirected
 from topology.schedule import Schedule, at_times, check_schedule, fixed, periodic
 
 GAIN_METHODS = ("lqr", "place", "given")
@@ -128,9 +128,11 @@ def load_scenario(path: str | Path, *, controller: str | None = None,
     """Read and check a scenario file; ``controller``/``t_final`` override the file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read the scenario file ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{path}: not a UTF-8 text file, as TOML requires ({exc})") from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -216,11 +218,11 @@ def _vector(p: _Problems, key: str, raw: Any, n: int | None) -> np.ndarray | Non
     return vec
 
 
-def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> list[AgentSpec]:
+def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> tuple[list[AgentSpec], list[int]]:
     entries = raw.get("agents")
     if not isinstance(entries, list) or not entries:
         p.add("agents", "expected at least one [[agents]] table")
-        return []
+        return [], []
     default_ctrl = raw.get("controller", "state")
     if default_ctrl not in CONTROLLERS:
         p.add("controller", f"expected one of {list(CONTROLLERS)}, found {default_ctrl!r}")
@@ -232,6 +234,7 @@ def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> list[AgentSpec]:
     dk = _gain(p, "defaults.k", defaults.get("k"), GainSpec())
     dl = _gain(p, "defaults.l", defaults.get("l"), GainSpec())
     specs: list[AgentSpec] = []
+    declared: list[int] = []
     seen: set[int] = set()
     for pos, a in enumerate(entries):
         where = f"agents[{pos}]"
@@ -246,6 +249,7 @@ def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> list[AgentSpec]:
             p.add(where + ".id", f"agent id {aid} appears twice")
             continue
         seen.add(aid)
+        declared.append(aid)
         name = str(a.get("name", f"agent {aid}"))
         where = f"agents[{pos}] ({name})"
         unknown = set(a) - AGENT_KEYS
@@ -287,7 +291,7 @@ def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> list[AgentSpec]:
         if x0 is None or xi0 is None:
             continue
         specs.append(AgentSpec(id=aid, name=name, plant=plant, options=options, x0=x0, xi0=xi0))
-    return specs
+    return specs, declared
 
 
 def _graph(p: _Problems, key: str, raw: Any, ids: Sequence[int], gname: str) -> Digraph | None:
@@ -368,7 +372,13 @@ def _topology(p: _Problems, raw: Mapping[str, Any], ids: Sequence[int], h: float
         p.add("topology.sequence", f"names {unknown} are not graphs; the graphs are {list(graphs_raw)}")
         return None, ()
     if len(graphs) != len(graphs_raw):
-        return None, ()  # graph problems already reported
+        if not allow_unbalanced:  # the other graphs' problems already reported; still check these
+            for gname in dict.fromkeys(sequence):
+                if gname in graphs:
+                    p_lines = balance_problems(check_graph(graphs[gname]), f"mode {gname}")
+                    for text in p_lines:
+                        p.add("topology", text)
+        return None, ()
     names = list(graphs)
     modes = tuple(graphs[n] for n in names)
     seq = tuple(names.index(s) for s in sequence)
@@ -385,6 +395,10 @@ def _topology(p: _Problems, raw: Mapping[str, Any], ids: Sequence[int], h: float
             schedule = periodic(modes, float(dwell), sequence=seq)
         else:
             times = topo.get("times")
+            if isinstance(times, list) and not all(isinstance(t, (int, float)) and not isinstance(t, bool)
+                                                   for t in times):
+                p.add("topology.times", f"expected numbers (start times), found {times!r}")
+                return None, ()
             if not isinstance(times, list) or len(times) != len(sequence):
                 p.add("topology.times", f"expected one switching time per entry of sequence "
                       f"({len(sequence)}), found {times!r}")
@@ -414,6 +428,9 @@ def scenario_from_dict(raw: Mapping[str, Any], *, source: str = "<scenario>") ->
     h = _number(p, raw, "h", 0.01, positive=True)
     t_final = _number(p, raw, "t_final", None, positive=True)
     seed = _number(p, raw, "seed", 0, integer=True)
+    if seed is not None and seed < 0:
+        p.add("seed", f"expected an integer >= 0, found {seed!r}")
+        seed = 0
     every = _number(p, raw, "telemetry_every", 50, positive=True, integer=True)
     allow_unbalanced = raw.get("allow_unbalanced", False)
     if not isinstance(allow_unbalanced, bool):
@@ -425,8 +442,7 @@ def scenario_from_dict(raw: Mapping[str, Any], *, source: str = "<scenario>") ->
         n_steps = round(ratio)
         if abs(ratio - n_steps) > 1e-9 * max(1.0, ratio):
             p.add("t_final", f"must be a whole number of steps h = {h}; t_final / h = {ratio}")
-    agents = _agents(p, raw, seed or 0)
-    ids = [a.id for a in agents]
+    agents, ids = _agents(p, raw, seed or 0)
     weights = None
     if "weights" in raw:
         w = raw["weights"]

@@ -100,8 +100,27 @@ def unpack_stage(payload: bytes, env: Envelope, *, key_sender: int, in_neighbour
     """Check a message from the subscription on ``z/<key_sender>``.
 
     The caller compares (step, stage) with what it awaits; a hello of the
-    start barrier has step ``HELLO_STEP``.
+    start barrier has step ``HELLO_STEP``.  This runs four times per step
+    per neighbour, so the common case is checked inline and the slow,
+    explanatory path runs only for a message that fails.
     """
+    try:
+        msg = msgpack.unpackb(payload)
+    except Exception:
+        msg = None
+    if (type(msg) is dict and msg.get("v") == SCHEMA_VERSION and msg.get("run") == env.run
+            and msg.get("dig") == env.digest and msg.get("from") == key_sender and key_sender in in_neighbours):
+        k, s, z = msg.get("k"), msg.get("s"), msg.get("z")
+        if (type(k) is int and type(s) is int and HELLO_STEP <= k and 0 <= s < 4 and type(z) is list
+                and (len(z) == m or k == HELLO_STEP)
+                and all(type(x) is float and x - x == 0.0 for x in z)):  # x - x is nan for nan and inf
+            return StageMessage(key_sender, k, s, z)
+    _explain_stage(payload, env, key_sender, in_neighbours, m)
+    raise WireError("invalid stage message")  # pragma: no cover - _explain_stage raises
+
+
+def _explain_stage(payload: bytes, env: Envelope, key_sender: int, in_neighbours: frozenset[int], m: int) -> None:
+    """Raise the ``WireError`` that says why a stage message was refused."""
     msg = _unpack(payload)
     _check_envelope(msg, env)
     sender = _int(msg, "from")
@@ -112,7 +131,7 @@ def unpack_stage(payload: bytes, env: Envelope, *, key_sender: int, in_neighbour
     k, s = _int(msg, "k"), _int(msg, "s")
     if k < HELLO_STEP or not 0 <= s < 4:
         raise WireError(f"step {k} stage {s} out of range")
-    return StageMessage(sender, k, s, _floats(msg, "z", m if k != HELLO_STEP else None))
+    _floats(msg, "z", m if k != HELLO_STEP else None)
 
 
 def pack_telemetry(env: Envelope, sender: int, k0: int, t: list[float], y: list[float], z: list[float],

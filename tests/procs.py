@@ -1,0 +1,98 @@
+"""Helpers for the multi-process tests: real agent processes over real Zenoh on loopback."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def consensus(*args: str) -> list[str]:
+    return [sys.executable, "-m", "agent_runtime.cli", *args]
+
+
+class Procs:
+    """Starts processes with logs in a folder and guarantees that none outlives the test."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, cmd: Sequence[str]) -> subprocess.Popen:
+        log = open(self.folder / f"{name}.log", "wb")
+        p = subprocess.Popen(list(cmd), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             cwd=self.folder, start_new_session=True)
+        self.procs[name] = p
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.folder / f"{name}.log").read_text(errors="replace")
+
+    def wait(self, name: str, timeout: float) -> int:
+        return self.procs[name].wait(timeout=timeout)
+
+    def wait_all(self, timeout: float) -> dict[str, int]:
+        deadline = time.monotonic() + timeout
+        return {n: p.wait(timeout=max(0.1, deadline - time.monotonic())) for n, p in self.procs.items()}
+
+    def kill_all(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait()
+
+
+def result(folder: Path, agent: int) -> dict:
+    return json.loads((folder / f"agent-{agent}.json").read_text())
+
+
+def agent_cmd(scenario: str | Path, agent: int, run_id: str, endpoint: str, *extra: str,
+              mode: str = "peer") -> list[str]:
+    listen = ["--listen", "tcp/127.0.0.1:0"] if mode == "peer" else []
+    return consensus("agent", str(scenario), "--id", str(agent), "--run-id", run_id, "--mode", mode,
+                     "--connect", endpoint, *listen, "--result", f"agent-{agent}.json", *extra)
+
+
+def monitor_cmd(scenario: str | Path, run_id: str, endpoint: str, out: str, *extra: str) -> list[str]:
+    return consensus("monitor", str(scenario), "--run-id", run_id, "--mode", "peer", "--connect", endpoint,
+                     "--listen", "tcp/127.0.0.1:0", "--out", out, "--summary", "monitor.json", *extra)
+
+
+def router_cmd(endpoint: str) -> list[str]:
+    return consensus("router", "--listen", endpoint)
+
+
+def write_scenario(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+def paper_variant(path: Path, **replace: str) -> Path:
+    """The paper scenario with some top-level lines replaced, e.g. t_final="4.0"."""
+    lines = (SCENARIOS / "paper.toml").read_text().splitlines()
+    out = []
+    for line in lines:
+        key = line.split("=", 1)[0].strip()
+        if key in replace and "=" in line and not line.startswith((" ", "[")):
+            out.append(f"{key} = {replace.pop(key)}")
+        else:
+            out.append(line)
+    assert not replace, f"keys not found in paper.toml: {replace}"
+    return write_scenario(path, "\n".join(out) + "\n")

@@ -1,0 +1,234 @@
+"""Faults and bad input against real agent processes: clear errors, nothing hangs, numbers untouched."""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from agent_runtime import keys
+from agent_runtime.design_worker import design_network
+from agent_runtime.network import simulate
+from agent_runtime.scenario import load_scenario
+from agent_runtime.zenoh_session import ZenohOptions, open_session
+from tests.procs import Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, result, router_cmd
+
+pytestmark = [pytest.mark.processes, pytest.mark.timeout(180)]
+
+
+def wait_for_log(procs: Procs, name: str, text: str, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if text in procs.log(name):
+            return
+        if procs.procs[name].poll() is not None:
+            raise AssertionError(f"{name} exited early:\n{procs.log(name)}")
+        time.sleep(0.05)
+    raise AssertionError(f"{name} never logged {text!r}:\n{procs.log(name)}")
+
+
+@pytest.fixture
+def net(tmp_path):
+    """A router on a free loopback port, and a Procs that kills whatever is left."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = Procs(tmp_path)
+    procs.start("router", router_cmd(endpoint))
+    time.sleep(0.8)
+    yield procs, endpoint
+    procs.kill_all()
+
+
+def start_agents(procs, endpoint, scen, run_id, *extra, ids=(1, 2, 3, 4)):
+    for i in ids:
+        procs.start(f"agent-{i}", agent_cmd(scen, i, run_id, endpoint, *extra))
+
+
+def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net):
+    procs, endpoint = net
+    scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
+    start_agents(procs, endpoint, scen, "die", "--no-monitor", "--realtime", "2")
+    for i in (1, 2, 3, 4):
+        wait_for_log(procs, f"agent-{i}", "every agent is ready")
+    time.sleep(1.0)
+    killed = time.monotonic()
+    os.kill(procs.procs["agent-3"].pid, signal.SIGKILL)
+    stopped = {}
+    for i in (1, 2, 4):
+        code = procs.wait(f"agent-{i}", 30)  # the guard against a hang, not a timing claim
+        stopped[i] = time.monotonic() - killed
+        assert code == 3, procs.log(f"agent-{i}")
+    print(f"seconds from SIGKILL of agent 3 to the exit of agents 1, 2, 4: {stopped}")
+    for i in (2, 4):  # agent 3's out-neighbours name it
+        r = result(tmp_path, i)
+        assert r["status"] == "fault"
+        assert "agent 3 died" in r["error"] and "step" in r["error"] and "t = " in r["error"], r["error"]
+        assert r["error"].startswith(f"agent {i}:")
+    r1 = result(tmp_path, 1)  # agent 1 hears only agent 2, which stopped in turn
+    assert r1["status"] == "fault" and "agent 2 died" in r1["error"]
+
+
+def test_silent_neighbour_times_out_with_step_and_time(tmp_path, net):
+    procs, endpoint = net
+    scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
+    start_agents(procs, endpoint, scen, "silent", "--no-monitor", "--realtime", "2", "--stage-timeout", "1.0")
+    for i in (1, 2, 3, 4):
+        wait_for_log(procs, f"agent-{i}", "every agent is ready")
+    time.sleep(1.0)
+    os.kill(procs.procs["agent-3"].pid, signal.SIGSTOP)
+    try:
+        for i in (2, 4):
+            assert procs.wait(f"agent-{i}", 30) == 3, procs.log(f"agent-{i}")
+            err = result(tmp_path, i)["error"]
+            assert "agent 3 went silent" in err and "within 1 s" in err and "step" in err, err
+        assert procs.wait("agent-1", 30) == 3
+    finally:
+        os.kill(procs.procs["agent-3"].pid, signal.SIGKILL)
+
+
+def test_launcher_reports_a_dead_agent_and_exits_nonzero(tmp_path):
+    scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
+    run = subprocess.Popen(consensus("run", str(scen), "--runs-dir", str(tmp_path), "--run-id", "lf",
+                                     "--realtime", "2", "--no-check"),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                           start_new_session=True)
+    try:
+        log = tmp_path / "lf" / "agent-2.log"
+        deadline = time.monotonic() + 60
+        while not (log.exists() and "every agent is ready" in log.read_text()):
+            assert time.monotonic() < deadline and run.poll() is None, "agents never started"
+            time.sleep(0.1)
+        time.sleep(0.5)
+        pid = int(subprocess.check_output(["pgrep", "-f", "--id 2 --run-id lf"]).split()[0])
+        os.kill(pid, signal.SIGKILL)
+        out, err = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+    assert run.returncode == 1, out + err
+    assert "FAILED" in out and "agent 2 died" in out, out
+    left = subprocess.run(["pgrep", "-f", "--run-id lf"], capture_output=True, text=True).stdout.split()
+    assert left == [], f"orphan processes: {left}"
+
+
+def test_ctrl_c_stops_every_child(tmp_path):
+    scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
+    run = subprocess.Popen(consensus("run", str(scen), "--runs-dir", str(tmp_path), "--run-id", "cc",
+                                     "--realtime", "1"),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        log = tmp_path / "cc" / "agent-1.log"
+        deadline = time.monotonic() + 60
+        while not (log.exists() and "every agent is ready" in log.read_text()):
+            assert time.monotonic() < deadline and run.poll() is None, "agents never started"
+            time.sleep(0.1)
+        run.send_signal(signal.SIGINT)
+        out, err = run.communicate(timeout=30)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 130, out + err
+    assert "interrupted" in err
+    left = subprocess.run(["pgrep", "-f", "--run-id cc"], capture_output=True, text=True).stdout.split()
+    assert left == [], f"orphan processes: {left}"
+
+
+def _stage(run, dig, sender, k, s, z, v=1):
+    return msgpack.packb({"v": v, "run": run, "dig": dig, "from": sender, "k": k, "s": s, "z": z})
+
+
+def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net):
+    procs, endpoint = net
+    scen = paper_variant(tmp_path / "mid.toml", t_final="20.0")
+    spec = load_scenario(scen)
+    run, dig = "inject", spec.digest
+    start_agents(procs, endpoint, scen, run, "--no-monitor", "--realtime", "4")
+    for i in (1, 2, 3, 4):
+        wait_for_log(procs, f"agent-{i}", "every agent is ready")
+    session = open_session(ZenohOptions(mode="client", connect=(endpoint,), listen=()))
+    try:
+        key2 = keys.z_key(run, 2)  # agent 1 hears only agent 2; agent 3 hears agents 2 and 4
+        bad = [
+            b"\xff\x00 not msgpack",                                  # malformed
+            _stage(run, dig, 2, 10**6, 0, [0.5], v=99),               # other schema version
+            _stage("other-run", dig, 2, 10**6, 0, [0.5]),             # other run
+            _stage(run, "0123456789abcdef", 2, 10**6, 0, [0.5]),      # other scenario digest
+            _stage(run, dig, 3, 10**6, 0, [0.5]),                     # 3 is no in-neighbour of agent 1
+            _stage(run, dig, 4, 10**6, 0, [0.5]),                     # 4 hears.. is heard by 3, but key says 2
+            _stage(run, dig, 2, 10**6, 0, [math.nan]),                # NaN
+            _stage(run, dig, 2, 10**6, 0, [math.inf]),                # infinite
+            _stage(run, dig, 2, 0, 0, [123.0]),                       # a step that is not awaited
+        ]
+        time.sleep(0.5)
+        for payload in bad:
+            session.put(key2, payload)
+            time.sleep(0.05)
+    finally:
+        session.close()
+    for i in (1, 2, 3, 4):
+        assert procs.wait(f"agent-{i}", 90) == 0, procs.log(f"agent-{i}")
+    dyn = {i: d for i, (d, _) in design_network(spec).items()}
+    ref = simulate(spec, dyn)
+    for i in spec.ids:
+        np.testing.assert_array_equal(np.array(result(tmp_path, i)["final_state"]), ref.states[i][-1])
+    rej1 = result(tmp_path, 1)["rejected"]
+    for kind, count in {"malformed": 1, "schema version": 1, "run id": 1, "scenario digest": 1,
+                        "not an in-neighbour": 2, "non-finite": 2, "awaited": 1}.items():
+        assert rej1.get(kind) == count, (kind, rej1)
+    rej3 = result(tmp_path, 3)["rejected"]
+    assert rej3.get("does not match the key") == 1, rej3
+    log1 = procs.log("agent-1")
+    assert "malformed msgpack" in log1 and "schema version 99, expected 1" in log1
+    assert log1.count("rejected a message") == len(rej1), "each reason is logged once"
+
+
+def test_agent_with_another_scenario_is_refused_at_the_barrier(tmp_path, net):
+    procs, endpoint = net
+    a = paper_variant(tmp_path / "a.toml", t_final="5.0")
+    b = paper_variant(tmp_path / "b.toml", t_final="6.0")
+    start_agents(procs, endpoint, a, "mixed", "--no-monitor", ids=(1, 2, 3))
+    start_agents(procs, endpoint, b, "mixed", "--no-monitor", ids=(4,))
+    for i in (1, 2, 3, 4):
+        assert procs.wait(f"agent-{i}", 60) == 3, procs.log(f"agent-{i}")
+    err1 = result(tmp_path, 1)["error"]
+    assert "digest mismatch" in err1 and "agent 4 has" in err1, err1
+    assert "digest mismatch" in result(tmp_path, 4)["error"]
+
+
+def test_barrier_times_out_naming_the_missing_agents(tmp_path, net):
+    procs, endpoint = net
+    scen = paper_variant(tmp_path / "s.toml", t_final="5.0")
+    start_agents(procs, endpoint, scen, "alone", "--barrier-timeout", "2", ids=(1, 2))
+    for i in (1, 2):
+        assert procs.wait(f"agent-{i}", 60) == 3
+    err = result(tmp_path, 1)["error"]
+    assert "start barrier timed out" in err and "[3, 4]" in err and "monitor" in err, err
+
+
+def test_dead_monitor_does_not_stop_the_agents(tmp_path, net):
+    procs, endpoint = net
+    scen = paper_variant(tmp_path / "mid.toml", t_final="20.0")
+    procs.start("monitor", monitor_cmd(scen, "nomon", endpoint, "nomon.rrd"))
+    start_agents(procs, endpoint, scen, "nomon", "--realtime", "4")
+    for i in (1, 2, 3, 4):
+        wait_for_log(procs, f"agent-{i}", "every agent is ready")
+    time.sleep(1.0)
+    os.kill(procs.procs["monitor"].pid, signal.SIGKILL)
+    for i in (1, 2, 3, 4):
+        assert procs.wait(f"agent-{i}", 90) == 0, procs.log(f"agent-{i}")
+        assert "the monitor left" in procs.log(f"agent-{i}")
+        assert result(tmp_path, i)["status"] == "done"
+
+
+def test_refused_scenario_starts_nothing(tmp_path):
+    proc = subprocess.run(consensus("run", str(Path(__file__).parent.parent / "scenarios" / "paper-as-printed.toml"),
+                                    "--runs-dir", str(tmp_path)),
+                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "agent 3" in proc.stderr and "regulator equations" in proc.stderr and "zero at s = 0" in proc.stderr
+    assert not any(tmp_path.iterdir()), "nothing was started or written"

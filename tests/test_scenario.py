@@ -1,0 +1,405 @@
+"""Scenario-file errors (agent_runtime.scenario): every bad file gets one ScenarioError.
+
+The error names the file, the key and what was expected, and lists every
+problem found (``err.problems``), so that a user fixes a file in one pass.
+"""
+from __future__ import annotations
+
+import re
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from agent_runtime.errors import ScenarioError
+from agent_runtime.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+AS_PRINTED = ROOT / "scenarios" / "paper-as-printed.toml"
+
+# A small valid scenario; the tests below break it one key at a time.
+GOOD = textwrap.dedent("""\
+    name = "small"
+    h = 0.01
+    t_final = 1.0
+    seed = 2
+    controller = "state"
+
+    [[agents]]
+    id = 1
+    A = [[1.0]]
+    B = [[1.0]]
+    C = [[1.0]]
+    x0 = [1.0]
+
+    [[agents]]
+    id = 2
+    A = [[0.0, 1.0], [-1.0, 0.0]]
+    B = [[0.0], [1.0]]
+    C = [[1.0, 0.0]]
+    x0 = [-0.5, 0.3]
+
+    [[agents]]
+    id = 3
+    A = [[-1.0]]
+    B = [[1.0]]
+    C = [[2.0]]
+    x0 = [0.25]
+
+    [topology]
+    schedule = "fixed"
+
+    [topology.graphs.G]
+    undirected = [[1, 2], [2, 3]]
+    """)
+
+
+def write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def load_error(path: Path, **kw) -> ScenarioError:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path, **kw)
+    err = info.value
+    assert str(path) in str(err), f"the error does not name the file:\n{err}"
+    return err
+
+
+def test_good_file_loads(tmp_path: Path) -> None:
+    spec = load_scenario(write(tmp_path, GOOD))
+    assert spec.ids == (1, 2, 3) and spec.n_steps == 100 and spec.h == 0.01
+
+
+# --------------------------------------------------------------------------- many problems at once
+
+
+def _count(problems, pattern: str) -> int:
+    return sum(1 for p in problems if re.search(pattern, p))
+
+
+def test_several_problems_reported_in_one_error(tmp_path: Path) -> None:
+    """Unknown key, t_final, B's shape, a NaN entry, an edge to agent 9: all five in one error.
+
+    Today the loader drops an agent whose plant is unusable from the node set
+    and then also reports every edge naming it as "not a known agent" (see the
+    xfail test below); those follow-on lines are counted apart, so this test
+    holds before and after that is fixed.
+    """
+    text = GOOD.replace("t_final = 1.0", "t_final = 1.005\nbogus = 3")
+    text = text.replace("[topology]", textwrap.dedent("""\
+        [[agents]]
+        id = 4
+        A = [[0.0, 1.0], [-2.0, -3.0]]
+        B = [[0.0], [1.0], [5.0]]
+        C = [[1.0, 0.0]]
+        x0 = [0.0, 0.0]
+
+        [[agents]]
+        id = 5
+        A = [[nan]]
+        B = [[1.0]]
+        C = [[1.0]]
+        x0 = [1.0]
+
+        [topology]"""))
+    text = text.replace("undirected = [[1, 2], [2, 3]]", "undirected = [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1], [3, 9]]")
+    err = load_error(write(tmp_path, text))
+    probs = err.problems
+    primary = {  # what: (pattern, how many lines)
+        "unknown key": (r"^\(top level\): unknown keys \['bogus'\]", 1),
+        "t_final": (r"^t_final: must be a whole number of steps h = 0.01", 1),
+        "B shape": (r"^agents\[3\] \(agent 4\): agent 4: B must have shape \(2, m\).*found \(3, 1\)", 1),
+        "non-finite": (r"^agents\[4\] \(agent 5\): agent 5: A must be finite, found NaN/inf at \(0, 0\)", 1),
+        # the undirected pair [3, 9] is the two edges 3->9 and 9->3
+        "edge to 9": (r"^topology\.graphs\.G: edge (3->9: receiver|9->3: sender) 9 is not a known agent", 2),
+    }
+    for what, (pattern, count) in primary.items():
+        assert _count(probs, pattern) == count, f"{what} missing:\n" + "\n".join(probs)
+    follow_on = [p for p in probs if re.search(r"(sender|receiver) [45] is not a known agent", p)]
+    others = [p for p in probs if not any(re.search(q, p) for q, _ in primary.values()) and p not in follow_on]
+    assert not others, "\n".join(others)
+    assert len(probs) == sum(c for _, c in primary.values()) + len(follow_on)
+    assert f"{len(probs)} problem(s)" in str(err)
+
+
+def test_unbalanced_graph_reported_with_other_problems(tmp_path: Path) -> None:
+    text = GOOD.replace("t_final = 1.0", "t_final = 1.005\nbogus = 3")
+    text = text.replace('controller = "state"', 'controller = "pid"')
+    text = text.replace("id = 3\n", "id = 3\nname = \"three\"\nstatic_lambda = inf\n")
+    # the directed cycle 1 -> 2 -> 3 -> 1 with weights 1, 2, 1: nodes 2 and 3 are unbalanced
+    text = text.replace("undirected = [[1, 2], [2, 3]]", "edges = [[1, 2, 1.0], [2, 3, 2.0], [3, 1, 1.0]]")
+    err = load_error(write(tmp_path, text))
+    probs = err.problems
+    assert _count(probs, r"^\(top level\): unknown keys \['bogus'\]") == 1
+    assert _count(probs, r"^t_final: must be a whole number") == 1
+    assert _count(probs, r"^controller: expected one of \['state', 'output', 'static'\], found 'pid'") == 1
+    assert _count(probs, r"^agents\[2\] \(three\)\.static_lambda: expected a finite number, found inf") == 1
+    assert _count(probs, r"^topology: mode G is not balanced") == 1
+    assert _count(probs, r"^topology: mode G, node 2: in-weight 1 differs from out-weight 2") == 1
+    assert _count(probs, r"^topology: mode G, node 3: in-weight 2 differs from out-weight 1") == 1
+    assert len(probs) == 7, "\n".join(probs)
+
+
+def _all_six_problems(tmp_path: Path) -> Path:
+    """Every agent in the graphs; agent 2 has a bad B, agent 3 a NaN; G1 names agent 9, G2 is unbalanced."""
+    text = textwrap.dedent("""\
+        h = 0.01
+        t_final = 1.005
+        bogus = 3
+
+        [[agents]]
+        id = 1
+        A = [[1.0]]
+        B = [[1.0]]
+        C = [[1.0]]
+        x0 = [1.0]
+
+        [[agents]]
+        id = 2
+        A = [[0.0, 1.0], [-1.0, 0.0]]
+        B = [[0.0], [1.0], [2.0]]
+        C = [[1.0, 0.0]]
+        x0 = [-0.5, 0.3]
+
+        [[agents]]
+        id = 3
+        A = [[nan]]
+        B = [[1.0]]
+        C = [[2.0]]
+        x0 = [0.25]
+
+        [topology]
+        schedule = "periodic"
+        dwell = 0.5
+        sequence = ["G1", "G2"]
+
+        [topology.graphs.G1]
+        undirected = [[1, 2], [2, 3], [3, 9]]
+
+        [topology.graphs.G2]
+        edges = [[1, 2, 1.0], [2, 3, 2.0], [3, 1, 1.0]]
+        """)
+    return write(tmp_path, text)
+
+
+def test_all_problems_reported_when_broken_agents_are_in_the_graph(tmp_path: Path) -> None:
+    err = load_error(_all_six_problems(tmp_path))
+    probs = err.problems
+    assert _count(probs, r"unknown keys \['bogus'\]") == 1
+    assert _count(probs, r"^t_final: must be a whole number") == 1
+    assert _count(probs, r"^agents\[1\] \(agent 2\): agent 2: B must have shape") == 1
+    assert _count(probs, r"^agents\[2\] \(agent 3\): agent 3: A must be finite") == 1
+    # only agent 9 is unknown: agents 2 and 3 exist, even though their plants are broken
+    assert _count(probs, r"is not a known agent") == 2          # edges 3->9 and 9->3
+    assert _count(probs, r"not a known agent") == _count(probs, r"9 is not a known agent")
+    assert _count(probs, r"mode G2 is not balanced") == 1
+    assert _count(probs, r"mode G2, node \d: in-weight") == 2   # nodes 2 and 3
+    assert len(probs) == 4 + 2 + 3, "\n".join(probs)
+
+
+def test_current_loader_on_broken_agents_in_the_graph(tmp_path: Path) -> None:
+    """What the loader does today with that file: every non-graph problem is there, in one error."""
+    err = load_error(_all_six_problems(tmp_path))
+    probs = err.problems
+    assert _count(probs, r"unknown keys \['bogus'\]") == 1
+    assert _count(probs, r"^t_final: must be a whole number") == 1
+    assert _count(probs, r"^agents\[1\] \(agent 2\): agent 2: B must have shape") == 1
+    assert _count(probs, r"^agents\[2\] \(agent 3\): agent 3: A must be finite") == 1
+    assert _count(probs, r"9 is not a known agent") >= 1
+
+
+# --------------------------------------------------------------------------- single problems
+
+
+def test_paper_as_printed_is_refused_naming_agent_3() -> None:
+    err = load_error(AS_PRINTED)
+    assert len(err.problems) == 1
+    (p,) = err.problems
+    assert p.startswith("agents[2] (agent 3): agent 3: the plant has a transmission zero at s = 0")
+    assert "regulator equations A X + B U = 0, C X = I have no solution" in p
+    assert "not reachable for agent 3" in p
+    for other in ("agent 1", "agent 2", "agent 4"):
+        assert other not in str(err)
+
+
+def test_not_toml(tmp_path: Path) -> None:
+    err = load_error(write(tmp_path, "h = 0.01\n[[agents]\nA = [[1.0]]\n"))
+    assert "not valid TOML" in str(err)
+    assert len(err.problems) == 1
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    err = load_error(tmp_path / "nowhere.toml")
+    assert "cannot read the scenario file" in str(err)
+
+
+def test_h_must_divide_the_dwell(tmp_path: Path) -> None:
+    text = PAPER.read_text().replace("h = 0.01", "h = 0.03")    # 30 / 0.03 = 1000 steps, 5 / 0.03 is not whole
+    err = load_error(write(tmp_path, text))
+    assert len(err.problems) == 1, str(err)
+    (p,) = err.problems
+    assert p.startswith("topology:")
+    assert "dwell 5: step h = 0.03 does not divide it" in p and "expected an integer" in p
+
+
+UNBALANCED = GOOD.replace("undirected = [[1, 2], [2, 3]]", "edges = [[1, 2, 1.0], [2, 3, 2.0], [3, 1, 3.0]]")
+
+
+def test_unbalanced_graph_lists_each_node_with_both_weights(tmp_path: Path) -> None:
+    err = load_error(write(tmp_path, UNBALANCED))
+    text = str(err)
+    assert "mode G is not balanced" in text and "allow_unbalanced" in text
+    # node i: in-weight (sum_j a_ij) vs out-weight (sum_k a_ki); 1 hears 3 (3), is heard by 2 (1), ...
+    for node, din, dout in ((1, 3, 1), (2, 1, 2), (3, 2, 3)):
+        assert f"node {node}: in-weight {din} differs from out-weight {dout}" in text
+    assert len(err.problems) == 4
+
+
+def test_allow_unbalanced_is_accepted(tmp_path: Path) -> None:
+    spec = load_scenario(write(tmp_path, UNBALANCED.replace("seed = 2", "seed = 2\nallow_unbalanced = true")))
+    assert spec.allow_unbalanced
+    assert any("not balanced (allowed)" in line for line in spec.schedule_report)
+    err = load_error(write(tmp_path, UNBALANCED.replace("seed = 2", 'seed = 2\nallow_unbalanced = "yes"'), "b.toml"))
+    assert "allow_unbalanced: expected true or false" in str(err)
+
+
+@pytest.mark.parametrize("weights", ["[1.0, 2.0]", "[1.0, 2.0, 3.0, 4.0]", "[1.0, -2.0, 3.0]", "[1.0, 0.0, 3.0]",
+                                     "[1.0, nan, 3.0]", "2.0"])
+def test_weights_must_be_one_positive_number_per_agent(tmp_path: Path, weights: str) -> None:
+    err = load_error(write(tmp_path, GOOD.replace("seed = 2", f"seed = 2\nweights = {weights}")))
+    assert len(err.problems) == 1
+    assert err.problems[0].startswith("weights: expected one positive number per agent (3), found")
+
+
+def test_weights_accepted_in_increasing_agent_id(tmp_path: Path) -> None:
+    spec = load_scenario(write(tmp_path, GOOD.replace("seed = 2", "seed = 2\nweights = [1.0, 2.0, 5.0]")))
+    assert spec.weighted and [spec.weight(i) for i in (1, 2, 3)] == [1.0, 2.0, 5.0]
+    y0 = [1.0, -0.5, 0.5]
+    assert spec.target()[0] == pytest.approx((1.0 * y0[0] + 2.0 * y0[1] + 5.0 * y0[2]) / 8.0)
+
+
+def test_unknown_controller(tmp_path: Path) -> None:
+    err = load_error(write(tmp_path, GOOD.replace('controller = "state"', 'controller = "pid"')))
+    assert err.problems == ("controller: expected one of ['state', 'output', 'static'], found 'pid'",)
+    text = GOOD.replace("id = 2\n", 'id = 2\ncontroller = "lqg"\n')
+    err = load_error(write(tmp_path, text, "b.toml"))
+    assert err.problems == ("agents[1] (agent 2).controller: expected one of ['state', 'output', 'static'], "
+                            "found 'lqg'",)
+
+
+# Each row: a replacement in GOOD, the key the message must name, and what it must say was expected.
+BAD_KEYS = [
+    ("h = 0.01", "h = -0.01", "h", "expected a number > 0"),
+    ("h = 0.01", 'h = "small"', "h", "expected a number"),
+    ("t_final = 1.0\n", "\n", "t_final", "is required"),
+    ("t_final = 1.0", "t_final = inf", "t_final", "expected a finite number"),
+    ("seed = 2", "seed = 2.5", "seed", "expected an integer"),
+    ("seed = 2", "seed = 2\ntelemetry_every = 0", "telemetry_every", "expected an integer > 0"),
+    ("[[agents]]\n", "[defaults.k]\nmethod = \"magic\"\n\n[[agents]]\n", "defaults.k.method",
+     "expected one of ['lqr', 'place', 'given']"),
+    ("[[agents]]\n", "[defaults.l]\nmethod = \"lqr\"\nqq = 1\n\n[[agents]]\n", "defaults.l",
+     "unknown keys ['qq']; expected method, q, r, poles, value"),
+    ("C = [[2.0]]\n", "\n", "agents[2] (agent 3)", "missing C (every agent needs A, B and C)"),
+    ("x0 = [0.25]", "x0 = [0.25, 1.0]", "agents[2] (agent 3).x0", "expected 1 numbers (the plant has n = 1"),
+    ("x0 = [0.25]", "x0 = [0.25]\nxi0 = [nan]", "agents[2] (agent 3).xi0", "expected finite numbers"),
+    ("x0 = [0.25]", "x0 = [0.25]\ncolour = 1", "agents[2] (agent 3)", "unknown keys ['colour']"),
+    ("x0 = [0.25]", "x0 = [0.25]\nk = { method = \"place\" }", "agents[2] (agent 3).k.poles",
+     "method \"place\" needs a list of poles"),
+    ("x0 = [0.25]", "x0 = [0.25]\nk = { method = \"given\" }", "agents[2] (agent 3).k.value",
+     "method \"given\" needs value"),
+    ("x0 = [0.25]", "x0 = [0.25]\nstatic_lambda = 0.5", "agents[2] (agent 3).static_lambda",
+     "needs lambda > 1"),
+    ("id = 3\n", "id = 2\n", "agents[2].id", "agent id 2 appears twice"),
+    ("id = 3\n", "id = 0\n", "agents[2].id", "expected a positive integer"),
+    ('schedule = "fixed"', 'schedule = "sometimes"', "topology.schedule",
+     "expected one of ['fixed', 'periodic', 'times']"),
+    ('schedule = "fixed"', 'schedule = "periodic"', "topology.dwell", "is required"),
+    ('schedule = "fixed"', 'schedule = "fixed"\nsequence = ["H"]', "topology.sequence", "names ['H'] are not graphs"),
+    ('schedule = "fixed"', 'schedule = "times"\nsequence = ["G", "G"]\ntimes = [0.0]', "topology.times",
+     "expected one switching time per entry of sequence (2)"),
+    ("undirected = [[1, 2], [2, 3]]", 'preset = "hypercube"', "topology.graphs.G.preset",
+     "expected one of ['path', 'ring', 'directed_ring', 'complete', 'star', 'random_balanced']"),
+    ("undirected = [[1, 2], [2, 3]]", "undirected = [[1, 2], [2, 3]]\npreset = \"ring\"", "topology.graphs.G",
+     "expected exactly one of edges, undirected, preset"),
+    ("undirected = [[1, 2], [2, 3]]", "edges = [1, 2]", "topology.graphs.G.edges",
+     "expected a list of [from, to] or [from, to, weight]"),
+    ("undirected = [[1, 2], [2, 3]]", "undirected = [[1, 2], [2, 3, -1.0]]", "topology.graphs.G",
+     "weight must be > 0"),
+    ("undirected = [[1, 2], [2, 3]]", "undirected = [[1, 2]]", "topology",
+     "not strongly connected"),
+]
+
+
+@pytest.mark.parametrize("old, new, key, expected", BAD_KEYS, ids=[r[2] + ":" + r[3][:24] for r in BAD_KEYS])
+def test_bad_key_named_with_what_was_expected(tmp_path: Path, old: str, new: str, key: str, expected: str) -> None:
+    assert old in GOOD
+    err = load_error(write(tmp_path, GOOD.replace(old, new, 1)))
+    hits = [p for p in err.problems if p.startswith(key) and expected in p]
+    assert hits, f"no problem starting with {key!r} saying {expected!r}:\n{err}"
+
+
+# --------------------------------------------------------------------------- bugs found and fixed
+
+
+def test_negative_seed_is_a_scenario_error(tmp_path: Path) -> None:
+    load_error(write(tmp_path, GOOD.replace("seed = 2", "seed = -1").replace("x0 = [0.25]\n", "")))
+
+
+def test_not_utf8_is_a_scenario_error(tmp_path: Path) -> None:
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(b'name = "caf\xe9"\n')
+    load_error(p)
+
+
+def test_non_numeric_switching_time_is_a_scenario_error(tmp_path: Path) -> None:
+    text = GOOD.replace('schedule = "fixed"', 'schedule = "times"\nsequence = ["G", "G"]\ntimes = [0.0, "soon"]')
+    load_error(write(tmp_path, text))
+
+
+# --------------------------------------------------------------------------- digest
+
+
+def test_digest_ignores_comments_and_layout(tmp_path: Path) -> None:
+    text = PAPER.read_text()
+    relaid = "# another comment\n\n" + re.sub(r"(?m)^(\w+) = ", r"\1=", text).replace("\n\n", "\n\n\n")
+    relaid = relaid.replace("[[agents]]\nid = 1", "[[agents]]   # the first agent\nid = 1")
+    relaid = relaid.replace("x0=[1.0]", "x0 = [ 1.0 ]   # x_1(0)")
+    assert relaid != text
+    a = load_scenario(PAPER)
+    b = load_scenario(write(tmp_path, relaid))
+    assert a.digest == b.digest
+
+
+@pytest.mark.parametrize("old, new", [("x0 = [1.0]", "x0 = [1.5]"), ("dwell = 5.0", "dwell = 2.5"),
+                                      ("q = 10.0", "q = 11.0"), ("[0.0, 0.0, 1.0]]", "[0.0, 0.5, 1.0]]")])
+def test_digest_changes_with_a_number(tmp_path: Path, old: str, new: str) -> None:
+    text = PAPER.read_text()
+    assert old in text
+    changed = load_scenario(write(tmp_path, text.replace(old, new, 1)))
+    assert changed.digest != load_scenario(PAPER).digest
+
+
+def test_controller_override_changes_the_digest() -> None:
+    base = load_scenario(PAPER)
+    assert base.agents[0].controller == "state"
+    out = load_scenario(PAPER, controller="output")
+    assert all(a.controller == "output" for a in out.agents)
+    assert out.digest != base.digest
+    assert load_scenario(PAPER, controller="static").digest not in (base.digest, out.digest)
+    # overriding with the file's own choice is the same content
+    assert load_scenario(PAPER, controller="state").digest == base.digest
+    # and the t_final override is part of the content too
+    assert load_scenario(PAPER, t_final=10.0).digest != base.digest
+
+
+def test_controller_override_replaces_per_agent_choices(tmp_path: Path) -> None:
+    path = write(tmp_path, GOOD.replace("id = 2\n", 'id = 2\ncontroller = "output"\n'))
+    spec = load_scenario(path)
+    assert [a.controller for a in spec.agents] == ["state", "output", "state"]
+    over = load_scenario(path, controller="state")
+    assert [a.controller for a in over.agents] == ["state", "state", "state"]
+    assert over.digest != spec.digest

@@ -1,0 +1,109 @@
+"""Every bundled scenario designs, simulates and converges; paper-as-printed is refused.
+
+Each scenarios/*.toml (except paper-as-printed.toml) goes through what
+``consensus design FILE`` and ``consensus simulate FILE`` do -- the command
+functions themselves are called -- and through the in-process reference
+(agent_runtime.network.simulate): at t_final every output y_i is within
+TOL of spec.target() (Ave(y(0)), or the weighted average of rem:weighted),
+and sum_i w_i z_i is kept (the graphs are balanced).
+
+The tolerance: the measured largest |y_i(T) - target| is 1.0e-6 (paper,
+ctr:state), 1.8e-7 (output-feedback), 3.5e-9 (weighted), 1.4e-9 (mimo),
+1.8e-6 (random16), 1.2e-9 (static); the discretization error of RK4 with
+h = 0.01 is below 1e-7 (tests/test_network.py).  TOL = 1e-4 times the spread
+of y(0) (at least 1e-4) is well above both and still a small fraction of the
+distance the outputs travel, so "converged" means converged, with room for the
+slowest mode of a future edit of a file.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent_runtime import cli
+from agent_runtime.design_worker import design_network
+from agent_runtime.errors import ScenarioError
+from agent_runtime.network import simulate
+from agent_runtime.scenario import load_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+AS_PRINTED = SCENARIOS / "paper-as-printed.toml"
+BUNDLED = sorted(p for p in SCENARIOS.glob("*.toml") if p != AS_PRINTED)
+REL_TOL = 1e-4
+
+
+def test_the_expected_scenarios_are_bundled() -> None:
+    names = {p.stem for p in BUNDLED}
+    assert {"paper", "mimo", "weighted", "random16", "static", "output-feedback"} <= names
+
+
+def _args(path: Path) -> argparse.Namespace:
+    return argparse.Namespace(scenario=str(path), controller=None, t_final=None, csv=None)
+
+
+@pytest.mark.parametrize("path", BUNDLED, ids=[p.stem for p in BUNDLED])
+def test_bundled_scenario_converges(path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = load_scenario(path)
+    assert cli.cmd_design(_args(path)) == 0
+    report = capsys.readouterr().out
+    assert f"scenario {spec.name}" in report and report.count(": ") > len(spec.agents)
+
+    dyn = {i: d for i, (d, _) in design_network(spec).items()}
+    res = simulate(spec, dyn)
+    target = spec.target()
+    y0 = spec.initial_outputs()
+    tol = REL_TOL * max(1.0, float(np.ptp(y0)))
+    err = np.abs(res.y[-1] - target).max()
+    assert err < tol, f"{path.name}: largest |y_i(T) - target| = {err:.3g} (tolerance {tol:.3g})"
+    assert np.abs(res.z[-1] - target).max() < tol
+    assert np.abs(res.y[0] - y0).max() == 0.0          # y_i(0) = C_i x0_i, z_i(0) = y_i(0)
+    assert np.ptp(y0) > 10 * tol                        # there was something to agree on
+    w = np.array([spec.weight(i) for i in spec.ids])
+    wz = (w[None, :, None] * res.z).sum(axis=1)
+    assert np.abs(wz - wz[0]).max() < 1e-12 * max(1.0, float(np.abs(w[:, None] * y0).sum()))
+
+
+def test_simulate_command_on_a_bundled_scenario(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.cmd_simulate(_args(SCENARIOS / "mimo.toml")) == 0
+    out = capsys.readouterr().out
+    assert "in-process reference: mimo, 4 agents" in out
+    largest = float(out.split("largest |e_i(T)| = ")[1].split(";")[0])
+    assert largest < 1e-4
+
+
+def test_mimo_scenario_is_square_mimo() -> None:
+    spec = load_scenario(SCENARIOS / "mimo.toml")
+    assert {a.plant.m for a in spec.agents} == {2}
+    assert len({a.plant.n for a in spec.agents}) > 1
+
+
+def test_weighted_scenario_target_is_the_weighted_average() -> None:
+    spec = load_scenario(SCENARIOS / "weighted.toml")
+    w = np.array(spec.weights)
+    y0 = spec.initial_outputs()[:, 0]
+    assert spec.target()[0] == pytest.approx(float(w @ y0 / w.sum())) == pytest.approx(0.98)
+
+
+def test_random16_scenario_mixes_orders() -> None:
+    spec = load_scenario(SCENARIOS / "random16.toml")
+    assert len(spec.agents) == 16
+    assert sorted({a.plant.n for a in spec.agents}) == [1, 2, 3]
+    assert {a.plant.m for a in spec.agents} == {1}
+    assert len(spec.schedule.modes) == 1
+
+
+def test_static_and_output_feedback_scenarios_use_their_controllers() -> None:
+    assert {a.controller for a in load_scenario(SCENARIOS / "static.toml").agents} == {"static"}
+    spec = load_scenario(SCENARIOS / "output-feedback.toml")
+    assert {a.controller for a in spec.agents} == {"output"}
+    assert [a.options.l.method for a in spec.agents] == ["lqr", "place", "place", "lqr"]
+
+
+def test_paper_as_printed_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(ScenarioError, match=r"agent 3: the plant has a transmission zero at s = 0"):
+        load_scenario(AS_PRINTED)
+    with pytest.raises(ScenarioError):
+        cli.cmd_design(_args(AS_PRINTED))

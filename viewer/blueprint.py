@@ -1,0 +1,154 @@
+"""The default Rerun layout embedded in every recording (``rerun.blueprint``).
+
+Opening an .rrd with no further clicks tells the convergence story:
+
+* left, large: the outputs y_i with the average as a grey reference line, and
+  next to it the errors on a log scale (``log10 |e_i|`` series, since rerun 0.41
+  has no log axis; the signed e_i sit in a second tab);
+* left, below: the abstraction states z_i, the tracking errors |y_i - z_i|,
+  the inputs u_i, the simulation function V_i with gamma(|v_i|) (only when
+  some agent runs state feedback) and the drift of the sum of z (log10 tab
+  first: it is round-off by design);
+* right: the communication graph with the agents on a circle in their
+  colours (scrub time to see which graph was active; the weights are in the
+  next tab), the run events, and the run / per-agent design reports.
+
+The time cursor follows the newest data, so a finished file opens at its end
+and a live run scrolls along.
+
+Views select entities by quantity (``/outputs/**`` ...), so the layout does
+not depend on the number of agents except for the report tabs.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import rerun.blueprint as rrb
+
+from .recording import (
+    ABSTRACTION,
+    ERROR,
+    EVENTS,
+    GRAPH,
+    GRAPH_INFO,
+    GRAPH_LABEL_OFFSET,
+    INPUT,
+    LOG10_ERROR,
+    NET_LOG10_MAX_ERROR,
+    NET_MAX_ERROR,
+    NET_LOG10_SUM_DRIFT,
+    NET_SUM_DRIFT,
+    OUTPUTS,
+    REPORTS,
+    RUN,
+    SIMULATION,
+    TIMELINE,
+    TRACKING,
+    AgentInfo,
+    agent_entity,
+    graph_radius,
+)
+
+# Legends only where there is room; colours are the same everywhere, so the
+# outputs' legend names every agent for all views.
+_NO_LEGEND = rrb.PlotLegend(visible=False)
+MAX_LEGEND_SERIES = 12
+
+
+def _series(name: str, contents: list[str], *, legend: bool = False) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(
+        name=name,
+        origin="/",
+        contents=contents,
+        plot_legend=rrb.PlotLegend(corner="RightTop", visible=True) if legend else _NO_LEGEND,
+    )
+
+
+def build_blueprint(agents: Sequence[AgentInfo], *, has_simulation_function: bool = True) -> rrb.Blueprint:
+    """The default blueprint for a run with these agents."""
+    # A legend with dozens of entries would cover the plot; hover still names lines.
+    n_series = sum(a.m for a in agents)
+    outputs = _series("outputs y_i and the average (grey)", [f"{OUTPUTS}/**"], legend=n_series <= MAX_LEGEND_SERIES)
+    log_err = _series(
+        "log10 |e_i|,  e_i = y_i − average  (white: network max)",
+        [f"{LOG10_ERROR}/**", NET_LOG10_MAX_ERROR],
+        legend=False,
+    )
+    lin_err = _series("e_i = y_i − average (linear)", [f"{ERROR}/**", NET_MAX_ERROR])
+    errors = rrb.Tabs(log_err, lin_err, active_tab=0, name="errors")
+
+    lower: list[rrb.View | rrb.Tabs] = [
+        _series("abstraction states z_i", [f"{ABSTRACTION}/**"]),
+        _series("tracking error |y_i − z_i|", [f"{TRACKING}/**"]),
+        _series("inputs u_i", [f"{INPUT}/**"]),
+    ]
+    if has_simulation_function:
+        lower.append(_series("V_i and γ(|v_i|) (paler)", [f"{SIMULATION}/**"]))
+    # The drift is round-off noise by design; on a linear axis it looks like a
+    # big signal, so the log10 view is the default tab.
+    lower.append(
+        rrb.Tabs(
+            _series("log10 |Σz − Σz(0)|", [NET_LOG10_SUM_DRIFT]),
+            _series("Σz − Σz(0) (linear)", [NET_SUM_DRIFT]),
+            active_tab=0,
+            name="sum drift",
+        )
+    )
+
+    n = max(len(agents), 1)
+    r = graph_radius(n)
+    pad = GRAPH_LABEL_OFFSET + 30.0
+    graph = rrb.GraphView(
+        name="graph (arrow j → i: i hears j)",
+        origin=GRAPH,
+        visual_bounds=rrb.VisualBounds2D(x_range=(-r - pad, r + pad), y_range=(-r - pad, r + pad)),
+        # Positions are given; forces would only drag the circle out of shape.
+        force_link=rrb.archetypes.ForceLink(enabled=False),
+        force_many_body=rrb.archetypes.ForceManyBody(enabled=False),
+        force_position=rrb.archetypes.ForcePosition(enabled=False),
+        force_collision_radius=rrb.archetypes.ForceCollisionRadius(enabled=False),
+        force_center=rrb.archetypes.ForceCenter(enabled=False),
+    )
+    graph_info = rrb.TextDocumentView(name="weights a_ij", origin=GRAPH_INFO)
+    events = rrb.TextLogView(
+        name="run events",
+        origin=EVENTS,
+        # One entity only: its path column would just repeat "/events".
+        columns=rrb.archetypes.TextLogColumns(
+            timeline_columns=[rrb.encodings.TimelineColumn(TIMELINE)],
+            text_log_columns=[
+                rrb.encodings.TextLogColumn("LogLevel"),
+                rrb.encodings.TextLogColumn("Body"),
+                rrb.encodings.TextLogColumn("EntityPath", visible=False),
+            ],
+        ),
+    )
+    reports = rrb.Tabs(
+        rrb.TextDocumentView(name="run", origin=RUN),
+        *[rrb.TextDocumentView(name=a.name, origin=agent_entity(REPORTS, a.id)) for a in agents],
+        active_tab=0,
+        name="reports",
+    )
+
+    left = rrb.Vertical(
+        rrb.Horizontal(outputs, errors, column_shares=[1.0, 1.0]),
+        rrb.Horizontal(*lower),
+        row_shares=[3.0, 2.0],
+    )
+    right = rrb.Vertical(
+        rrb.Tabs(graph, graph_info, active_tab=0, name="graph"),
+        events,
+        reports,
+        row_shares=[2.2, 1.3, 1.5],
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(left, right, column_shares=[3.2, 1.0]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE, play_state="following"),
+        auto_views=False,
+        collapse_panels=False,
+    )
+
+
+__all__ = ["build_blueprint", "MAX_LEGEND_SERIES"]

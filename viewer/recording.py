@@ -1,0 +1,661 @@
+"""Write side of the viewer: one run of the consensus network as a Rerun recording.
+
+This is the only module on the write side that imports ``rerun``.  The monitor
+process (``viewer/monitor.py``) feeds it telemetry; it writes everything on a
+single ``sim_time`` timeline (a *duration*, seconds) so the Rerun viewer can
+scrub the simulation.
+
+Entity paths (quantity first, then agent, so that one blueprint view can take
+``/<quantity>/**`` whatever the number of agents):
+
+=====================================  ==========================================
+``/run``                               static: run summary (TextDocument + values)
+``/reports/agent_<i>``                 static: design report, controller kind, m
+``/outputs/agent_<i>``                 y_i           (Scalars, m values per row)
+``/outputs/average``                   the target average (constant reference)
+``/abstraction/agent_<i>``             z_i
+``/error/agent_<i>``                   e_i = y_i - average (signed)
+``/log10_abs_error/agent_<i>``         log10 |e_i|   (see "log scale" below)
+``/tracking_error/agent_<i>``          |y_i - z_i|
+``/input/agent_<i>``                   u_i
+``/simulation_function/agent_<i>/V``   V_i of Lemma lem:ab:integrator (state fb.)
+``/simulation_function/agent_<i>/gamma``  gamma(|v_i|), its ISS gain
+``/network/max_abs_error``             max_i |e_i|
+``/network/log10_max_abs_error``       log10 max_i |e_i|
+``/network/sum_drift``                 sum_i w_i z_i(t) - sum_i w_i z_i(0)
+``/network/log10_abs_sum_drift``       log10 of its absolute value (round-off level)
+``/graph``                             GraphNodes + GraphEdges + edge weights
+``/graph/labels``                      label-only nodes "1".."N" beside the discs
+``/graph_info``                        TextDocument: the active graph as a table
+``/events``                            TextLog: start, switch, faults, end
+=====================================  ==========================================
+
+Log scale: rerun 0.41's ``TimeSeriesView`` has no logarithmic axis
+(``ScalarAxis`` only offers ``range`` and ``zoom_lock``; upstream issue
+rerun-io/rerun#6773 is open), so the recording also logs ``log10 |e_i|`` as
+separate, explicitly named series.  ``|e| = 0`` is clamped to
+``10**LOG10_FLOOR`` so the series never holds ``-inf``.
+"""
+from __future__ import annotations
+
+import argparse
+import colorsys
+import contextlib
+import math
+import os
+import sys
+import threading
+import time
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote
+
+import numpy as np
+import rerun as rr
+
+from agent_runtime.errors import ConsensusError, GraphError, ShapeError, raise_if
+from viewer.sinks import DEFAULT_CONNECT_URL, VIEWER_MODES, WEB_VIEWER_PORT, ViewerSinks, add_viewer_arguments, sinks_from_args  # noqa: F401  (re-exported)
+
+# --------------------------------------------------------------------------- schema
+
+TIMELINE = "sim_time"
+RUN = "/run"
+REPORTS = "/reports"
+OUTPUTS = "/outputs"
+AVERAGE = "/outputs/average"
+ABSTRACTION = "/abstraction"
+ERROR = "/error"
+LOG10_ERROR = "/log10_abs_error"
+TRACKING = "/tracking_error"
+INPUT = "/input"
+SIMULATION = "/simulation_function"
+NETWORK = "/network"
+NET_MAX_ERROR = "/network/max_abs_error"
+NET_LOG10_MAX_ERROR = "/network/log10_max_abs_error"
+NET_SUM_DRIFT = "/network/sum_drift"
+NET_LOG10_SUM_DRIFT = "/network/log10_abs_sum_drift"
+GRAPH = "/graph"
+GRAPH_LABELS = "/graph/labels"
+GRAPH_INFO = "/graph_info"
+GRAPH_RADIUS = 100.0  # smallest radius of the nodes' circle (graph view units)
+GRAPH_NODE_RADIUS = 13.0
+GRAPH_LABEL_OFFSET = 30.0  # labels sit this far outside their node
+EVENTS = "/events"
+
+#: log10 of the smallest |e| shown; exact zeros land here instead of -inf.
+LOG10_FLOOR = -16.0
+
+#: Scalar rows are coalesced per entity and sent as one chunk once this many
+#: rows are pending or this much wall time has passed: the monitor's ~50-step
+#: batches would otherwise become tens of thousands of tiny chunks, which the
+#: viewer loads slowly.
+FLUSH_ROWS = 4096
+FLUSH_SECONDS = 0.5
+WRITE_FOOTER = True
+CLOSE_TIMEOUT = 10.0  # seconds close() waits for slow live sinks
+
+#: gRPC port of a spawned viewer, of a hosted server, and the web viewer's HTTP port.
+SPAWN_PORT = 9876
+SERVE_GRPC_PORT = 9876
+SERVE_GRPC_PORT_WITH_SPAWN = 9877  # the spawned viewer already owns 9876
+
+CONTROLLERS = ("state", "output", "static")
+
+# Hand-picked so that every colour reads on the viewer's dark background and on
+# the white background of the matplotlib figure; grey is kept for the average.
+_PALETTE: tuple[tuple[int, int, int], ...] = (
+    (61, 157, 243),   # blue
+    (245, 130, 48),   # orange
+    (76, 175, 80),    # green
+    (171, 104, 232),  # purple
+    (232, 64, 87),    # red
+    (31, 199, 193),   # teal
+    (212, 160, 23),   # gold
+    (240, 110, 190),  # pink
+    (150, 110, 90),   # brown
+    (130, 185, 60),   # olive
+)
+AVERAGE_COLOR = (170, 170, 170)
+NETWORK_COLOR = (235, 235, 235)
+
+
+def agent_entity(base: str, agent_id: int) -> str:
+    """Entity path of one agent under a quantity, e.g. ``/outputs/agent_3``."""
+    return f"{base}/agent_{agent_id}"
+
+
+def agent_color(agent_id: int) -> tuple[int, int, int]:
+    """The fixed colour of agent ``agent_id`` (1-based), the same in every view."""
+    if 1 <= agent_id <= len(_PALETTE):
+        return _PALETTE[agent_id - 1]
+    # Beyond the palette: golden-angle hues keep neighbours apart.
+    hue = ((agent_id - 1) * 0.618033988749895) % 1.0
+    r, g, b = colorsys.hsv_to_rgb(hue, 0.65, 0.95)
+    return (round(r * 255), round(g * 255), round(b * 255))
+
+
+def _shade(rgb: tuple[int, int, int], f: float) -> tuple[int, int, int]:
+    """Blend towards white (f > 0) or black (f < 0)."""
+    tgt = 255 if f > 0 else 0
+    f = abs(f)
+    return tuple(round(c + (tgt - c) * f) for c in rgb)  # type: ignore[return-value]
+
+
+def channel_colors(agent_id: int, m: int) -> list[tuple[int, int, int]]:
+    """One colour per output channel: the agent's colour, shaded for MIMO channels."""
+    base = agent_color(agent_id)
+    if m == 1:
+        return [base]
+    return [_shade(base, f) for f in np.linspace(-0.35, 0.45, m)]
+
+
+def channel_names(name: str, symbol: str, m: int) -> list[str]:
+    """Legend names: ``agent 1`` for SISO, ``agent 1 · y2`` for channel 2 of a MIMO agent."""
+    if m == 1:
+        return [name]
+    return [f"{name} · {symbol}{k + 1}" for k in range(m)]
+
+
+def graph_radius(n: int) -> float:
+    """Circle radius that keeps neighbouring nodes about 60 units apart."""
+    return max(GRAPH_RADIUS, 60.0 * n / (2 * math.pi))
+
+
+def circle_positions(n: int, radius: float | None = None) -> np.ndarray:
+    """Node positions on a circle: agent 1 at the top, then clockwise (y points down)."""
+    radius = graph_radius(n) if radius is None else radius
+    k = np.arange(n)
+    theta = -math.pi / 2 + 2 * math.pi * k / max(n, 1)
+    return np.stack([radius * np.cos(theta), radius * np.sin(theta)], axis=1)
+
+
+# --------------------------------------------------------------------------- public types
+
+
+@dataclass(frozen=True)
+class AgentInfo:
+    """Static facts about one agent, known before the run starts."""
+
+    id: int  # 1..N
+    name: str  # "agent 1"
+    m: int  # number of outputs (1 = SISO; MIMO channels are separate series)
+    controller: str  # "state" | "output" | "static"
+    report: str  # multi-line design report text
+
+
+# --------------------------------------------------------------------------- recording
+
+
+def _strict_scope(strict: bool) -> contextlib.AbstractContextManager[Any]:
+    """Raise rerun misuse as exceptions, for this thread and these calls only.
+
+    ``rr.set_strict_mode`` is process-wide; rerun's own exception context takes a
+    thread-local ``strict`` override, which keeps other recordings in the process
+    untouched.
+    """
+    if not strict:
+        return contextlib.nullcontext()
+    try:
+        from rerun.error_utils import catch_and_log_exceptions
+
+        return catch_and_log_exceptions(context="viewer.Recording", strict=True)
+    except (ImportError, TypeError):  # pragma: no cover - older/newer rerun
+        rr.set_strict_mode(True)
+        return contextlib.nullcontext()
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in text) or "run"
+
+
+class Recording:
+    """A Rerun recording of one run: the convergence story, ready to open.
+
+    Thread-safe: every public method takes one lock, since the monitor may call
+    from subscriber threads.
+    """
+
+    def __init__(
+        self,
+        *,
+        run_id: str,
+        scenario_name: str,
+        agents: Sequence[AgentInfo],
+        average: np.ndarray,
+        average_label: str,
+        sinks: ViewerSinks,
+        strict: bool = False,
+    ) -> None:
+        self._validate_agents(agents)
+        avg = np.atleast_1d(np.asarray(average, dtype=float))
+        ms = sorted({a.m for a in agents})
+        problems = []
+        if len(ms) != 1:  # consensus compares outputs, so they must be the same size
+            problems.append(f"all agents must have the same number of outputs, got m = {ms}")
+        elif avg.shape != (ms[0],):
+            problems.append(f"average has shape {avg.shape}, expected ({ms[0]},)")
+        raise_if(problems, ShapeError)
+        if not sinks.any():
+            raise ConsensusError("no viewer sink selected: choose at least one of save, spawn, connect, serve")
+
+        self.run_id = run_id
+        self.scenario_name = scenario_name
+        self.agents: dict[int, AgentInfo] = {a.id: a for a in agents}
+        self.average = avg
+        self.average_label = average_label
+        self.sinks = sinks
+        self.strict = strict
+        #: where a live viewer can be reached ("grpc", "web"), filled by serve/spawn.
+        self.urls: dict[str, str] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+        self._pending: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        self._pending_rows: dict[str, int] = {}
+        self._last_flush = time.monotonic()
+        self._t_first: float | None = None
+        self._t_last: float | None = None
+        self._order = sorted(self.agents)  # circle order of graph nodes, fixed for the run
+
+        from .blueprint import build_blueprint  # lazy: blueprint imports our schema
+
+        has_v = any(a.controller == "state" for a in agents)
+        self.blueprint = build_blueprint(list(agents), has_simulation_function=has_v)
+
+        self._rec = rr.RecordingStream(f"output_consensus_{_slug(scenario_name)}", recording_id=run_id)
+        # Only sim_time: a wall-clock log_time timeline would be offered to users too.
+        self._rec.set_log_time_enabled(False)
+        with _strict_scope(strict):
+            self._attach_sinks(sinks)
+            self._rec.send_recording_name(f"{scenario_name} · {run_id}")
+            self._log_static()
+
+    # ----------------------------------------------------------------- setup
+
+    @staticmethod
+    def _validate_agents(agents: Sequence[AgentInfo]) -> None:
+        problems: list[str] = []
+        if not agents:
+            problems.append("no agents given")
+        ids = [a.id for a in agents]
+        if len(set(ids)) != len(ids):
+            problems.append(f"duplicate agent ids: {ids}")
+        for a in agents:
+            if a.id < 1:
+                problems.append(f"agent id {a.id} must be >= 1")
+            if a.m < 1:
+                problems.append(f"agent {a.id}: m = {a.m} must be >= 1")
+            if a.controller not in CONTROLLERS:
+                problems.append(f"agent {a.id}: controller {a.controller!r} not one of {CONTROLLERS}")
+        raise_if(problems, ShapeError, header="agents")
+
+    def _attach_sinks(self, s: ViewerSinks) -> None:
+        no_display = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+        if s.spawn and sys.platform.startswith("linux") and no_display:
+            # rr.spawn would wait ~10 s for a viewer that cannot open a window.
+            raise ConsensusError(
+                "--viewer spawn needs a display (DISPLAY or WAYLAND_DISPLAY is unset): "
+                "use --viewer save and open the .rrd later, or --viewer serve and a browser"
+            )
+        sinks: list[Any] = []
+        grpc_urls: set[str] = set()
+        if s.save:
+            Path(s.save).parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(s.save, write_footer=WRITE_FOOTER))
+        if s.spawn:
+            # spawn(connect=False) only starts the viewer; the GrpcSink below feeds it,
+            # so it can share set_sinks with a file and a server.
+            rr.spawn(port=SPAWN_PORT, connect=False, recording=self._rec)
+            url = f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"
+            sinks.append(rr.GrpcSink(url))
+            grpc_urls.add(url)
+            self.urls["spawn"] = url
+        if s.connect and s.connect not in grpc_urls:  # set_sinks refuses duplicates
+            sinks.append(rr.GrpcSink(s.connect))
+            grpc_urls.add(s.connect)
+        if s.serve:
+            port = SERVE_GRPC_PORT_WITH_SPAWN if s.spawn else SERVE_GRPC_PORT
+            server = rr.GrpcServerSink(port=port)
+            sinks.append(server)
+            # The server binds 0.0.0.0; a browser on this machine wants loopback.
+            self.urls["grpc"] = server.uri.replace("//0.0.0.0:", "//127.0.0.1:")
+        self._rec.set_sinks(*sinks, default_blueprint=self.blueprint)
+        if s.serve:
+            rr.serve_web_viewer(web_port=WEB_VIEWER_PORT, open_browser=False, connect_to=self.urls["grpc"])
+            self.urls["web"] = f"http://localhost:{WEB_VIEWER_PORT}/?url={quote(self.urls['grpc'], safe='')}"
+
+    def _log_static(self) -> None:
+        rec = self._rec
+        n = len(self.agents)
+        m = int(self.average.shape[0])
+        avg_txt = ", ".join(f"{v:.6g}" for v in self.average)
+        kinds = sorted({a.controller for a in self.agents.values()})
+        rec.log(
+            RUN,
+            rr.TextDocument(
+                f"# {self.scenario_name}\n\n"
+                f"- run id: `{self.run_id}`\n- agents: {n}, outputs per agent: {m}\n"
+                f"- controllers: {', '.join(kinds)}\n- {self.average_label} = ({avg_txt})\n"
+                f"- log-scale errors are logged as log10 |e| (clamped at 1e{LOG10_FLOOR:.0f})\n",
+                media_type="text/markdown",
+            ),
+            rr.AnyValues(
+                run_id=self.run_id,
+                scenario=self.scenario_name,
+                average=self.average,
+                average_label=self.average_label,
+                n_agents=n,
+            ),
+            static=True,
+        )
+        avg_names = channel_names(f"{self.average_label}", "y", m)
+        avg_names = [f"{nm} = {v:.4g}" for nm, v in zip(avg_names, self.average)]
+        rec.log(AVERAGE, rr.SeriesLines(colors=[AVERAGE_COLOR] * m, widths=2.5, names=avg_names), static=True)
+
+        for a in self.agents.values():
+            cols = channel_colors(a.id, a.m)
+            rec.log(
+                agent_entity(REPORTS, a.id),
+                rr.TextDocument(
+                    f"# {a.name}\n\ncontroller: **{a.controller}**, outputs m = {a.m}\n\n```\n{a.report}\n```\n",
+                    media_type="text/markdown",
+                ),
+                rr.AnyValues(agent_id=a.id, name=a.name, m=a.m, controller=a.controller, report=a.report),
+                static=True,
+            )
+            for base, sym, w in (
+                (OUTPUTS, "y", 2.0),
+                (ABSTRACTION, "z", 1.5),
+                (ERROR, "e", 1.5),
+                (LOG10_ERROR, "e", 1.5),
+                (TRACKING, "ch", 1.5),
+                (INPUT, "u", 1.5),
+            ):
+                rec.log(
+                    agent_entity(base, a.id),
+                    rr.SeriesLines(colors=cols, widths=w, names=channel_names(a.name, sym, a.m)),
+                    static=True,
+                )
+            if a.controller == "state":
+                base = agent_entity(SIMULATION, a.id)
+                rec.log(f"{base}/V", rr.SeriesLines(colors=cols[0], widths=1.5, names=f"{a.name} V"), static=True)
+                rec.log(
+                    f"{base}/gamma",
+                    rr.SeriesLines(colors=_shade(cols[0], 0.55), widths=1.0, names=f"{a.name} γ(|v|)"),
+                    static=True,
+                )
+        rec.log(NET_MAX_ERROR, rr.SeriesLines(colors=NETWORK_COLOR, widths=2.5, names="max_i |e_i|"), static=True)
+        rec.log(
+            NET_LOG10_MAX_ERROR,
+            rr.SeriesLines(colors=NETWORK_COLOR, widths=3.0, names="log10 max_i |e_i|"),
+            static=True,
+        )
+        rec.log(NET_SUM_DRIFT, rr.SeriesLines(colors=NETWORK_COLOR, widths=1.5, names="sum drift"), static=True)
+        rec.log(
+            NET_LOG10_SUM_DRIFT,
+            rr.SeriesLines(colors=NETWORK_COLOR, widths=1.5, names="log10 |sum drift|"),
+            static=True,
+        )
+
+    # ----------------------------------------------------------------- helpers
+
+    @contextlib.contextmanager
+    def _op(self) -> Iterator[None]:
+        with self._lock:
+            if self._closed:
+                raise ConsensusError(f"recording {self.run_id} is closed")
+            with _strict_scope(self.strict):
+                yield
+
+    def _send(self, entity: str, t_ns: np.ndarray, values: np.ndarray) -> None:
+        """Queue scalar rows for ``entity``; big or old queues go out as one chunk."""
+        self._pending.setdefault(entity, []).append((t_ns, values))
+        self._pending_rows[entity] = self._pending_rows.get(entity, 0) + len(t_ns)
+        if self._pending_rows[entity] >= FLUSH_ROWS:
+            self._flush_entity(entity)
+
+    def _flush_entity(self, entity: str) -> None:
+        parts = self._pending.pop(entity, [])
+        self._pending_rows.pop(entity, None)
+        if not parts:
+            return
+        t_ns = np.concatenate([p[0] for p in parts])
+        values = np.concatenate([p[1] for p in parts])
+        self._rec.send_columns(
+            entity,
+            indexes=[rr.TimeColumn(TIMELINE, duration=t_ns.astype("timedelta64[ns]"))],
+            columns=rr.Scalars.columns(scalars=values),
+        )
+
+    def _flush_all(self) -> None:
+        for entity in list(self._pending):
+            self._flush_entity(entity)
+        self._last_flush = time.monotonic()
+
+    def _maybe_flush(self) -> None:
+        # Live viewers should not lag more than FLUSH_SECONDS behind the run.
+        if time.monotonic() - self._last_flush >= FLUSH_SECONDS:
+            self._flush_all()
+
+    def _advance_average(self, t: np.ndarray) -> None:
+        """Extend the constant average line to cover every time seen so far."""
+        lo, hi = float(np.min(t)), float(np.max(t))
+        times = []
+        if self._t_first is None or lo < self._t_first:
+            self._t_first = lo
+            times.append(lo)
+        if self._t_last is None or hi > self._t_last:
+            self._t_last = hi
+            times.append(hi)
+        if times:
+            tt = np.asarray(times)
+            self._send(AVERAGE, _to_ns(tt), np.tile(self.average, (len(tt), 1)))
+
+    @staticmethod
+    def _times(t: Any, what: str) -> np.ndarray:
+        arr = np.asarray(t, dtype=float)
+        raise_if([f"{what}: t must be a 1-D array, got shape {arr.shape}"] if arr.ndim != 1 else [], ShapeError)
+        raise_if([f"{what}: t holds non-finite times"] if not np.all(np.isfinite(arr)) else [], ShapeError)
+        return arr
+
+    @staticmethod
+    def _matrix(x: Any, k: int, m: int, name: str) -> np.ndarray:
+        arr = np.asarray(x, dtype=float)
+        if arr.ndim == 1 and m == 1:
+            arr = arr[:, None]  # SISO convenience: (K,) is (K, 1)
+        raise_if([f"{name} has shape {arr.shape}, expected ({k}, {m})"] if arr.shape != (k, m) else [], ShapeError)
+        return arr
+
+    # ----------------------------------------------------------------- public
+
+    def log_graph(self, t: float, nodes: Sequence[int], edges: Sequence[tuple[int, int, float]], label: str) -> None:
+        """Log the communication graph active from time ``t`` on.
+
+        ``edges`` are ``(j, i, a_ij)``: agent i hears agent j, drawn as an arrow j -> i.
+        """
+        node_list = [int(n) for n in nodes]
+        problems = [f"node {n} is not a declared agent" for n in node_list if n not in self.agents]
+        known = set(node_list)
+        for j, i, w in edges:
+            if int(j) not in known or int(i) not in known:
+                problems.append(f"edge ({j}, {i}) uses a node outside {sorted(known)}")
+            if not math.isfinite(float(w)):
+                problems.append(f"edge ({j}, {i}) has weight {w}")
+        raise_if(problems, GraphError, header=f"graph {label!r}")
+        t = float(t)
+
+        pos_all = circle_positions(len(self._order))
+        index = {aid: k for k, aid in enumerate(self._order)}
+        positions = np.array([pos_all[index[n]] for n in node_list]).reshape(-1, 2)
+        src = [int(j) for j, _, _ in edges]
+        dst = [int(i) for _, i, _ in edges]
+        wts = [float(w) for _, _, w in edges]
+        rows = "\n".join(f"| {j} | {i} | {w:g} |" for j, i, w in zip(src, dst, wts)) or "| – | – | – |"
+        with self._op():
+            self._rec.set_time(TIMELINE, duration=t)
+            self._rec.log(
+                GRAPH,
+                # Filled discs in the agent colours: a labelled node would be drawn
+                # as a small text box instead, so the numbers live in /graph/labels.
+                rr.GraphNodes(
+                    [str(n) for n in node_list],
+                    positions=positions,
+                    colors=[agent_color(n) for n in node_list],
+                    labels=[str(n) for n in node_list],
+                    show_labels=False,
+                    radii=GRAPH_NODE_RADIUS,
+                ),
+                rr.GraphEdges([(str(j), str(i)) for j, i in zip(src, dst)], graph_type="directed"),
+                # GraphEdges carries no labels in 0.41: the weights ride along as plain
+                # values here and as a table in /graph_info.
+                rr.AnyValues(
+                    graph_label=label,
+                    edge_src=np.asarray(src, dtype=np.int64),
+                    edge_dst=np.asarray(dst, dtype=np.int64),
+                    edge_weight=np.asarray(wts, dtype=np.float64),
+                ),
+            )
+            # Label-only nodes just outside the discs (the view frames each entity).
+            self._rec.log(
+                GRAPH_LABELS,
+                rr.GraphNodes(
+                    [f"label {n}" for n in node_list],
+                    positions=positions * (1.0 + GRAPH_LABEL_OFFSET / graph_radius(len(self._order))),
+                    colors=[agent_color(n) for n in node_list],
+                    labels=[str(n) for n in node_list],
+                    show_labels=True,
+                ),
+            )
+            self._rec.log(
+                GRAPH_INFO,
+                rr.TextDocument(
+                    f"### graph {label}, active from t = {t:g} s\n\n"
+                    f"arrow j → i: agent i hears agent j with weight a_ij\n\n"
+                    f"| j | i | a_ij |\n|---|---|---|\n{rows}\n",
+                    media_type="text/markdown",
+                ),
+            )
+
+    def log_steps(
+        self,
+        agent_id: int,
+        t: np.ndarray,
+        y: np.ndarray,
+        z: np.ndarray,
+        u: np.ndarray,
+        V: np.ndarray | None,
+        gamma_v: np.ndarray | None,
+    ) -> None:
+        """Log a batch of K steps of one agent (columns, one ``send_columns`` per series)."""
+        if agent_id not in self.agents:
+            raise ShapeError(f"agent id {agent_id} is not among the declared agents {sorted(self.agents)}")
+        a = self.agents[agent_id]
+        tt = self._times(t, f"agent {agent_id}")
+        k = tt.shape[0]
+        if k == 0:
+            return
+        Y = self._matrix(y, k, a.m, "y")
+        Z = self._matrix(z, k, a.m, "z")
+        U = self._matrix(u, k, a.m, "u")
+        Vv = None if V is None else self._matrix(V, k, 1, "V")
+        G = None if gamma_v is None else self._matrix(gamma_v, k, 1, "gamma_v")
+        E = Y - self.average[None, :]
+        logE = _log10_abs(E)
+        t_ns = _to_ns(tt)
+        with self._op():
+            self._send(agent_entity(OUTPUTS, agent_id), t_ns, Y)
+            self._send(agent_entity(ABSTRACTION, agent_id), t_ns, Z)
+            self._send(agent_entity(ERROR, agent_id), t_ns, E)
+            self._send(agent_entity(LOG10_ERROR, agent_id), t_ns, logE)
+            self._send(agent_entity(TRACKING, agent_id), t_ns, np.abs(Y - Z))
+            self._send(agent_entity(INPUT, agent_id), t_ns, U)
+            if Vv is not None:
+                self._send(f"{agent_entity(SIMULATION, agent_id)}/V", t_ns, Vv)
+            if G is not None:
+                self._send(f"{agent_entity(SIMULATION, agent_id)}/gamma", t_ns, G)
+            self._advance_average(tt)
+            self._maybe_flush()
+
+    def log_network(self, t: np.ndarray, max_abs_error: np.ndarray, sum_drift: np.ndarray) -> None:
+        """Log network-wide series: max_i |e_i| (and its log10) and the sum drift."""
+        tt = self._times(t, "network")
+        k = tt.shape[0]
+        if k == 0:
+            return
+        mx = self._matrix(max_abs_error, k, 1, "max_abs_error")
+        dr = self._matrix(sum_drift, k, 1, "sum_drift")
+        t_ns = _to_ns(tt)
+        with self._op():
+            self._send(NET_MAX_ERROR, t_ns, mx)
+            self._send(NET_LOG10_MAX_ERROR, t_ns, _log10_abs(mx))
+            self._send(NET_SUM_DRIFT, t_ns, dr)
+            self._send(NET_LOG10_SUM_DRIFT, t_ns, _log10_abs(dr))
+            self._advance_average(tt)
+            self._maybe_flush()
+
+    def flush(self) -> None:
+        """Send every queued row now (close() does this too)."""
+        with self._op():
+            self._flush_all()
+            self._rec.flush()
+
+    _LEVELS = {
+        "trace": "TRACE",
+        "debug": "DEBUG",
+        "info": "INFO",
+        "warn": "WARN",
+        "warning": "WARN",
+        "error": "ERROR",
+        "critical": "CRITICAL",
+        "fatal": "CRITICAL",
+    }
+
+    def log_event(self, t: float, level: str, text: str) -> None:
+        """Log a run event (start, switch, fault, end) at time ``t``."""
+        lvl = self._LEVELS.get(level.strip().lower(), level.strip().upper() or "INFO")
+        with self._op():
+            self._rec.set_time(TIMELINE, duration=float(t))
+            self._rec.log(EVENTS, rr.TextLog(text, level=lvl))
+
+    def close(self) -> None:
+        """Flush every sink and finalize the .rrd (footer included). Idempotent.
+
+        A live viewer that went away must not cost the file its footer: flush
+        errors are reported as a warning after every sink has been closed.
+        """
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            problem: Exception | None = None
+            with _strict_scope(self.strict):
+                try:
+                    self._flush_all()
+                    self._rec.flush(timeout_sec=CLOSE_TIMEOUT)
+                except Exception as exc:  # gRPC sinks raise RuntimeError when unreachable
+                    problem = exc
+                # disconnect() finalizes file sinks; servers stop with it, so a
+                # served run stays reachable only while the recording is open.
+                self._rec.disconnect()
+            if problem is not None:
+                warnings.warn(f"recording {self.run_id}: a viewer sink failed at close: {problem}", stacklevel=2)
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _log10_abs(x: np.ndarray) -> np.ndarray:
+    """log10 |x|, clamped below at LOG10_FLOOR (so 0 gives the floor, NaN stays NaN)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.log10(np.abs(x))
+    return np.where(np.isnan(out), out, np.maximum(out, LOG10_FLOOR))
+
+
+def _to_ns(t: np.ndarray) -> np.ndarray:
+    """Seconds -> integer nanoseconds (rounded, so 0.1 s is exactly 100 000 000 ns)."""
+    return np.rint(np.asarray(t, dtype=float) * 1e9).astype(np.int64)
