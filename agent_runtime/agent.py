@@ -128,6 +128,7 @@ class _Presence:
         self.run = run
         self.lock = threading.Lock()
         self.alive: dict[int, str] = {}
+        self.digests: dict[int, str] = {}  # every digest ever announced: a refused agent may leave at once
         self.ready: set[int] = set()
         self.gone: dict[int, float] = {}
         self.monitor: set[str] = set()
@@ -150,6 +151,7 @@ class _Presence:
                 aid, digest = parsed
                 if put:
                     self.alive[aid] = digest
+                    self.digests[aid] = digest
                 else:
                     self.alive.pop(aid, None)
                     self.gone.setdefault(aid, time.monotonic())
@@ -250,7 +252,11 @@ class Agent:
         deadline = time.monotonic() + self.cfg.barrier_timeout
         hello_z = wire.pack_stage(self.env, self.i, wire.HELLO_STEP, 0, [])
         hello_t = wire.pack_telemetry(self.env, self.i, wire.HELLO_STEP, [], [], [], [], None, None)
+        rounds = 0
         while True:
+            if rounds % 25 == 24:
+                self._refresh_presence()
+            rounds += 1
             self._check_digests()
             self.z_pub.put(hello_z)
             if self.cfg.wait_for_monitor and self.cfg.telemetry:
@@ -291,9 +297,19 @@ class Agent:
                                  f"in run {self.env.run!r}: " + "; ".join(parts))
             time.sleep(HELLO_PERIOD)
 
+    def _refresh_presence(self) -> None:
+        """Ask for the tokens again: a token pushed before a link was up can be missed under load."""
+        try:
+            replies = self.session.liveliness().get(f"{keys.PREFIX}/{self.env.run}/**", timeout=0.2)
+            for reply in replies:
+                if reply.ok is not None:
+                    self.presence.on_token(reply.ok)
+        except Exception as exc:  # best effort: the pushed tokens still count
+            log.debug("agent %d: liveliness query failed: %s", self.i, exc)
+
     def _check_digests(self) -> None:
         with self.presence.lock:
-            others = {j: d for j, d in self.presence.alive.items() if d != self.env.digest}
+            others = {j: d for j, d in self.presence.digests.items() if d != self.env.digest}
         if others:
             desc = ", ".join(f"agent {j} has {d}" for j, d in sorted(others.items()))
             raise AgentFault(

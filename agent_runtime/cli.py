@@ -53,7 +53,6 @@ def cmd_design(args) -> int:
     import numpy as np
 
     from agent_runtime.design_worker import design_network
-    from topology.graph import predicted_limit
 
     spec = _load(args)
     designs = design_network(spec)
@@ -61,14 +60,13 @@ def cmd_design(args) -> int:
     print(f"  {len(spec.agents)} agents, h = {spec.h:g}, t_final = {spec.t_final:g} ({spec.n_steps} steps)")
     for line in spec.schedule_report:
         print("  " + line)
-    target = spec.target()
-    label = "weighted average" if spec.weighted else "Ave(y(0))"
-    print(f"  y(0) = {np.array2string(spec.initial_outputs().ravel(), precision=4)}; {label} = "
-          f"{np.array2string(target, precision=6)}")
-    if spec.allow_unbalanced:
-        for n, g in enumerate(spec.schedule.modes):
-            lim = predicted_limit(g, spec.initial_outputs(), None if spec.weights is None else spec.weights)
-            print(f"  unbalanced graphs allowed: under {g.name or n} alone z reaches {lim} instead of {label}")
+    print(f"  y(0) = {np.array2string(spec.initial_outputs().ravel(), precision=4)}; {spec.target_label} = "
+          f"{np.array2string(spec.target(), precision=6)}")
+    if spec.unbalanced:
+        q = np.ones(len(spec.agents)) if spec.weights is None else np.asarray(spec.weights)
+        ave = (q[:, None] * spec.initial_outputs()).sum(axis=0) / q.sum()
+        print(f"  the graph is unbalanced (allowed): the outputs reach the predicted limit above, "
+              f"not the average {np.array2string(ave, precision=6)} (cor:state)")
     for a in spec.agents:
         print()
         print(designs[a.id][1])
@@ -85,7 +83,7 @@ def cmd_simulate(args) -> int:
     dyn = {i: d for i, (d, _) in design_network(spec).items()}
     res = simulate(spec, dyn)
     err = np.abs(res.error())
-    w = np.array([spec.weight(i) for i in spec.ids])
+    w = spec.consensus_weights()
     drift = np.abs((w[None, :, None] * res.z).sum(axis=1) - (w[:, None] * res.z[0]).sum(axis=0)).max()
     print(f"in-process reference: {spec.name}, {len(spec.ids)} agents, {spec.n_steps} RK4 steps of h = {spec.h:g}")
     print(f"  target = {np.array2string(res.target, precision=6)}")
@@ -136,9 +134,8 @@ def cmd_monitor(args) -> int:
     def factory(target, reports):
         infos = [AgentInfo(id=a.id, name=a.name, m=a.plant.m, controller=a.controller,
                            report=reports.get(a.id, "(no design report received)")) for a in spec.agents]
-        label = "weighted average" if spec.weighted else "Ave(y(0))"
         return Recording(run_id=run_id, scenario_name=spec.name, agents=infos, average=target,
-                         average_label=label, sinks=sinks)
+                         average_label=spec.target_label, sinks=sinks)
 
     mon = Monitor(spec, run_id, options_from_args(args), factory, barrier_timeout=args.barrier_timeout,
                   summary_path=args.summary)

@@ -249,10 +249,10 @@ def _read_json(path: Path) -> dict | None:
 def summary_text(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> str:
     results = {a.id: _read_json(opts.out_dir / f"agent-{a.id}.json") for a in spec.agents}
     target = spec.target()
+    q = spec.consensus_weights()
     lines = [f"run {opts.run_id} ({spec.name}, {len(spec.agents)} agents, "
              f"{opts.controller or 'scenario'} controllers) finished in {wall:.1f} s"]
-    label = "weighted average" if spec.weighted else "Ave(y(0))"
-    lines.append(f"  target {label} = {np.array2string(target, precision=6)}")
+    lines.append(f"  target {spec.target_label} = {np.array2string(target, precision=6)}")
     worst = 0.0
     failures = []
     zsum = np.zeros_like(target)
@@ -273,7 +273,7 @@ def summary_text(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> str:
         y = np.array(r["final_y"])
         err = float(np.abs(y - target).max())
         worst = max(worst, err)
-        w = spec.weight(a.id)
+        w = q[spec.ids.index(a.id)]
         zsum += w * np.array(r["final_z"])
         zsum0 += w * (a.plant.C @ a.x0)
         rej = sum(r.get("rejected", {}).values())
@@ -281,7 +281,7 @@ def summary_text(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> str:
                      f"{r.get('steps_per_second') or 0:8.0f} steps/s  {r.get('rss_mb') or 0:5.1f} MB"
                      + (f"  rejected {rej} messages" if rej else ""))
     if ok:
-        lines.append(f"  largest |e_i(T)| = {worst:.3e};  drift of sum w_i z_i = "
+        lines.append(f"  largest |e_i(T)| = {worst:.3e};  drift of sum q_i z_i = "
                      f"{float(np.abs(zsum - zsum0).max()):.3e}")
     mon = _read_json(opts.out_dir / "monitor.json") if opts.monitor else None
     if opts.monitor:

@@ -27,7 +27,7 @@ from agent_runtime.errors import ConsensusError, ScenarioError
 from agent_runtime.options import DesignOptions, GainSpec
 from agent_runtime.plant import Plant, check_assumptions, make_plant
 from topology import presets
-from topology.graph import Digraph, balance_problems, check_graph, digraph, undirected
+from topology.graph import Digraph, balance_problems, check_graph, digraph, left_null_vector, undirected
 from topology.schedule import Schedule, at_times, check_schedule, fixed, periodic
 
 GAIN_METHODS = ("lqr", "place", "given")
@@ -96,11 +96,33 @@ class ScenarioSpec:
         """y_i(0) = C_i x_i(0), one row per agent."""
         return np.array([a.plant.C @ a.x0 for a in self.agents])
 
-    def target(self) -> np.ndarray:
-        """Ave(y(0)), or the weighted average of rem:weighted: the value every output should reach."""
-        y0 = self.initial_outputs()
+    @property
+    def unbalanced(self) -> bool:
+        return self.allow_unbalanced and not check_graph(self.schedule.modes[0]).balanced
+
+    def consensus_weights(self) -> np.ndarray:
+        """q with sum_i q_i z_i invariant, so that z reaches sum q_i z_i(0) / sum q_i.
+
+        q = w (rem:weighted; all ones without weights) on balanced graphs; on an
+        unbalanced strongly connected digraph (allowed explicitly, a fixed graph)
+        q = W p with p the left null vector of its Laplacian (cor:state).
+        """
         w = np.ones(len(self.agents)) if self.weights is None else np.asarray(self.weights)
-        return (w[:, None] * y0).sum(axis=0) / w.sum()
+        if self.unbalanced:
+            return w * left_null_vector(self.schedule.modes[0])
+        return w
+
+    def target(self) -> np.ndarray:
+        """The value every output should reach: Ave(y(0)), the weighted average of
+        rem:weighted, or on an allowed unbalanced digraph the predicted limit."""
+        q = self.consensus_weights()
+        return (q[:, None] * self.initial_outputs()).sum(axis=0) / q.sum()
+
+    @property
+    def target_label(self) -> str:
+        if self.unbalanced:
+            return "predicted limit (unbalanced graph)"
+        return "weighted average" if self.weighted else "Ave(y(0))"
 
 
 class _Problems:
@@ -404,6 +426,9 @@ def _topology(p: _Problems, raw: Mapping[str, Any], ids: Sequence[int], h: float
                       f"({len(sequence)}), found {times!r}")
                 return None, ()
             schedule = at_times(modes, tuple(float(t) for t in times), seq)
+        if allow_unbalanced and len(schedule.used_modes) > 1:
+            p.add("allow_unbalanced", "unbalanced graphs are allowed with a fixed graph only: the limit of a "
+                  "switching schedule of unbalanced graphs is not predicted (rem:switch needs balanced modes)")
         report = check_schedule(schedule, allow_unbalanced=allow_unbalanced)
         for text in report.problems:
             p.add("topology", text)

@@ -96,3 +96,19 @@ def paper_variant(path: Path, **replace: str) -> Path:
             out.append(line)
     assert not replace, f"keys not found in paper.toml: {replace}"
     return write_scenario(path, "\n".join(out) + "\n")
+
+
+def pids_with(*words: str) -> list[int]:
+    """PIDs whose command line contains every word (reads /proc; no pgrep needed)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in argv if a]
+        if all(any(w == a for a in args) for w in words):
+            found.append(int(entry.name))
+    return found

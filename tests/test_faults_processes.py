@@ -17,7 +17,8 @@ from agent_runtime.design_worker import design_network
 from agent_runtime.network import simulate
 from agent_runtime.scenario import load_scenario
 from agent_runtime.zenoh_session import ZenohOptions, open_session
-from tests.procs import Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, result, router_cmd
+from tests.procs import (Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, pids_with, result,
+                         router_cmd)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(180)]
 
@@ -104,7 +105,7 @@ def test_launcher_reports_a_dead_agent_and_exits_nonzero(tmp_path):
             assert time.monotonic() < deadline and run.poll() is None, "agents never started"
             time.sleep(0.1)
         time.sleep(0.5)
-        pid = int(subprocess.check_output(["pgrep", "-f", "--id 2 --run-id lf"]).split()[0])
+        (pid,) = [p for p in pids_with("agent", "2", "lf") if "--id" in Path(f"/proc/{p}/cmdline").read_text()]
         os.kill(pid, signal.SIGKILL)
         out, err = run.communicate(timeout=60)
     finally:
@@ -112,8 +113,7 @@ def test_launcher_reports_a_dead_agent_and_exits_nonzero(tmp_path):
             os.killpg(run.pid, signal.SIGKILL)
     assert run.returncode == 1, out + err
     assert "FAILED" in out and "agent 2 died" in out, out
-    left = subprocess.run(["pgrep", "-f", "--run-id lf"], capture_output=True, text=True).stdout.split()
-    assert left == [], f"orphan processes: {left}"
+    assert pids_with("--run-id", "lf") == [], "orphan processes"
 
 
 def test_ctrl_c_stops_every_child(tmp_path):
@@ -134,8 +134,7 @@ def test_ctrl_c_stops_every_child(tmp_path):
             run.kill()
     assert run.returncode == 130, out + err
     assert "interrupted" in err
-    left = subprocess.run(["pgrep", "-f", "--run-id cc"], capture_output=True, text=True).stdout.split()
-    assert left == [], f"orphan processes: {left}"
+    assert pids_with("--run-id", "cc") == [], "orphan processes"
 
 
 def _stage(run, dig, sender, k, s, z, v=1):
@@ -191,19 +190,24 @@ def test_agent_with_another_scenario_is_refused_at_the_barrier(tmp_path, net):
     procs, endpoint = net
     a = paper_variant(tmp_path / "a.toml", t_final="5.0")
     b = paper_variant(tmp_path / "b.toml", t_final="6.0")
-    start_agents(procs, endpoint, a, "mixed", "--no-monitor", ids=(1, 2, 3))
-    start_agents(procs, endpoint, b, "mixed", "--no-monitor", ids=(4,))
+    start_agents(procs, endpoint, a, "mixed", "--no-monitor", "--barrier-timeout", "20", ids=(1, 2, 3))
+    for i in (1, 2, 3):  # present first, so that agent 4 meets all of them
+        wait_for_log(procs, f"agent-{i}", "waiting at the start barrier")
+    time.sleep(1.0)
+    start_agents(procs, endpoint, b, "mixed", "--no-monitor", "--barrier-timeout", "20", ids=(4,))
     for i in (1, 2, 3, 4):
         assert procs.wait(f"agent-{i}", 60) == 3, procs.log(f"agent-{i}")
-    err1 = result(tmp_path, 1)["error"]
-    assert "digest mismatch" in err1 and "agent 4 has" in err1, err1
-    assert "digest mismatch" in result(tmp_path, 4)["error"]
+    for i in (1, 2, 3):
+        err = result(tmp_path, i)["error"]
+        assert "digest mismatch" in err and "agent 4 has" in err and "same scenario file" in err, err
+    err4 = result(tmp_path, 4)["error"]
+    assert "digest mismatch" in err4 and "agent 1 has" in err4, err4
 
 
 def test_barrier_times_out_naming_the_missing_agents(tmp_path, net):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "s.toml", t_final="5.0")
-    start_agents(procs, endpoint, scen, "alone", "--barrier-timeout", "2", ids=(1, 2))
+    start_agents(procs, endpoint, scen, "alone", "--barrier-timeout", "5", ids=(1, 2))
     for i in (1, 2):
         assert procs.wait(f"agent-{i}", 60) == 3
     err = result(tmp_path, 1)["error"]

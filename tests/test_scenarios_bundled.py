@@ -5,7 +5,7 @@ Each scenarios/*.toml (except paper-as-printed.toml) goes through what
 functions themselves are called -- and through the in-process reference
 (agent_runtime.network.simulate): at t_final every output y_i is within
 TOL of spec.target() (Ave(y(0)), or the weighted average of rem:weighted),
-and sum_i w_i z_i is kept (the graphs are balanced).
+and sum_i q_i z_i is kept (q = w on balanced graphs, W p on unbalanced.toml).
 
 The tolerance: the measured largest |y_i(T) - target| is 1.0e-6 (paper,
 ctr:state), 1.8e-7 (output-feedback), 3.5e-9 (weighted), 1.4e-9 (mimo),
@@ -61,7 +61,8 @@ def test_bundled_scenario_converges(path: Path, capsys: pytest.CaptureFixture[st
     assert np.abs(res.z[-1] - target).max() < tol
     assert np.abs(res.y[0] - y0).max() == 0.0          # y_i(0) = C_i x0_i, z_i(0) = y_i(0)
     assert np.ptp(y0) > 10 * tol                        # there was something to agree on
-    w = np.array([spec.weight(i) for i in spec.ids])
+    # the invariant: sum w_i z_i on balanced graphs; sum w_i p_i z_i on the allowed unbalanced one
+    w = spec.consensus_weights()
     wz = (w[None, :, None] * res.z).sum(axis=1)
     assert np.abs(wz - wz[0]).max() < 1e-12 * max(1.0, float(np.abs(w[:, None] * y0).sum()))
 
@@ -107,3 +108,26 @@ def test_paper_as_printed_is_refused(capsys: pytest.CaptureFixture[str]) -> None
         load_scenario(AS_PRINTED)
     with pytest.raises(ScenarioError):
         cli.cmd_design(_args(AS_PRINTED))
+
+
+def test_unbalanced_scenario_reaches_the_predicted_limit_not_the_average() -> None:
+    """cor:state: the allowed unbalanced digraph agrees on sum p_i y_i(0) / sum p_i, p from L^T p = 0."""
+    import scipy.linalg
+
+    spec = load_scenario(SCENARIOS / "unbalanced.toml")
+    g = spec.schedule.modes[0]
+    n = len(spec.ids)
+    L = np.zeros((n, n))
+    for e in g.edges:  # built here from the edge list, not from topology's laplacian()
+        i, j = spec.ids.index(e.dst), spec.ids.index(e.src)
+        L[i, j] -= e.weight
+        L[i, i] += e.weight
+    p = scipy.linalg.null_space(L.T)[:, 0]
+    p = p / p.sum()
+    y0 = spec.initial_outputs()[:, 0]
+    limit = float(p @ y0)
+    assert spec.target()[0] == pytest.approx(limit, abs=1e-12)
+    assert abs(limit - y0.mean()) > 0.1
+    dyn = {i: d for i, (d, _) in design_network(spec).items()}
+    res = simulate(spec, dyn)
+    assert np.abs(res.y[-1, :, 0] - limit).max() < 1e-4

@@ -420,8 +420,8 @@ def balance_problems(report: GraphReport, what: str) -> list[str]:
         return []
     return [
         f"{what} is not balanced: average consensus needs a balanced graph (Corollary cor:state); "
-        f"the option allow_unbalanced=True runs it anyway, and the outputs then converge to "
-        f"predicted_limit(...) (weighted by the left null vector of L) instead of the average"
+        f"allow_unbalanced = true in the scenario runs it anyway, and the outputs then converge to "
+        f"the predicted limit (the initial outputs weighted by the left null vector of L) instead of the average"
     ] + [f"{what}, {s}" for s in report.imbalances]
 
 

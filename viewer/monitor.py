@@ -76,7 +76,7 @@ class Assembly:
         self.y = np.full((n, len(self.ids), m), np.nan)
         self.z = np.full_like(self.y, np.nan)
         self.have = np.zeros((n, len(self.ids)), dtype=bool)
-        self.w = np.array([spec.weight(i) for i in self.ids])
+        self.w = spec.consensus_weights()  # sum w_i z_i is the invariant; its average the target
         self.done_upto = 0  # steps [0, done_upto) are complete and handed out
         self.target: np.ndarray | None = None
 
@@ -94,7 +94,7 @@ class Assembly:
         return bool(self.have[0].all())
 
     def learn_target(self) -> np.ndarray:
-        """Ave(y(0)) or sum w_i y_i(0) / sum w_i, from what the agents reported at step 0."""
+        """sum q_i y_i(0) / sum q_i from what the agents reported at step 0 (q: ``consensus_weights``)."""
         self.target = (self.w[:, None] * self.y[0]).sum(axis=0) / self.w.sum()
         return self.target
 
