@@ -8,6 +8,7 @@
     consensus router                a Zenoh router for agents on several machines
     consensus export RUN.rrd        the recording as a tidy CSV / Parquet table
     consensus plot RUN.rrd ...      the paper's figure fig:simu as a PNG
+    consensus screenshot RUN.rrd    what the Rerun viewer shows, as a PNG (headless)
 
 Zenoh flags (``--mode --connect --listen --zenoh-config``) are the same on
 every command that opens a session (``zenoh_session.add_zenoh_arguments``);
@@ -211,6 +212,14 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_screenshot(args) -> int:
+    from viewer.screenshot import screenshot
+
+    views = screenshot(args.recording, args.output)
+    print(f"wrote {args.output} ({len(views)} views)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from viewer.sinks import add_viewer_arguments
 
@@ -300,6 +309,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("recordings", nargs="+", help=".rrd files, one panel each (e.g. ctr:state and ctr:output)")
     p.add_argument("-o", "--output", required=True, metavar="FIG.png")
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("screenshot", help="a PNG of a recording as the real Rerun viewer shows it (headless)",
+                       description="Open the recording in a headless Rerun viewer with its default layout, "
+                                   "wait for the data and save a screenshot (needs a Vulkan adapter; "
+                                   "Debian's mesa-vulkan-drivers provides a software one).")
+    p.add_argument("recording", help="a .rrd file")
+    p.add_argument("-o", "--output", required=True, metavar="SHOT.png")
+    p.set_defaults(func=cmd_screenshot)
     return ap
 
 

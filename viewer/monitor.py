@@ -223,10 +223,14 @@ class Monitor:
         self.sink = self.sink_factory(target, dict(self.reports))
         for t, level, text in self.events_before_sink:
             self.sink.log_event(t, level, text)
+        previous = None
         for k, mode in self.spec.schedule.switch_steps(self.spec.h, self.spec.n_steps + 1):
             g = self.spec.schedule.modes[mode]
-            self.sink.log_graph(k * self.spec.h, g.nodes, [(e.src, e.dst, e.weight) for e in g.edges],
-                                g.name or f"mode {mode}")
+            name = g.name or f"mode {mode}"
+            self.sink.log_graph(k * self.spec.h, g.nodes, [(e.src, e.dst, e.weight) for e in g.edges], name)
+            if previous is not None:
+                self.sink.log_event(k * self.spec.h, "info", f"switch at step {k}: {previous} -> {name}")
+            previous = name
         for batch in self.pending:
             self._log_batch(batch)
         self.pending.clear()
