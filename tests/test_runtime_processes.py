@@ -20,7 +20,7 @@ from agent_runtime.design_worker import design_network
 from agent_runtime.network import simulate
 from agent_runtime.scenario import load_scenario
 from tests.procs import SCENARIOS, Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, result
-from viewer.readback import read_trajectories
+from viewer.readback import entity_row_counts, has_blueprint, read_events, read_graph_log, read_trajectories
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 
@@ -49,27 +49,82 @@ def check_recording_against_reference(rrd: Path, spec, ref) -> None:
             assert dev <= 1e-12, f"agent {i}: {name} deviates from the in-process reference by {dev:.3e}"
 
 
-@pytest.mark.parametrize("controller", ["state", "output"])
-def test_paper_run_matches_reference_and_reaches_average(tmp_path, controller):
-    rrd = tmp_path / f"paper-{controller}.rrd"
-    proc = subprocess.run(consensus("run", str(PAPER), "--controller", controller, "--runs-dir", str(tmp_path),
+@pytest.fixture(scope="module", params=["state", "output"])
+def paper_run(request, tmp_path_factory):
+    """`consensus run scenarios/paper.toml` for real, once per controller (ctr:state, ctr:output)."""
+    controller = request.param
+    tmp = tmp_path_factory.mktemp(f"paper-{controller}")
+    rrd = tmp / f"paper-{controller}.rrd"
+    proc = subprocess.run(consensus("run", str(PAPER), "--controller", controller, "--runs-dir", str(tmp),
                                     "--run-id", f"t-{controller}", "--out", str(rrd)),
-                          capture_output=True, text=True, timeout=200, cwd=tmp_path)
+                          capture_output=True, text=True, timeout=200, cwd=tmp)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     spec, ref = reference(PAPER, controller)
+    return controller, tmp / f"t-{controller}", rrd, proc.stdout, spec, ref
+
+
+def test_paper_run_matches_reference_and_reaches_average(paper_run):
+    controller, folder, rrd, stdout, spec, ref = paper_run
     avg = independent_average(spec)
     assert spec.schedule.switch_steps(spec.h, spec.n_steps + 1)[1] == (500, 1), "G1/G2 switching is exercised"
     for i in spec.ids:
-        r = result(tmp_path / f"t-{controller}", i)
+        r = result(folder, i)
         assert r["status"] == "done"
         assert abs(r["final_y"][0] - avg) < 1e-5, f"agent {i}: y(T) = {r['final_y']} vs Ave(y(0)) = {avg}"
         np.testing.assert_array_equal(np.array(r["final_state"]), ref.states[i][-1])
         assert sum(r["rejected"].values()) == 0
-    zsum = sum(result(tmp_path / f"t-{controller}", i)["final_z"][0] for i in spec.ids)
+    zsum = sum(result(folder, i)["final_z"][0] for i in spec.ids)
     assert abs(zsum - 4 * avg) < 1e-12, "the sum of z is kept to round-off across processes"
     check_recording_against_reference(rrd, spec, ref)
-    assert "identical" in proc.stdout or "agrees" in proc.stdout
-    assert "complete" in proc.stdout
+    assert "identical" in stdout or "agrees" in stdout
+    assert "complete" in stdout
+
+
+def test_paper_recording_holds_every_step_the_graph_and_the_layout(paper_run):
+    controller, folder, rrd, stdout, spec, ref = paper_run
+    rows = spec.n_steps + 1
+    counts = entity_row_counts(str(rrd))
+    for i in spec.ids:
+        for base in ("outputs", "abstraction", "error", "tracking_error", "input", "log10_abs_error"):
+            assert counts.get(f"/{base}/agent_{i}") == rows, (base, i, counts.get(f"/{base}/agent_{i}"))
+        has_v = counts.get(f"/simulation_function/agent_{i}/V")
+        assert has_v == (rows if controller == "state" else None)
+    assert counts.get("/network/max_abs_error") == rows and counts.get("/network/sum_drift") == rows
+    tab = read_trajectories(str(rrd))
+    avg = independent_average(spec)
+    for i in spec.ids:
+        e = tab["e"][tab["agent"] == i]
+        y = tab["y"][tab["agent"] == i]
+        np.testing.assert_allclose(e, y - avg, rtol=0, atol=1e-12)
+        assert abs(e[0]) > 0.1 and abs(e[-1]) < 1e-5, "e_i tends to 0"
+    graphs = read_graph_log(str(rrd))
+    times = [t for t, _, _ in graphs]
+    assert times == [5.0 * k for k in range(7)], times  # t = 0 and every switch of the period-5 schedule
+    labels = [label for _, label, _ in graphs]
+    assert labels == ["G1", "G2"] * 3 + ["G1"]
+    g2_edges = sorted((j, i) for j, i, _ in graphs[1][2])
+    assert g2_edges == [(1, 4), (2, 1), (3, 2), (4, 3)], "G2: agent 4 hears 1, 3 hears 4, 2 hears 3, 1 hears 2"
+    events = [text for _, _, text in read_events(str(rrd))]
+    assert sum("switch at step" in t for t in events) == 6
+    assert sum("done at step 3000" in t for t in events) == 4
+    assert has_blueprint(str(rrd))
+
+
+@pytest.mark.viewer
+def test_paper_recording_opens_in_the_real_viewer(paper_run, tmp_path):
+    controller, folder, rrd, stdout, spec, ref = paper_run
+    from agent_runtime.errors import ConsensusError
+    from viewer.screenshot import screenshot
+
+    shot = tmp_path / f"paper-{controller}.png"
+    try:
+        views = screenshot(rrd, shot)
+    except ConsensusError as err:
+        if "no graphics adapter" in str(err):
+            pytest.skip(str(err))
+        raise
+    assert shot.stat().st_size > 50_000
+    assert "outputs y_i and the average (grey)" in views and "run events" in views
 
 
 def test_clients_of_one_router_started_in_any_order(tmp_path):
@@ -95,3 +150,24 @@ def test_clients_of_one_router_started_in_any_order(tmp_path):
     summary = json.loads((tmp_path / "monitor.json").read_text())
     assert summary["complete"] and all(n == spec.n_steps + 1 for n in summary["rows"].values())
     check_recording_against_reference(tmp_path / "clients.rrd", spec, ref)
+
+
+@pytest.mark.parametrize("name", ["mimo.toml", "weighted.toml"])
+def test_mimo_and_weighted_runs_are_exact_and_keep_the_weighted_sum(tmp_path, name):
+    """Square MIMO agents (m = 2) and rem:weighted across processes: bit-exact, sum w_i z_i kept."""
+    path = SCENARIOS / name
+    proc = subprocess.run(consensus("run", str(path), "--t-final", "5", "--no-monitor", "--runs-dir", str(tmp_path),
+                                    "--run-id", "mw", "--no-check"),
+                          capture_output=True, text=True, timeout=200, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    spec = load_scenario(path, t_final=5.0)
+    dyn = {i: d for i, (d, _) in design_network(spec).items()}
+    ref = simulate(spec, dyn)
+    w = np.ones(len(spec.ids)) if spec.weights is None else np.array(spec.weights)
+    zsum = np.zeros(spec.agents[0].plant.m)
+    for n, i in enumerate(spec.ids):
+        r = result(tmp_path / "mw", i)
+        np.testing.assert_array_equal(np.array(r["final_state"]), ref.states[i][-1])
+        zsum += w[n] * np.array(r["final_z"])
+    zsum0 = sum(w[n] * (np.asarray(a.plant.C) @ np.asarray(a.x0)) for n, a in enumerate(spec.agents))
+    assert np.abs(zsum - zsum0).max() < 1e-12
