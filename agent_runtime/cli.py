@@ -244,16 +244,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-telemetry", action="store_true", help="no telemetry and no monitor (benchmarks)")
     p.add_argument("--no-monitor", action="store_true", help="do not start the monitor (no recording)")
     p.add_argument("--no-check", action="store_true", help="skip the comparison with the in-process reference")
-    p.add_argument("--agent-mode", choices=("auto", "peer", "client"), default="auto",
-                   help="zenoh mode of the agents when the launcher starts the router: peers linked directly "
-                        "(one hop) or clients of the router (one hop more, scales further); auto = peer up "
-                        "to 8 agents, client beyond (default)")
+    p.add_argument("--agent-mode", choices=("peer", "client"), default="client",
+                   help="zenoh mode of the agents when the launcher starts the router: clients of the router "
+                        "(default: every message and token goes through it, robust at any N) or peers that "
+                        "find each other by gossip and link directly (one hop less; discovery can lag under load)")
     p.add_argument("--stage-timeout", type=float, default=5.0, metavar="S",
                    help="an agent stops when a neighbour's stage value is S seconds late (default 5)")
     p.add_argument("--barrier-timeout", type=float, default=60.0, metavar="S",
                    help="give up when not every process is present after S seconds (default 60)")
     add_viewer_arguments(p)
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, default_mode="client")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("design", aliases=["validate"], help="check a scenario and print every agent's design",
@@ -283,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage-timeout", type=float, default=5.0, metavar="S")
     p.add_argument("--barrier-timeout", type=float, default=60.0, metavar="S")
     p.add_argument("--result", metavar="FILE", help="write a JSON result (status, final state, counters)")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, default_mode="client")
     p.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("monitor", help="the monitor: a run's telemetry -> Rerun recording")
@@ -292,7 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--summary", metavar="FILE", help="write a JSON summary (rows per agent, completeness)")
     p.add_argument("--barrier-timeout", type=float, default=60.0, metavar="S")
     add_viewer_arguments(p)
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, default_mode="client")
     p.set_defaults(func=cmd_monitor)
 
     p = sub.add_parser("router", help="a Zenoh router (agents on other machines connect to it)")

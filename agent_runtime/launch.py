@@ -31,10 +31,6 @@ from agent_runtime.zenoh_session import ZenohOptions, open_session
 
 log = logging.getLogger("consensus.run")
 
-# Up to this many agents, peers that find each other through the router (gossip) and link
-# directly: one hop per exchange.  Beyond it the full mesh costs more than it saves and gossip
-# discovery was seen not to complete at N = 64 (benchmarks/README.md): clients of the router.
-AUTO_PEER_MAX = 8
 
 
 @dataclass(frozen=True)
@@ -54,7 +50,7 @@ class LaunchOptions:
     barrier_timeout: float = 60.0
     check_reference: bool = True
     progress: bool = True
-    agent_mode: str = "auto"
+    agent_mode: str = "client"
     extra_agent_args: dict[int, tuple[str, ...]] = field(default_factory=dict)
 
 
@@ -150,9 +146,10 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
     """Run the scenario as separate processes; return the exit code (0 = every agent done)."""
     opts.out_dir.mkdir(parents=True, exist_ok=True)
     router = None
+    # Clients of the launcher's router by default: the router routes every message and token, so
+    # nothing depends on peers discovering each other (gossip was seen to miss tokens under load
+    # and not to complete at N = 64), at the price of one hop more (benchmarks/README.md).
     agent_mode = opts.agent_mode
-    if agent_mode == "auto":
-        agent_mode = "peer" if len(spec.agents) <= AUTO_PEER_MAX else "client"
     if opts.zenoh is None:
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"

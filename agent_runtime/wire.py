@@ -66,6 +66,16 @@ def _check_envelope(msg: dict[str, Any], env: Envelope) -> None:
                         "(the sender runs a different scenario)")
 
 
+def _check_sender(msg: dict[str, Any], key_sender: int, allowed, not_allowed: str) -> int:
+    """The sender must be one we may hear from, and the one whose key the message came on."""
+    sender = _int(msg, "from")
+    if sender not in allowed:
+        raise WireError(f"sender {sender} {not_allowed}")
+    if sender != key_sender:
+        raise WireError(f"sender {sender} does not match the key of agent {key_sender}")
+    return sender
+
+
 def _int(msg: dict[str, Any], key: str) -> int:
     val = msg.get(key)
     if isinstance(val, bool) or not isinstance(val, int):
@@ -123,11 +133,8 @@ def _explain_stage(payload: bytes, env: Envelope, key_sender: int, in_neighbours
     """Raise the ``WireError`` that says why a stage message was refused."""
     msg = _unpack(payload)
     _check_envelope(msg, env)
-    sender = _int(msg, "from")
-    if sender not in in_neighbours:
-        raise WireError(f"sender {sender} is not an in-neighbour (in-neighbours: {sorted(in_neighbours)})")
-    if sender != key_sender:
-        raise WireError(f"sender {sender} does not match the key of agent {key_sender}")
+    _check_sender(msg, key_sender, in_neighbours,
+                  f"is not an in-neighbour (in-neighbours: {sorted(in_neighbours)})")
     k, s = _int(msg, "k"), _int(msg, "s")
     if k < HELLO_STEP or not 0 <= s < 4:
         raise WireError(f"step {k} stage {s} out of range")
@@ -155,11 +162,7 @@ class TelemetryBatch:
 def unpack_telemetry(payload: bytes, env: Envelope, *, key_sender: int, m_of: dict[int, int]) -> TelemetryBatch:
     msg = _unpack(payload)
     _check_envelope(msg, env)
-    sender = _int(msg, "from")
-    if sender not in m_of:
-        raise WireError(f"sender {sender} is not an agent of this scenario")
-    if sender != key_sender:
-        raise WireError(f"sender {sender} does not match the key of agent {key_sender}")
+    sender = _check_sender(msg, key_sender, m_of, "is not an agent of this scenario")
     t = _floats(msg, "t", None)
     m = m_of[sender]
     rows = len(t)

@@ -1,13 +1,13 @@
 """The only place that opens Zenoh sessions: one config helper for every command.
 
 Defaults keep everything on loopback with multicast scouting off: a run on
-one machine never leaks onto the LAN.  Since zenoh 1.9 a peer does not
-forward data for other peers, so the default topology is a router (started
-by ``consensus run`` or ``consensus router``) that every agent connects to;
-with gossip scouting on (zenoh's default) the peers learn each other's
-locators through it and link directly, so the z exchange takes one hop.
-Clients (``--mode client``) always route through the router: one hop more,
-but works across NATs and firewalls.
+one machine never leaks onto the LAN.  The default topology is a router
+(started by ``consensus run`` or ``consensus router``) with every agent and
+the monitor as its clients: the router routes every message and liveliness
+token, so nothing depends on discovery.  Peers (``--mode peer``) learn each
+other's locators through the router's gossip and link directly (one hop
+less), but since zenoh 1.9 a peer does not forward data for other peers and
+under load a peer was seen to miss another's token for seconds.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 class ZenohOptions:
     """How one process joins the Zenoh network."""
 
-    mode: str = "peer"
+    mode: str = "client"
     connect: tuple[str, ...] = (DEFAULT_ROUTER,)
     listen: tuple[str, ...] = (LOOPBACK_ANY_PORT,)
     config_file: str | None = None
@@ -44,7 +44,7 @@ class ZenohOptions:
         return args
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_mode: str = "peer") -> None:
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_mode: str = "client") -> None:
     g = parser.add_argument_group("zenoh")
     g.add_argument("--mode", choices=("peer", "client", "router"), default=default_mode,
                    help=f"zenoh session mode (default: {default_mode})")

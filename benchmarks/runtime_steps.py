@@ -18,8 +18,10 @@ steps/s = the minimum over agents (the pace of the run; in lockstep they
 agree to a few %), per-agent RSS (max and median, VmRSS at the end),
 launch_to_first_step (max), plus the wall time of the whole command. Each
 case runs with telemetry on (the default: monitor + .rrd recording) and with
-``--no-telemetry``; the agent mode is ``auto`` (peer for N <= 8, client of the
-router above) and, at N = 4 and 16, also the other mode, to show the choice.
+``--no-telemetry``; the agent mode is the launcher's default (no ``--agent-mode``; read from
+the runtime's parser: formerly ``auto`` = peer for N <= 8, client of the
+router above, now ``client``) and, at N = 4 and 16, also every other mode,
+to show the choice.
 
 In the same command, so that ratios are taken within one run on a noisy
 machine:
@@ -28,8 +30,8 @@ machine:
   * the Zenoh round trip (``zenoh_latency.run_variant``, the runtime's stage
     message size, express off, blocking recv) at the start and at the end;
   * the pure Zenoh lockstep (``lockstep_zenoh.run_case``, ring, with the
-    connectivity matching the runtime's agent mode: gossip peers through a
-    router for N <= 8, clients of a router above);
+    connectivity matching the runtime's default agent mode: ``router``
+    (clients of one router) for client agents, ``gossip`` for peers);
   * the HELICS lockstep (``lockstep_helics.run_case``, ring) at N = 4 and 16,
     skipped with a note if helics is not importable.
 
@@ -63,7 +65,41 @@ H = 0.01
 T_FINAL = 10.0          # 1000 steps
 GRAPH_SEED = 7          # random_balanced(N, seed = GRAPH_SEED)
 X0_SEED = 2024
-AUTO_PEER_MAX = 8       # agent_runtime.launch.AUTO_PEER_MAX (not imported: keep the driver light)
+MODES = {"choices": [], "default": None, "auto_peer_max": 8}  # filled by runtime_modes() in main
+
+
+def runtime_modes() -> dict:
+    """What ``consensus run --agent-mode`` accepts and defaults to, read from the runtime's own parser
+    (the option has changed: 'auto' = peer up to AUTO_PEER_MAX agents, client beyond, or 'client')."""
+    import argparse
+    sys.path.insert(0, str(ROOT))
+    from agent_runtime.cli import build_parser
+
+    info = {"choices": [], "default": None, "auto_peer_max": 8}
+    for a in build_parser()._actions:
+        if isinstance(a, argparse._SubParsersAction) and "run" in a.choices:
+            for b in a.choices["run"]._actions:
+                if "--agent-mode" in b.option_strings:
+                    info["choices"], info["default"] = list(b.choices or []), b.default
+    try:
+        from agent_runtime.launch import AUTO_PEER_MAX
+        info["auto_peer_max"] = AUTO_PEER_MAX
+    except ImportError:
+        pass
+    return info
+
+
+def effective_mode(n: int, mode: str) -> str:
+    """The zenoh mode the agents really get: 'default' = no --agent-mode flag."""
+    m = MODES["default"] if mode == "default" else mode
+    if m == "auto":
+        return "peer" if n <= MODES["auto_peer_max"] else "client"
+    return m or "peer"
+
+
+def lockstep_connectivity(mode: str) -> str:
+    """lockstep_zenoh's connectivity that matches an agent mode of the runtime."""
+    return "gossip" if mode == "peer" else "router"
 
 # The paper's four agents (sys:agent), agent 3 corrected to C = [0, 0, 1].
 PLANTS = [
@@ -134,6 +170,7 @@ def scenario_toml(topology: str, n: int) -> str:
 # --------------------------------------------------------------------------
 
 def reference_worker(cfg: dict) -> None:
+    """Design (untimed) and simulate each scenario in process; one result for all of them."""
     common.worker_setup(cfg["deadline_s"])
     sys.path.insert(0, str(ROOT))
     from agent_runtime import wire
@@ -141,29 +178,32 @@ def reference_worker(cfg: dict) -> None:
     from agent_runtime.network import simulate
     from agent_runtime.scenario import load_scenario
 
-    spec = load_scenario(cfg["scenario"])
-    union = spec.schedule.union()
-    in_deg = [len(union.in_neighbours(i)) for i in spec.ids]
-    # edges of the graph active at each step, averaged over the run (the paper switches)
-    per_mode = [sum(len(m.in_neighbours(i)) for i in spec.ids) for m in spec.schedule.modes]
-    t0 = time.perf_counter()
-    dyn = {i: d for i, (d, _) in design_network(spec).items()}
-    t_design = time.perf_counter() - t0
-    best = math.inf
-    for _ in range(cfg["repeat"]):
+    out = {}
+    for key, path in cfg["scenarios"].items():
+        spec = load_scenario(path)
+        union = spec.schedule.union()
+        in_deg = [len(union.in_neighbours(i)) for i in spec.ids]
         t0 = time.perf_counter()
-        simulate(spec, dyn)
-        best = min(best, time.perf_counter() - t0)
-    msg = wire.pack_stage(wire.Envelope(cfg["run_id"], spec.digest), max(spec.ids), spec.n_steps, 3,
-                          [0.123456789] * spec.agents[0].plant.m)
-    common.emit_result({
-        "n_agents": len(spec.ids), "n_steps": spec.n_steps,
-        "union_edges": sum(in_deg), "union_in_degree_max": max(in_deg),
-        "union_in_degree_mean": sum(in_deg) / len(in_deg),
-        "edges_per_mode": per_mode,
-        "ref_elapsed_s": best, "ref_steps_per_s": spec.n_steps / best, "design_s": t_design,
-        "stage_message_bytes": len(msg), **common.rss_kb(),
-    })
+        dyn = {i: d for i, (d, _) in design_network(spec).items()}
+        t_design = time.perf_counter() - t0
+        best = math.inf
+        for _ in range(cfg["repeat"] if len(spec.ids) <= 16 else 1):
+            t0 = time.perf_counter()
+            simulate(spec, dyn)
+            best = min(best, time.perf_counter() - t0)
+        msg = wire.pack_stage(wire.Envelope(cfg["run_id"] + f"-00-{key}-off-client", spec.digest),
+                              max(spec.ids), spec.n_steps, 3, [0.123456789] * spec.agents[0].plant.m)
+        out[key] = {
+            "n_agents": len(spec.ids), "n_steps": spec.n_steps,
+            "union_edges": sum(in_deg), "union_in_degree_max": max(in_deg),
+            "union_in_degree_mean": sum(in_deg) / len(in_deg),
+            # edges of each graph of the schedule (the paper switches between two)
+            "edges_per_mode": [sum(len(m.in_neighbours(i)) for i in spec.ids) for m in spec.schedule.modes],
+            "ref_elapsed_s": best, "ref_steps_per_s": spec.n_steps / best, "design_s": t_design,
+            "stage_message_bytes": len(msg),
+        }
+        sys.stderr.write(f"reference {key}: {out[key]['ref_steps_per_s']:.1f} steps/s\n")
+    common.emit_result({"references": out, **common.rss_kb()})
 
 
 # --------------------------------------------------------------------------
@@ -201,12 +241,13 @@ def _reap_leftovers(tag: str) -> list[int]:
     return left
 
 
-def run_reference(path: Path, run_id: str, repeat: int, timeout: float) -> dict:
+def run_references(files: dict[str, Path], tag: str, repeat: int, timeout: float) -> dict:
     with common.WorkerPool() as pool:
-        w = pool.spawn_worker(__file__, {"role": "reference", "scenario": str(path), "run_id": run_id,
-                                         "repeat": repeat, "deadline_s": timeout + 5}, name="reference")
+        w = pool.spawn_worker(__file__, {"role": "reference", "scenarios": {k: str(v) for k, v in files.items()},
+                                         "run_id": tag, "repeat": repeat, "deadline_s": timeout + 5},
+                              name="reference")
         (res,) = pool.wait([w], timeout=timeout)
-    return res
+    return res["references"]
 
 
 def run_runtime(path: Path, run_id: str, n: int, n_steps: int, telemetry: bool, mode: str,
@@ -215,11 +256,13 @@ def run_runtime(path: Path, run_id: str, n: int, n_steps: int, telemetry: bool, 
     barrier = 60.0 + 2.0 * n
     timeout = barrier + 30.0 + n_steps * max(0.004, 0.0015 * n)
     argv = _consensus_argv() + ["run", str(path), "--runs-dir", str(runs_dir), "--run-id", run_id,
-                                "--no-check", "--agent-mode", mode, "--barrier-timeout", repr(barrier)]
+                                "--no-check", "--barrier-timeout", repr(barrier)]
+    if mode != "default":
+        argv += ["--agent-mode", mode]
     if not telemetry:
         argv.append("--no-telemetry")
     row = {"run_id": run_id, "telemetry": telemetry, "agent_mode": mode,
-           "effective_mode": mode if mode != "auto" else ("peer" if n <= AUTO_PEER_MAX else "client"),
+           "effective_mode": effective_mode(n, mode),
            "loadavg_before": os.getloadavg()[0], "argv": argv, "timeout_s": timeout}
     error = None
     with common.WorkerPool() as pool:
@@ -326,24 +369,277 @@ def loglog_slope(xs: list[float], ys: list[float]) -> float | None:
 
 
 # --------------------------------------------------------------------------
+# profile: the paper's agents started by hand, one of them under a profiler
+# --------------------------------------------------------------------------
+
+CATEGORIES = (
+    ("recv: blocked waiting for in-neighbours' stage values", "recv"),
+    ("publisher put (z and telemetry)", "put"),
+    ("msgpack pack/unpack (C)", "msgpack"),
+    ("wire.py: message building and checks (Python)", "wire"),
+    ("zenoh other (payload to_bytes, sample access)", "zenoh"),
+    ("numpy + control law + RK4 (compute)", "compute"),
+    ("telemetry buffer (rows, tolist)", "telemetry"),
+    ("agent loop itself (run_steps/_await bodies, dict/list ops)", "loop"),
+)
+
+
+def _category(func: tuple, stat) -> str | None:
+    filename, _line, name = func
+    base = os.path.basename(filename)
+    callers = stat[4]
+    caller_names = {c[2] for c in callers}
+    if filename == "~":
+        if "recv" in name and "try_recv" not in name and "_await" in caller_names:
+            return "recv"
+        if "put" in name and ("run_steps" in caller_names):
+            return "put"
+        if "packb" in name or "unpackb" in name or "msgpack" in name:
+            return "msgpack"
+        if "to_bytes" in name or "payload" in name:
+            return "zenoh"
+        if "numpy" in name or "ndarray" in name or "dot" in name or name.startswith("<built-in method builtins.isinstance"):
+            return "compute"
+        if caller_names & {"run_steps", "_await", "consensus_input", "rhs", "stage_point", "combine",
+                           "unpack_stage", "pack_stage", "_floats", "_int", "add", "pack", "abstraction",
+                           "output", "control", "simulation_value", "gain_of"}:
+            # builtins (len, all, dict.get, list.extend, ...) called from the per-step code
+            if caller_names & {"unpack_stage", "pack_stage", "_floats", "_int"}:
+                return "wire"
+            if caller_names & {"add", "pack"}:
+                return "telemetry"
+            if caller_names & {"run_steps", "_await"}:
+                return "loop"
+            return "compute"
+        return None
+    if base == "wire.py":
+        return "wire"
+    if base in ("control_law.py", "rk4.py") or "/numpy/" in filename:
+        return "compute"
+    if base == "agent.py":
+        if name in ("add", "pack", "clear", "__len__"):
+            return "telemetry"
+        if name in ("run_steps", "_await"):
+            return "loop"
+    if "msgpack" in filename:
+        return "msgpack"
+    return None
+
+
+def profile_breakdown(prof_path: Path, n_steps: int) -> dict:
+    import pstats
+
+    st = pstats.Stats(str(prof_path))
+    total = {k: 0.0 for _, k in CATEGORIES}
+    detail: dict[str, list] = {k: [] for _, k in CATEGORIES}
+    run_steps_ct = None
+    for func, stat in st.stats.items():
+        if func[2] == "run_steps" and func[0].endswith("agent.py"):
+            run_steps_ct = stat[3]
+        cat = _category(func, stat)
+        if cat is None:
+            continue
+        tt = stat[2]
+        total[cat] += tt
+        detail[cat].append((tt, stat[1], f"{os.path.basename(func[0])}:{func[1]}({func[2]})"))
+    out = {"n_steps": n_steps, "run_steps_cumtime_s": run_steps_ct,
+           "run_steps_us_per_step": (1e6 * run_steps_ct / n_steps) if run_steps_ct else None,
+           "categories": []}
+    for label, key in CATEGORIES:
+        top = sorted(detail[key], reverse=True)[:4]
+        out["categories"].append({
+            "key": key, "label": label, "seconds": total[key], "us_per_step": 1e6 * total[key] / n_steps,
+            "share_of_run_steps": (total[key] / run_steps_ct) if run_steps_ct else None,
+            "top": [{"fn": f, "seconds": t, "calls": c} for t, c, f in top]})
+    covered = sum(total.values())
+    out["unattributed_in_run_steps_s"] = (run_steps_ct - covered) if run_steps_ct else None
+    return out
+
+
+def run_by_hand(scenario: Path, profile_id: int | None, profiler: str, workdir: Path, mode: str = "peer") -> dict:
+    """Router + every agent by hand (--no-monitor); agent ``profile_id`` under ``profiler``."""
+    sys.path.insert(0, str(ROOT))
+    from agent_runtime.scenario import load_scenario
+
+    spec = load_scenario(str(scenario))
+    (port,) = common.free_ports(1)
+    ep = common.zenoh_endpoint(port)
+    run_id = f"prof{os.getpid()}x{int(time.time() * 1000) % 10**7}"
+    cli = [sys.executable, "-m", "agent_runtime.cli"]
+    prof_out = workdir / f"{run_id}.{ 'prof' if profiler == 'cprofile' else 'txt'}"
+    with common.WorkerPool() as pool:
+        router = pool.spawn(cli + ["router", "--listen", ep], name="router", cwd=str(ROOT))
+        common.wait_port(port, timeout=30, proc=router)
+        agents = []
+        for i in spec.ids:
+            args = ["agent", str(scenario), "--id", str(i), "--connect", ep, "--no-monitor", "--run-id", run_id,
+                    "--result", str(workdir / f"{run_id}-agent-{i}.json"), "--mode", mode]
+            if i == profile_id and profiler == "cprofile":
+                argv = [sys.executable, "-m", "cProfile", "-o", str(prof_out), "-m", "agent_runtime.cli"] + args
+            elif i == profile_id and profiler == "pyinstrument":
+                argv = [sys.executable, "-m", "pyinstrument", "-r", "text", "--show-all", "-p", "short_mode=false",
+                        "-o", str(prof_out), "-m", "agent_runtime.cli"] + args
+            else:
+                argv = cli + args
+            agents.append(pool.spawn(argv, name=f"agent {i}", cwd=str(ROOT)))
+        # CPU per thread of every agent (and the router) over the stepping window only: snapshot when
+        # the agent logs that it starts stepping, keep the last snapshot before it exits.
+        timeout = 120 + spec.n_steps * 0.02
+        end = time.monotonic() + timeout
+        first: dict[str, dict] = {}
+        last: dict[str, dict] = {}
+        router_first = router_last = None
+        while any(a.popen.poll() is None for a in agents) and time.monotonic() < end:
+            for a in agents:
+                if a.popen.poll() is not None:
+                    continue
+                snap = _thread_cpu(a.pid)
+                if not snap:
+                    continue
+                if a.name not in first:
+                    if "stepping" in a.stderr_tail(6000):
+                        first[a.name] = snap
+                        if router_first is None:
+                            router_first = _thread_cpu(router.pid)
+                else:  # merge: a thread that has ended keeps its last value
+                    last.setdefault(a.name, {}).update(snap)
+            if first:
+                router_last = {**(router_last or {}), **_thread_cpu(router.pid)}
+            time.sleep(0.02)
+        pool.wait(agents, timeout=max(1.0, end - time.monotonic()), require_result=False)
+    _reap_leftovers(run_id)
+    res = {i: json.loads((workdir / f"{run_id}-agent-{i}.json").read_text()) for i in spec.ids}
+    cpu = {}
+    for i in spec.ids:
+        name = f"agent {i}"
+        if name in first and name in last:
+            d = _cpu_delta(first[name], last[name])
+            cpu[i] = {k: 1e6 * v / spec.n_steps for k, v in d.items()}  # us per step
+    if router_first and router_last:
+        cpu["router"] = {k: 1e6 * v / spec.n_steps for k, v in _cpu_delta(router_first, router_last).items()}
+    return {"run_id": run_id, "profiler": profiler if profile_id else None, "profiled_agent": profile_id,
+            "agent_mode": mode,
+            "n_steps": spec.n_steps, "steps_per_s": {i: r["steps_per_second"] for i, r in res.items()},
+            "rss_mb": {i: r["rss_mb"] for i, r in res.items()}, "profile_file": str(prof_out),
+            "cpu_us_per_step": cpu, "loadavg_before": os.getloadavg()[0]}
+
+
+_CLK = os.sysconf("SC_CLK_TCK")
+
+
+def _thread_cpu(pid: int) -> dict[str, tuple[str, float]]:
+    """{tid: (label, CPU seconds user + system)}; label 'main' for the main thread, else the thread's
+    comm (zenoh's runtime threads are named: 'tx-0', 'rx-1', 'net-0', 'acc-0', ...)."""
+    out: dict[str, tuple[str, float]] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                raw = f.read()
+        except OSError:
+            continue
+        comm = raw[raw.index("(") + 1:raw.rindex(")")]
+        fields = raw[raw.rindex(")") + 2:].split()
+        out[tid] = ("main" if tid == str(pid) else comm, (int(fields[11]) + int(fields[12])) / _CLK)
+    return out
+
+
+def _cpu_delta(a: dict[str, tuple[str, float]], b: dict[str, tuple[str, float]]) -> dict[str, float]:
+    """CPU seconds per thread label between two snapshots (b: the last value seen of every thread)."""
+    d: dict[str, float] = {}
+    for tid, (label, secs) in b.items():
+        d[label] = d.get(label, 0.0) + secs - (a[tid][1] if tid in a else 0.0)
+    d = {k: v for k, v in d.items() if v > 0}
+    d["total"] = sum(d.values())
+    return d
+
+
+def profile_main(agent_id: int, out: Path | None, mode: str = "peer") -> None:
+    tmp = Path(tempfile.mkdtemp(prefix="runtime-profile-"))
+    doc: dict = {"scenario": str(PAPER), "profiled_agent": agent_id, "agent_mode": mode, "runs": []}
+    try:
+        print(f"profile: paper scenario by hand (router + 4 {mode} agents, --no-monitor, telemetry published), "
+              f"agent {agent_id} profiled; load {os.getloadavg()[0]:.2f}", flush=True)
+        base = run_by_hand(PAPER, None, "none", tmp, mode)
+        doc["runs"].append(base)
+        print(f"  no profiler:  {min(base['steps_per_s'].values()):.1f} steps/s", flush=True)
+        prof = run_by_hand(PAPER, agent_id, "cprofile", tmp, mode)
+        doc["runs"].append(prof)
+        print(f"  cProfile:     {min(prof['steps_per_s'].values()):.1f} steps/s", flush=True)
+        bd = profile_breakdown(Path(prof["profile_file"]), prof["n_steps"])
+        doc["cprofile_breakdown"] = bd
+        import pstats
+        import io
+        buf = io.StringIO()
+        pstats.Stats(prof["profile_file"], stream=buf).sort_stats("tottime").print_stats(30)
+        doc["cprofile_top30_tottime"] = buf.getvalue()
+        try:
+            import pyinstrument  # noqa: F401
+            pyi = run_by_hand(PAPER, agent_id, "pyinstrument", tmp, mode)
+            doc["runs"].append(pyi)
+            print(f"  pyinstrument: {min(pyi['steps_per_s'].values()):.1f} steps/s", flush=True)
+            doc["pyinstrument_text"] = Path(pyi["profile_file"]).read_text(errors="replace")[:60000]
+        except ImportError:
+            doc["notes"] = ["pyinstrument not installed: only cProfile"]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    for run in doc["runs"]:
+        wall_us = 1e6 / min(run["steps_per_s"].values())
+        rows, total = [], 0.0
+        for who, c in run["cpu_us_per_step"].items():
+            other = {k: v for k, v in c.items() if k not in ("main", "total")}
+            top = ", ".join(f"{k} {v:.0f}" for k, v in sorted(other.items(), key=lambda kv: -kv[1])[:4])
+            rows.append({"process": who, "main thread us/step": c.get("main", 0.0),
+                         "other threads us/step": c["total"] - c.get("main", 0.0), "total": c["total"],
+                         "busiest other threads": top})
+            total += c["total"]
+        run["cpu_us_per_step_sum"] = total
+        run["wall_us_per_step"] = wall_us
+        run["cpu_utilisation_of_2_cores"] = total / (wall_us * (os.cpu_count() or 2))
+        print()
+        common.print_table(rows, title=f"CPU per RK4 step, {run['profiler'] or 'no profiler'}: wall {wall_us:.0f} "
+                                       f"us/step; all processes together {total:.0f} us CPU/step = "
+                                       f"{100 * run['cpu_utilisation_of_2_cores']:.0f}% of {os.cpu_count()} cores")
+    print(f"\ncProfile of agent {agent_id}: run_steps {bd['run_steps_cumtime_s']:.2f} s for {bd['n_steps']} steps "
+          f"= {bd['run_steps_us_per_step']:.0f} us/step (profiled)")
+    common.print_table([{"where": c["label"], "us/step": c["us_per_step"],
+                         "share": c["share_of_run_steps"]} for c in bd["categories"]])
+    print(f"unattributed: {bd['unattributed_in_run_steps_s']:.3f} s")
+    path = common.write_results("runtime_profile", doc, out)
+    print(f"\nwrote {path}")
+
+
+# --------------------------------------------------------------------------
 # plan and main
 # --------------------------------------------------------------------------
 
 def build_plan(quick: bool, ns: list[int]) -> list[dict]:
-    """The runtime cases, in order: paper first, then by N."""
-    plan = []
-    for tel in (True, False):
-        plan.append({"scenario": "paper", "n": 4, "telemetry": tel, "mode": "auto"})
+    """The runtime cases, in order: the paper first, then by N.
+
+    full:  paper on/off; ring on/off at every N; random on at every N, off for N <= 16;
+           at N = 4 and 16 (ring, telemetry on) also the agent mode that auto does not pick
+    quick: paper on/off; ring on/off at every N; random on at the largest N;
+           the other agent mode at N = 4 only
+    """
+    plan = [{"scenario": "paper", "n": 4, "telemetry": tel, "mode": "default"} for tel in (True, False)]
+
+    def add(topo, n, tel, mode="default"):
+        plan.append({"scenario": f"{topo}-{n}", "topology": topo, "n": n, "telemetry": tel, "mode": mode})
+
     for n in ns:
-        for topo in ("ring", "random"):
-            tels = (True, False) if (topo == "ring" or not quick) else (True,)
-            for tel in tels:
-                plan.append({"scenario": f"{topo}-{n}", "topology": topo, "n": n, "telemetry": tel,
-                             "mode": "auto"})
-            if topo == "ring" and n in (4, 16):
-                other = "client" if n <= AUTO_PEER_MAX else "peer"
-                plan.append({"scenario": f"ring-{n}", "topology": "ring", "n": n, "telemetry": True,
-                             "mode": other})
+        add("ring", n, True)
+        add("ring", n, False)
+        if n in (4, 16) and (not quick or n == 4):
+            for other in MODES["choices"]:
+                if other != "auto" and other != effective_mode(n, "default"):
+                    add("ring", n, True, other)
+        if not quick or n == max(ns):
+            add("random", n, True)
+            if not quick and n <= 16:
+                add("random", n, False)
     return plan
 
 
@@ -352,17 +648,27 @@ def main() -> None:
     p.add_argument("--ns", default=None, help="comma-separated N (default 2,4,16 quick; 2,4,8,16,32,64 full)")
     p.add_argument("--helics-ns", default="4,16", help="N of the HELICS comparison (default 4,16)")
     p.add_argument("--budget", type=float, default=None,
-                   help="seconds; once passed, remaining cases are skipped (default 170 quick, 1450 full)")
+                   help="seconds; once passed, remaining cases are skipped (default 150 quick, 1400 full)")
     p.add_argument("--no-baselines", action="store_true", help="runtime cases only (no latency/lockstep/HELICS)")
+    p.add_argument("--profile", type=int, metavar="AGENT", default=None,
+                   help="instead of the benchmark: run the paper's agents by hand (router + 4 agents, "
+                        "--no-monitor), agent AGENT under cProfile (and pyinstrument if installed); "
+                        "writes benchmarks/results/runtime_profile.json")
+    p.add_argument("--profile-mode", choices=("peer", "client"), default="peer",
+                   help="zenoh mode of the hand-started agents (default peer: `consensus agent`'s default)")
     args = p.parse_args()
     if args.worker:
         cfg = json.loads(args.worker)
         if cfg["role"] == "reference":
             reference_worker(cfg)
         return
+    if args.profile is not None:
+        profile_main(args.profile, args.out, args.profile_mode)
+        return
 
     t_begin = time.monotonic()
-    budget = args.budget or (170.0 if args.quick else 1450.0)
+    MODES.update(runtime_modes())
+    budget = args.budget or (150.0 if args.quick else 1400.0)
     ns = [int(x) for x in (args.ns or ("2,4,16" if args.quick else "2,4,8,16,32,64")).split(",")]
     helics_ns = [int(x) for x in args.helics_ns.split(",") if x]
     tag = f"rtb{os.getpid()}x{int(time.time()) % 100000}"
@@ -380,30 +686,30 @@ def main() -> None:
             return True
         return False
 
-    files: dict[str, Path] = {"paper": PAPER}
-    for n in ns:
-        for topo in ("ring", "random"):
-            f = scen_dir / f"{topo}-{n}.toml"
-            f.write_text(scenario_toml(topo, n))
-            files[f"{topo}-{n}"] = f
     plan = build_plan(args.quick, ns)
+    files: dict[str, Path] = {"paper": PAPER}
+    files_n: dict[str, int] = {"paper": 4}
+    for case in plan:
+        if case["scenario"] not in files:
+            f = scen_dir / f"{case['scenario']}.toml"
+            f.write_text(scenario_toml(case["topology"], case["n"]))
+            files[case["scenario"]], files_n[case["scenario"]] = f, case["n"]
     print(f"runtime_steps: {len(plan)} runtime cases, N = {ns}, scenarios in {scen_dir}; "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs", flush=True)
 
     try:
         # ---- references (in-process), one per scenario -------------------------
         refs: dict[str, dict] = {}
-        for key in dict.fromkeys(c["scenario"] for c in plan):
-            if over_budget(f"reference {key}"):
-                continue
-            try:
-                refs[key] = run_reference(files[key], f"{tag}-{key}", 1 if args.quick else 2,
-                                          timeout=120 + 3.0 * int(key.split("-")[-1] if "-" in key else 4))
-                print(f"  reference {key:10s}: {refs[key]['ref_steps_per_s']:8.1f} steps/s in process "
-                      f"({refs[key]['union_edges']} edges)", flush=True)
-            except common.WorkerError as e:
-                notes.append(f"reference {key} failed: {str(e)[:300]}")
-                print(f"  reference {key}: FAILED {str(e).splitlines()[0]}", flush=True)
+        keys = list(dict.fromkeys(c["scenario"] for c in plan))
+        t_ref = 60 + sum(2.0 + 0.5 * files_n[k] for k in keys)
+        try:
+            refs = run_references({k: files[k] for k in keys}, tag, 2, timeout=t_ref)
+            for key, ref in refs.items():
+                print(f"  reference {key:10s}: {ref['ref_steps_per_s']:8.1f} steps/s in process "
+                      f"({ref['union_edges']} edges)", flush=True)
+        except common.WorkerError as e:
+            notes.append(f"in-process reference failed: {str(e)[:300]}")
+            print(f"  in-process reference: FAILED {str(e).splitlines()[0]}", flush=True)
         msg_bytes = max((r["stage_message_bytes"] for r in refs.values()), default=75)
 
         # ---- baselines --------------------------------------------------------
@@ -430,7 +736,7 @@ def main() -> None:
             n = case["n"]
             if not args.no_baselines and case["scenario"] != "paper" and n not in seen_n:
                 seen_n.add(n)
-                conn = "gossip" if n <= AUTO_PEER_MAX else "router"
+                conn = lockstep_connectivity(effective_mode(n, "default"))
                 if not over_budget(f"lockstep_zenoh N={n}"):
                     try:
                         lockstep[n] = measure_lockstep(n, conn, args.quick)
@@ -484,7 +790,7 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
     doc = analyse(rows, latency, lockstep, helics, args.quick)
-    doc.update({"quick": args.quick, "ns": ns, "notes": notes, "skipped": skipped,
+    doc.update({"quick": args.quick, "ns": ns, "agent_modes": dict(MODES), "notes": notes, "skipped": skipped,
                 "elapsed_s": time.monotonic() - t_begin, "budget_s": budget,
                 "scenario_params": {"h": H, "t_final": T_FINAL, "graph_seed": GRAPH_SEED, "x0_seed": X0_SEED,
                                     "plants": "paper agents 1..4 cycled (agent 3: C = [0, 0, 1])"},
@@ -500,7 +806,7 @@ def main() -> None:
 # analysis and report
 # --------------------------------------------------------------------------
 
-def _find(rows, case, telemetry=True, mode="auto"):
+def _find(rows, case, telemetry=True, mode="default"):
     for r in rows:
         if r["case"] == case and r["telemetry"] == telemetry and r["agent_mode"] == mode and r["status"] == "ok":
             return r
@@ -517,7 +823,7 @@ def analyse(rows, latency, lockstep, helics, quick) -> dict:
             r["step_time_us"] = 1e6 / r["steps_per_s"]
             r["step_over_4_one_way"] = r["step_time_us"] / (4 * ow)
         ls = lockstep.get(r["n"]) if r["topology"] == "ring" else None
-        if ls and r["effective_mode"] == ("peer" if r["n"] <= AUTO_PEER_MAX else "client"):
+        if ls and r["effective_mode"] == effective_mode(r["n"], "default"):
             r["lockstep_rounds_per_s"] = ls["rounds_per_s"]
             r["runtime_over_lockstep"] = r["rounds_per_s"] / ls["rounds_per_s"]
     ratios = {"one_way_us": ow, "one_way_us_samples": one_way,
@@ -535,7 +841,7 @@ def analyse(rows, latency, lockstep, helics, quick) -> dict:
     for topo in ("ring", "random"):
         for tel in (True, False):
             pts = sorted((r["union_edges"], r["steps_per_s"], r["n"]) for r in rows
-                         if r["topology"] == topo and r["telemetry"] == tel and r["agent_mode"] == "auto"
+                         if r["topology"] == topo and r["telemetry"] == tel and r["agent_mode"] == "default"
                          and r["status"] == "ok" and r.get("union_edges") and r["n"] >= 4)
             if len(pts) >= 2:
                 scaling[f"{topo}-{'on' if tel else 'off'}"] = {
@@ -557,7 +863,7 @@ def analyse(rows, latency, lockstep, helics, quick) -> dict:
         targets[f"helics_3x_at_{n}"] = {"value": x["ratio"] if x else None, "target": 3.0,
                                         "met": bool(x and x["ratio"] >= 3.0),
                                         "note": None if x else "not measured"}
-    big = [r for r in rows if r["n"] == 64 and r["agent_mode"] == "auto"]
+    big = [r for r in rows if r["n"] == 64 and r["agent_mode"] == "default"]
     if big:
         ok = [r for r in big if r["status"] == "ok"]
         worst = max((r["rss_mb_max"] for r in ok if r.get("rss_mb_max")), default=None)
@@ -580,7 +886,7 @@ def print_report(doc: dict) -> None:
         ok = r["status"] == "ok"
         table.append({
             "case": r["case"], "N": r["n"], "edges": r.get("union_edges"), "tel": "on" if r["telemetry"] else "off",
-            "mode": r["effective_mode"] + ("*" if r["agent_mode"] == "auto" else ""),
+            "mode": r["effective_mode"] + ("*" if r["agent_mode"] == "default" else ""),
             "steps/s": r["steps_per_s"] if ok else "FAILED",
             "rounds/s": r.get("rounds_per_s"),
             "ref steps/s": r.get("ref_steps_per_s"),
@@ -592,7 +898,7 @@ def print_report(doc: dict) -> None:
             "load": r.get("loadavg_before"),
         })
     print()
-    common.print_table(table, title="consensus run: RK4 steps/s (min over agents); mode * = auto; "
+    common.print_table(table, title="consensus run: RK4 steps/s (min over agents); mode * = the launcher's default; "
                                     "step/4ow = step time / (4 x Zenoh one-way latency)")
     rat = doc["ratios"]
     if rat["one_way_us"]:

@@ -64,15 +64,15 @@ def result(folder: Path, agent: int) -> dict:
 
 
 def agent_cmd(scenario: str | Path, agent: int, run_id: str, endpoint: str, *extra: str,
-              mode: str = "peer") -> list[str]:
+              mode: str = "client") -> list[str]:
     listen = ["--listen", "tcp/127.0.0.1:0"] if mode == "peer" else []
     return consensus("agent", str(scenario), "--id", str(agent), "--run-id", run_id, "--mode", mode,
                      "--connect", endpoint, *listen, "--result", f"agent-{agent}.json", *extra)
 
 
 def monitor_cmd(scenario: str | Path, run_id: str, endpoint: str, out: str, *extra: str) -> list[str]:
-    return consensus("monitor", str(scenario), "--run-id", run_id, "--mode", "peer", "--connect", endpoint,
-                     "--listen", "tcp/127.0.0.1:0", "--out", out, "--summary", "monitor.json", *extra)
+    return consensus("monitor", str(scenario), "--run-id", run_id, "--mode", "client", "--connect", endpoint,
+                     "--out", out, "--summary", "monitor.json", *extra)
 
 
 def router_cmd(endpoint: str) -> list[str]:
