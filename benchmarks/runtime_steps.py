@@ -650,6 +650,8 @@ def main() -> None:
     p.add_argument("--budget", type=float, default=None,
                    help="seconds; once passed, remaining cases are skipped (default 150 quick, 1400 full)")
     p.add_argument("--no-baselines", action="store_true", help="runtime cases only (no latency/lockstep/HELICS)")
+    p.add_argument("--only", default=None, metavar="CASES",
+                   help="comma-separated scenario names to keep, e.g. paper,ring-64 (development)")
     p.add_argument("--profile", type=int, metavar="AGENT", default=None,
                    help="instead of the benchmark: run the paper's agents by hand (router + 4 agents, "
                         "--no-monitor), agent AGENT under cProfile (and pyinstrument if installed); "
@@ -687,6 +689,9 @@ def main() -> None:
         return False
 
     plan = build_plan(args.quick, ns)
+    if args.only:
+        keep = set(args.only.split(","))
+        plan = [c for c in plan if c["scenario"] in keep]
     files: dict[str, Path] = {"paper": PAPER}
     files_n: dict[str, int] = {"paper": 4}
     for case in plan:

@@ -171,3 +171,24 @@ def test_mimo_and_weighted_runs_are_exact_and_keep_the_weighted_sum(tmp_path, na
         zsum += w[n] * np.array(r["final_z"])
     zsum0 = sum(w[n] * (np.asarray(a.plant.C) @ np.asarray(a.x0)) for n, a in enumerate(spec.agents))
     assert np.abs(zsum - zsum0).max() < 1e-12
+
+
+def test_export_and_plot_commands_on_the_real_recording(paper_run, tmp_path):
+    import csv
+
+    controller, folder, rrd, stdout, spec, ref = paper_run
+    out_csv, out_pq, fig = tmp_path / "run.csv", tmp_path / "run.parquet", tmp_path / "fig.png"
+    for cmd in (("export", str(rrd), "--csv", str(out_csv), "--parquet", str(out_pq)),
+                ("plot", str(rrd), "-o", str(fig))):
+        proc = subprocess.run(consensus(*cmd), capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+    with open(out_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(spec.ids) * (spec.n_steps + 1)
+    last = {int(r["agent"]): float(r["y"]) for r in rows if abs(float(r["t"]) - spec.t_final) < 1e-9}
+    for n, i in enumerate(spec.ids):
+        assert last[i] == ref.y[-1, n, 0]  # exact float round trip through .rrd and CSV
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(out_pq).num_rows == len(rows)
+    assert fig.stat().st_size > 20_000
