@@ -247,6 +247,7 @@ class Agent:
     # --- start barrier --------------------------------------------------------
     def barrier(self) -> None:
         n = len(self.spec.agents)
+        self._raise_if_stopped()
         heard: set[int] = set()
         ready_tok = None
         deadline = time.monotonic() + self.cfg.barrier_timeout
@@ -263,8 +264,11 @@ class Agent:
                 self.tel_pub.put(hello_t)
             for j, sub in self.subs.items():
                 while (sample := sub.try_recv()) is not None:
+                    payload = sample.payload.to_bytes()
+                    if payload == self._wake:
+                        continue  # our own wake-up: the loop checks for a stop below
                     try:
-                        msg = wire.unpack_stage(sample.payload.to_bytes(), self.env, key_sender=j,
+                        msg = wire.unpack_stage(payload, self.env, key_sender=j,
                                                 in_neighbours=self.union_in_set, m=self.dyn.m)
                     except WireError as err:
                         if "scenario digest" in str(err):
@@ -285,6 +289,7 @@ class Agent:
                 not_ready = sorted(set(self.spec.ids) - self.presence.ready)
             if all_ready and monitor_ok:
                 return
+            self._raise_if_stopped()
             if time.monotonic() > deadline:
                 parts = []
                 if missing:
@@ -306,6 +311,10 @@ class Agent:
                     self.presence.on_token(reply.ok)
         except Exception as exc:  # best effort: the pushed tokens still count
             log.debug("agent %d: liveliness query failed: %s", self.i, exc)
+
+    def _raise_if_stopped(self) -> None:
+        if isinstance(self._fault, Stopped):
+            raise self._fault
 
     def _check_digests(self) -> None:
         with self.presence.lock:
@@ -342,6 +351,15 @@ class Agent:
                 self._raise_in_main(AgentFault(
                     f"agent {self.i}: in-neighbour agent {waiting} went silent: no stage value for step "
                     f"{self._step} (t = {self._t(self._step):g}) within {self.cfg.stage_timeout:g} s; stopping"))
+
+    def stop(self, fault: AgentFault) -> None:
+        """Stop from another thread: the main loop raises ``fault`` at its next wake-up."""
+        if getattr(self, "session", None) is None:  # not connected yet: nothing to close
+            self.result.status, self.result.error = "stopped", str(fault)
+            self.result.write(self.cfg.result)
+            os._exit(130)
+        self._raise_in_main(fault)
+        self._stop_requested = True
 
     def _raise_in_main(self, fault: AgentFault) -> None:
         self._fault = fault
@@ -447,9 +465,10 @@ class Agent:
             log.info("agent %d: done, %d steps, %.0f steps/s", self.i, self.spec.n_steps,
                      self.result.steps_per_second or 0)
         except AgentFault as fault:
-            self.result.status = "fault"
+            stopped = isinstance(fault, Stopped)
+            self.result.status = "stopped" if stopped else "fault"
             self.result.error = str(fault)
-            self._event("error", str(fault))
+            self._event("warning" if stopped else "error", str(fault))
             raise
         finally:
             self._stop.set()
@@ -509,15 +528,32 @@ class _TelemetryBuffer:
 _LAUNCH_TIME = time.monotonic()
 
 
-def _install_sigterm() -> None:
-    def handler(signum, frame):  # turn SIGTERM into a clean unwinding (sessions closed, result written)
-        raise SystemExit(128 + signum)
-    signal.signal(signal.SIGTERM, handler)
+class Stopped(AgentFault):
+    """SIGTERM or SIGINT: the launcher (or the user) stops the run."""
+
+
+STOP_SIGNALS = {signal.SIGTERM, signal.SIGINT}
+
+
+def _stop_on_signals(agent: "Agent") -> None:
+    """Deliver SIGTERM/SIGINT to a thread of their own, which wakes the stepping loop.
+
+    A Python signal handler runs only when the main thread returns to the
+    interpreter, and a blocked ``recv()`` may never return when every agent
+    stops at once; so the signals are blocked in every thread (``cmd_agent``
+    blocks them before any thread exists) and taken with ``sigwait`` here.
+    """
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)  # in case the caller did not
+
+    def wait() -> None:
+        signum = signal.sigwait(STOP_SIGNALS)
+        agent.stop(Stopped(f"agent {agent.i}: stopped by {signal.Signals(signum).name} at step {agent._step}"))
+
+    threading.Thread(target=wait, name="signals", daemon=True).start()
 
 
 def run_agent(cfg: AgentConfig) -> int:
     """Entry point of ``consensus agent``: returns the process exit code."""
-    _install_sigterm()
     result = AgentResult(agent=cfg.agent_id)
     try:
         spec = load_scenario(cfg.scenario, controller=cfg.controller, t_final=cfg.t_final)
@@ -529,9 +565,13 @@ def run_agent(cfg: AgentConfig) -> int:
         result.write(cfg.result)
         return 2
     agent = Agent(cfg, spec, dyn, report)
+    _stop_on_signals(agent)
     try:
         agent.run()
         return 0
+    except Stopped as stopped:
+        log.warning("%s", stopped)
+        return 130
     except AgentFault as fault:
         log.error("%s", fault)
         return 3

@@ -107,6 +107,12 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_agent(args) -> int:
+    import os
+    import signal
+
+    # Before numpy starts its BLAS threads: a stop signal must reach only the thread that waits
+    # for it (agent._stop_on_signals), never kill the process through a thread that does not.
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
     from agent_runtime.agent import AgentConfig, run_agent
 
     cfg = AgentConfig(
@@ -115,7 +121,14 @@ def cmd_agent(args) -> int:
         stage_timeout=args.stage_timeout, barrier_timeout=args.barrier_timeout, realtime=args.realtime,
         telemetry=not args.no_telemetry, wait_for_monitor=not args.no_monitor and not args.no_telemetry,
         result=args.result, express=args.express)
-    return run_agent(cfg)
+    code = run_agent(cfg)
+    # The session is closed and the result written: leave at once. A normal interpreter exit
+    # was measured to add about a second (tearing down zenoh's threads), which delays the
+    # moment the agent's out-neighbours see it gone.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _default_run_id(args) -> str:
@@ -124,6 +137,8 @@ def _default_run_id(args) -> str:
 
 
 def cmd_monitor(args) -> int:
+    import signal
+
     from viewer.monitor import Monitor
     from viewer.recording import AgentInfo, Recording
     from viewer.sinks import sinks_from_args
@@ -141,7 +156,17 @@ def cmd_monitor(args) -> int:
     mon = Monitor(spec, run_id, options_from_args(args), factory, barrier_timeout=args.barrier_timeout,
                   summary_path=args.summary)
     logging.getLogger("consensus.monitor").info("monitor: run %r, waiting for %d agents", run_id, len(spec.agents))
-    summary = mon.run()
+
+    def interrupt(signum, frame):  # the monitor's loop polls, so this runs at once; run() closes the file
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGINT, interrupt)
+    try:
+        summary = mon.run()
+    except KeyboardInterrupt:
+        print(f"monitor: stopped; the recording holds what arrived -> {sinks.save or 'the viewer'}", file=sys.stderr)
+        return 130
     where = sinks.save or "the viewer"
     print(f"monitor: recording {'complete' if summary.complete else 'INCOMPLETE'} -> {where}; rows per agent "
           f"{summary.rows}", file=sys.stderr)

@@ -61,6 +61,11 @@ def design_payload(scenario: str, agent_id: int, controller: str | None, t_final
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    # The agent process blocks its stop signals and this child inherits the mask: unblock, so
+    # that stopping the agent during its design stops this process too.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM, signal.SIGINT})
     ap = argparse.ArgumentParser(prog="python -m agent_runtime.design_worker")
     ap.add_argument("scenario")
     ap.add_argument("--id", type=int, required=True)

@@ -142,8 +142,16 @@ def _agent_cmd(opts: LaunchOptions, zopts: ZenohOptions, agent_id: int) -> list[
     return cmd
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
     """Run the scenario as separate processes; return the exit code (0 = every agent done)."""
+    # A shell starts background jobs with SIGINT ignored, and Python keeps that: install the
+    # handlers explicitly so that Ctrl-C (or a SIGTERM from a supervisor) always stops the run.
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
     opts.out_dir.mkdir(parents=True, exist_ok=True)
     router = None
     # Clients of the launcher's router by default: the router routes every message and token, so

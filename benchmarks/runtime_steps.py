@@ -286,6 +286,9 @@ def run_runtime(path: Path, run_id: str, n: int, n_steps: int, telemetry: bool, 
             results.append(None)
     done = [r for r in results if r and r.get("status") == "done" and r.get("steps_per_second")]
     row["agents_done"] = len(done)
+    if done and len(done) < n:  # what the finished agents measured, kept for the record (not a result)
+        row["partial"] = {"steps_per_s_min_done": min(r["steps_per_second"] for r in done),
+                          "rss_mb_max_done": max((r["rss_mb"] or 0) for r in done)}
     if error is not None or len(done) != n:
         statuses = sorted({(r or {}).get("status", "no result") for r in results})
         row["status"] = "failed"
@@ -619,7 +622,8 @@ def profile_main(agent_id: int, out: Path | None, mode: str = "peer") -> None:
 def build_plan(quick: bool, ns: list[int]) -> list[dict]:
     """The runtime cases, in order: the paper first, then by N.
 
-    full:  paper on/off; ring on/off at every N; random on at every N, off for N <= 16;
+    full:  paper on/off; ring on/off at every N; random on at every N, off for N <= 16
+           (the largest N first after the paper, when it is >= 32);
            at N = 4 and 16 (ring, telemetry on) also the agent mode that auto does not pick
     quick: paper on/off; ring on/off at every N; random on at the largest N;
            the other agent mode at N = 4 only
@@ -629,7 +633,9 @@ def build_plan(quick: bool, ns: list[int]) -> list[dict]:
     def add(topo, n, tel, mode="default"):
         plan.append({"scenario": f"{topo}-{n}", "topology": topo, "n": n, "telemetry": tel, "mode": mode})
 
-    for n in ns:
+    # the largest N right after the paper (a target, and the longest runs: the budget must not cut it)
+    big = max(ns)
+    for n in ([big] + [x for x in ns if x != big]) if big >= 32 else ns:
         add("ring", n, True)
         add("ring", n, False)
         if n in (4, 16) and (not quick or n == 4):
