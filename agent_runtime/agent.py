@@ -137,6 +137,7 @@ class _Presence:
     def on_token(self, sample) -> None:
         key = str(sample.key_expr)
         put = sample.kind == self._PUT
+        log.debug("token %s %s", key, "PUT" if put else "DELETE")
         parts = key.split("/")
         with self.lock:
             if len(parts) >= 4 and parts[2] == "monitor":

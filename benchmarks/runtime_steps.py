@@ -344,12 +344,17 @@ def measure_lockstep(n: int, connectivity: str, quick: bool) -> dict:
 
 
 def measure_helics(n: int, quick: bool) -> dict:
+    """HELICS ring lockstep; full: 3 trials, the median kept (with every trial's rate)."""
     import lockstep_helics
     rounds = lockstep_helics.default_rounds(n, True)
     if not quick:
         rounds *= 2
-    c = lockstep_helics.run_case(n, "ring", rounds, 2, 1, None)
-    c["loadavg_before"] = os.getloadavg()[0]
+    load = os.getloadavg()[0]
+    trials = [lockstep_helics.run_case(n, "ring", rounds, 2, 1, None) for _ in range(1 if quick else 3)]
+    trials.sort(key=lambda t: t["rounds_per_s"])
+    c = dict(trials[(len(trials) - 1) // 2])
+    c["rounds_per_s_repeats"] = [t["rounds_per_s"] for t in trials]
+    c["loadavg_before"] = load
     return c
 
 
@@ -429,6 +434,53 @@ def _category(func: tuple, stat) -> str | None:
     return None
 
 
+def profiled_agent_worker(cfg: dict) -> None:
+    """``consensus agent ARGS`` in this process under cProfile or pyinstrument.
+
+    ``python -m cProfile -m agent_runtime.cli agent ...`` writes nothing, because ``consensus
+    agent`` leaves through ``os._exit`` (to skip a slow interpreter teardown): so this wrapper
+    runs the same ``agent_runtime.cli.main`` and dumps the profile from a patched ``os._exit``.
+    """
+    common.worker_setup(cfg["deadline_s"])
+    sys.path.insert(0, str(ROOT))
+    from agent_runtime import cli
+
+    real_exit = os._exit
+    done = []
+
+    if cfg["profiler"] == "cprofile":
+        import cProfile
+        prof = cProfile.Profile()
+
+        def finish() -> None:
+            prof.disable()
+            prof.dump_stats(cfg["out"])
+        start = prof.enable
+    else:
+        from pyinstrument import Profiler
+        from pyinstrument.renderers import ConsoleRenderer
+        prof = Profiler(interval=0.001, async_mode="disabled")
+
+        def finish() -> None:
+            prof.stop()
+            Path(cfg["out"]).write_text(prof.output(ConsoleRenderer(show_all=True, unicode=False, color=False)))
+        start = prof.start
+
+    def exit_with_profile(code: int = 0) -> None:
+        if not done:
+            done.append(1)
+            finish()
+        real_exit(code)
+
+    os._exit = exit_with_profile
+    start()
+    code = 1
+    try:
+        code = cli.main(cfg["argv"])
+    finally:
+        exit_with_profile(code or 0)
+
+
 def profile_breakdown(prof_path: Path, n_steps: int) -> dict:
     import pstats
 
@@ -477,14 +529,12 @@ def run_by_hand(scenario: Path, profile_id: int | None, profiler: str, workdir: 
         for i in spec.ids:
             args = ["agent", str(scenario), "--id", str(i), "--connect", ep, "--no-monitor", "--run-id", run_id,
                     "--result", str(workdir / f"{run_id}-agent-{i}.json"), "--mode", mode]
-            if i == profile_id and profiler == "cprofile":
-                argv = [sys.executable, "-m", "cProfile", "-o", str(prof_out), "-m", "agent_runtime.cli"] + args
-            elif i == profile_id and profiler == "pyinstrument":
-                argv = [sys.executable, "-m", "pyinstrument", "-r", "text", "--show-all", "-p", "short_mode=false",
-                        "-o", str(prof_out), "-m", "agent_runtime.cli"] + args
+            if i == profile_id and profiler in ("cprofile", "pyinstrument"):
+                agents.append(pool.spawn_worker(__file__, {
+                    "role": "profiled_agent", "profiler": profiler, "out": str(prof_out), "argv": args,
+                    "deadline_s": 150 + spec.n_steps * 0.02}, name=f"agent {i}"))
             else:
-                argv = cli + args
-            agents.append(pool.spawn(argv, name=f"agent {i}", cwd=str(ROOT)))
+                agents.append(pool.spawn(cli + args, name=f"agent {i}", cwd=str(ROOT)))
         # CPU per thread of every agent (and the router) over the stepping window only: snapshot when
         # the agent logs that it starts stepping, keep the last snapshot before it exits.
         timeout = 120 + spec.n_steps * 0.02
@@ -622,13 +672,16 @@ def profile_main(agent_id: int, out: Path | None, mode: str = "peer") -> None:
 def build_plan(quick: bool, ns: list[int]) -> list[dict]:
     """The runtime cases, in order: the paper first, then by N.
 
-    full:  paper on/off; ring on/off at every N; random on at every N, off for N <= 16
+    full:  paper on/off (3 trials each, interleaved); ring on/off at every N (ring-4 and ring-16
+           with telemetry on: 3 trials); random on at every N, off for N <= 16
            (the largest N first after the paper, when it is >= 32);
            at N = 4 and 16 (ring, telemetry on) also the agent mode that auto does not pick
     quick: paper on/off; ring on/off at every N; random on at the largest N;
            the other agent mode at N = 4 only
     """
-    plan = [{"scenario": "paper", "n": 4, "telemetry": tel, "mode": "default"} for tel in (True, False)]
+    trials = 1 if quick else 3  # the headline cases (paper; ring-4 and ring-16 against HELICS)
+    plan = [{"scenario": "paper", "n": 4, "telemetry": tel, "mode": "default"}
+            for _ in range(trials) for tel in (True, False)]  # trials interleaved on/off
 
     def add(topo, n, tel, mode="default"):
         plan.append({"scenario": f"{topo}-{n}", "topology": topo, "n": n, "telemetry": tel, "mode": mode})
@@ -646,6 +699,9 @@ def build_plan(quick: bool, ns: list[int]) -> list[dict]:
             add("random", n, True)
             if not quick and n <= 16:
                 add("random", n, False)
+        if n in (4, 16):
+            for _ in range(trials - 1):
+                add("ring", n, True)
     return plan
 
 
@@ -654,7 +710,7 @@ def main() -> None:
     p.add_argument("--ns", default=None, help="comma-separated N (default 2,4,16 quick; 2,4,8,16,32,64 full)")
     p.add_argument("--helics-ns", default="4,16", help="N of the HELICS comparison (default 4,16)")
     p.add_argument("--budget", type=float, default=None,
-                   help="seconds; once passed, remaining cases are skipped (default 150 quick, 1400 full)")
+                   help="seconds; once passed, remaining cases are skipped (default 150 quick, 1380 full)")
     p.add_argument("--no-baselines", action="store_true", help="runtime cases only (no latency/lockstep/HELICS)")
     p.add_argument("--only", default=None, metavar="CASES",
                    help="comma-separated scenario names to keep, e.g. paper,ring-64 (development)")
@@ -669,6 +725,8 @@ def main() -> None:
         cfg = json.loads(args.worker)
         if cfg["role"] == "reference":
             reference_worker(cfg)
+        elif cfg["role"] == "profiled_agent":
+            profiled_agent_worker(cfg)
         return
     if args.profile is not None:
         profile_main(args.profile, args.out, args.profile_mode)
@@ -676,7 +734,7 @@ def main() -> None:
 
     t_begin = time.monotonic()
     MODES.update(runtime_modes())
-    budget = args.budget or (150.0 if args.quick else 1400.0)
+    budget = args.budget or (150.0 if args.quick else 1380.0)
     ns = [int(x) for x in (args.ns or ("2,4,16" if args.quick else "2,4,8,16,32,64")).split(",")]
     helics_ns = [int(x) for x in args.helics_ns.split(",") if x]
     tag = f"rtb{os.getpid()}x{int(time.time()) % 100000}"
@@ -743,6 +801,7 @@ def main() -> None:
         # ---- runtime cases, with each N's lockstep / HELICS next to them -------
         rows: list[dict] = []
         seen_n: set[int] = set()
+        seen_lat: set[int] = set()
         for k, case in enumerate(plan):
             n = case["n"]
             if not args.no_baselines and case["scenario"] != "paper" and n not in seen_n:
@@ -763,6 +822,15 @@ def main() -> None:
                     except common.WorkerError as e:
                         notes.append(f"lockstep_helics N={n} failed: {str(e)[:300]}")
                         print(f"  lockstep_helics N={n}: FAILED {str(e).splitlines()[0]}", flush=True)
+            if not args.no_baselines and case["scenario"] != "paper" and n not in seen_lat:
+                seen_lat.add(n)
+                if not over_budget(f"zenoh latency before N={n}"):
+                    try:
+                        v = measure_latency(msg_bytes, True)
+                        latency.append(v)
+                        print(f"  zenoh RTT: median {v['rtt_us']['median']:.1f} us", flush=True)
+                    except common.WorkerError as e:
+                        notes.append(f"zenoh latency before N={n} failed: {str(e)[:300]}")
             label = (f"{case['scenario']} tel={'on ' if case['telemetry'] else 'off'} mode={case['mode']}")
             if over_budget(label):
                 continue
@@ -800,12 +868,14 @@ def main() -> None:
             notes.append(f"killed leftover processes {left}")
         shutil.rmtree(tmp, ignore_errors=True)
 
+    trials = rows
+    rows = aggregate(trials)
     doc = analyse(rows, latency, lockstep, helics, args.quick)
     doc.update({"quick": args.quick, "ns": ns, "agent_modes": dict(MODES), "notes": notes, "skipped": skipped,
                 "elapsed_s": time.monotonic() - t_begin, "budget_s": budget,
                 "scenario_params": {"h": H, "t_final": T_FINAL, "graph_seed": GRAPH_SEED, "x0_seed": X0_SEED,
                                     "plants": "paper agents 1..4 cycled (agent 3: C = [0, 0, 1])"},
-                "cases": rows, "references": refs, "zenoh_latency": latency,
+                "cases": rows, "trials": trials, "references": refs, "zenoh_latency": latency,
                 "lockstep_zenoh": {str(k): v for k, v in lockstep.items()},
                 "lockstep_helics": {str(k): v for k, v in helics.items()}})
     print_report(doc)
@@ -816,6 +886,28 @@ def main() -> None:
 # --------------------------------------------------------------------------
 # analysis and report
 # --------------------------------------------------------------------------
+
+def aggregate(trials: list[dict]) -> list[dict]:
+    """One row per (case, telemetry, mode): the median trial by steps/s (the lower one of two).
+
+    A case is 'ok' only if every trial was; a failed case keeps its first failure and the
+    steps/s of its successful trials (for the record, not as a result)."""
+    groups: dict[tuple, list[dict]] = {}
+    for t in trials:
+        groups.setdefault((t["case"], t["telemetry"], t["agent_mode"]), []).append(t)
+    rows = []
+    for ts in groups.values():
+        ok = [t for t in ts if t["status"] == "ok"]
+        if len(ok) == len(ts):
+            row = dict(sorted(ok, key=lambda t: t["steps_per_s"])[(len(ok) - 1) // 2])
+        else:
+            row = dict(next(t for t in ts if t["status"] != "ok"))
+            row["trials_ok_steps_per_s"] = [t["steps_per_s"] for t in ok]
+        row["trials"] = len(ts)
+        row["trials_steps_per_s"] = [t.get("steps_per_s") for t in ts]
+        rows.append(row)
+    return rows
+
 
 def _find(rows, case, telemetry=True, mode="default"):
     for r in rows:
@@ -886,7 +978,7 @@ def analyse(rows, latency, lockstep, helics, quick) -> dict:
     slopes = {k: v["slope_steps_per_s_vs_edges"] for k, v in scaling.items()}
     targets["cost_no_worse_than_linear"] = {
         "slopes": slopes, "target": ">= -1 (steps/s vs edges = N x degree, log-log)",
-        "met": bool(slopes) and all(s is not None and s >= -1.0 for s in slopes.values())}
+        "met": (all(s is not None and s >= -1.0 for s in slopes.values()) if slopes else None)}
     return {"ratios": ratios, "targets": targets}
 
 
@@ -899,6 +991,7 @@ def print_report(doc: dict) -> None:
             "case": r["case"], "N": r["n"], "edges": r.get("union_edges"), "tel": "on" if r["telemetry"] else "off",
             "mode": r["effective_mode"] + ("*" if r["agent_mode"] == "default" else ""),
             "steps/s": r["steps_per_s"] if ok else "FAILED",
+            "trials": (" ".join(f"{x:.0f}" for x in r["trials_steps_per_s"] if x) if r.get("trials", 1) > 1 else ""),
             "rounds/s": r.get("rounds_per_s"),
             "ref steps/s": r.get("ref_steps_per_s"),
             "rt/ref": r.get("runtime_over_reference"),

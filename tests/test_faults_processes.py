@@ -210,8 +210,10 @@ def test_barrier_times_out_naming_the_missing_agents(tmp_path, net):
     start_agents(procs, endpoint, scen, "alone", "--barrier-timeout", "5", ids=(1, 2))
     for i in (1, 2):
         assert procs.wait(f"agent-{i}", 60) == 3
-    err = result(tmp_path, 1)["error"]
-    assert "start barrier timed out" in err and "[3, 4]" in err and "monitor" in err, err
+        err = result(tmp_path, i)["error"]
+        # agents 3 and 4 never came; whichever of 1 and 2 gives up first has left when the other does
+        assert err.startswith(f"agent {i}: start barrier timed out after 5 s"), err
+        assert "3, 4] are not present" in err and "the monitor is not present" in err, err
 
 
 def test_dead_monitor_does_not_stop_the_agents(tmp_path, net):
