@@ -51,6 +51,7 @@ from agent_runtime.zenoh_session import ZenohOptions, open_session
 
 log = logging.getLogger("consensus.agent")
 
+_LAUNCH_TIME = time.monotonic()  # about the process start: the module is imported first thing
 HELLO_PERIOD = 0.02
 DEATH_GRACE = 0.2
 
@@ -360,12 +361,11 @@ class Agent:
             self.result.write(self.cfg.result)
             os._exit(130)
         self._raise_in_main(fault)
-        self._stop_requested = True
 
     def _raise_in_main(self, fault: AgentFault) -> None:
         self._fault = fault
-        j = self._waiting_on if self._waiting_on is not None else (self.union_in[0] if self.union_in else None)
-        if j is not None:
+        # Wake every subscription: the main thread may be about to block on any of them.
+        for j in self.union_in:
             self.session.put(keys.z_key(self.env.run, j), self._wake,
                              allowed_destination=self.zenoh.Locality.SESSION_LOCAL)
 
@@ -524,9 +524,6 @@ class _TelemetryBuffer:
         self._k0 += len(self.t)
         self.clear()
         return payload
-
-
-_LAUNCH_TIME = time.monotonic()
 
 
 class Stopped(AgentFault):

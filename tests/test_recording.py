@@ -11,6 +11,7 @@ import argparse
 import csv
 import math
 import os
+import signal
 import shutil
 import socket
 import struct
@@ -416,7 +417,16 @@ def test_real_viewer_screenshot(run_state: tuple[Path, dict], tmp_path: Path) ->
     # An explicit free port: the default 9876 may be taken (and `--port auto` failed to load files here).
     cmd += ["--port", str(_free_port())]
     env = dict(os.environ, RERUN_ANALYTICS="0")
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env)
+    # The `rerun` entry point starts the viewer binary as a child: on a timeout kill the whole group.
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                          start_new_session=True) as p:
+        try:
+            out_, err_ = p.communicate(timeout=180)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.communicate()
+            raise
+    proc = subprocess.CompletedProcess(cmd, p.returncode, out_, err_)
     out = (proc.stdout + proc.stderr).lower()
     if proc.returncode != 0 and any(s in out for s in _NO_ADAPTER):
         pytest.skip("rerun found no Vulkan adapter: apt-get install mesa-vulkan-drivers")
