@@ -53,7 +53,7 @@ log = logging.getLogger("consensus.agent")
 
 _LAUNCH_TIME = time.monotonic()  # about the process start: the module is imported first thing
 HELLO_PERIOD = 0.02
-DEATH_GRACE = 0.2
+DEATH_GRACE = 0.5  # s blocked on a neighbour whose token is gone before it counts as dead
 
 
 @dataclass(frozen=True)
@@ -342,13 +342,16 @@ class Agent:
                             "will be incomplete", self.i, self._step, self._t(self._step))
             if self._fault is not None:
                 continue
+            waiting = self._waiting_on
             for j, since in gone.items():
-                if j in self.union_in_set and now - since > DEATH_GRACE and self._last_step_from[j] < self.spec.n_steps:
+                # Only while blocked on j: an agent that finished and left has sent everything, and
+                # its last messages may still be queued here when this process is starved of CPU.
+                if (j == waiting and now - max(since, self._wait_since) > DEATH_GRACE
+                        and self._last_step_from[j] < self.spec.n_steps):
                     self._raise_in_main(AgentFault(
                         f"agent {self.i}: in-neighbour agent {j} died (its liveliness token disappeared) "
                         f"at step {self._step}, t = {self._t(self._step):g}; stopping"))
                     break
-            waiting = self._waiting_on
             if self._fault is None and waiting is not None and now - self._wait_since > self.cfg.stage_timeout:
                 self._raise_in_main(AgentFault(
                     f"agent {self.i}: in-neighbour agent {waiting} went silent: no stage value for step "

@@ -56,6 +56,13 @@ def main() -> None:
             all_n.update(p[0] for p in pts)
             ax.plot([p[0] for p in pts], [p[1] for p in pts], label=label, ms=6, **st)
 
+    failed = [c for c in cases if c["status"] != "ok" and (c.get("partial") or {}).get("steps_per_s_min_done")
+              and c["agent_mode"] in ("default", "auto") and c["case"] != "paper"]
+    if failed:
+        ax.plot([c["n"] for c in failed], [c["partial"]["steps_per_s_min_done"] for c in failed], ls="none",
+                marker="x", ms=10, mew=2.2, color="C3",
+                label="failed run (%s): pace of the agents that finished" % ", ".join(
+                    f"{c['case']} tel {'on' if c['telemetry'] else 'off'}" for c in failed))
     ls = doc.get("lockstep_zenoh") or {}
     if ls:
         pts = sorted((int(n), c["rounds_per_s"] / 4) for n, c in ls.items())
@@ -110,10 +117,10 @@ def main() -> None:
     ax.set_xlabel("agents N (one OS process each)")
     ax.set_ylabel("RK4 steps per second (4 exchange rounds each)")
     env = doc.get("env", {})
-    load = env.get("loadavg_at_write")
-    ax.set_title("consensus run: RK4 steps/s vs N  (%s, %s CPUs%s)" % (
+    loads = [c["loadavg_before"] for c in cases if c.get("loadavg_before") is not None]
+    ax.set_title("consensus run: RK4 steps/s vs N  (%s, %s CPUs, shared; 1-min load before the cases %s)" % (
         "quick" if doc.get("quick") else "full run", env.get("cpu_count", "?"),
-        f", load {load[0]:.1f}/{load[1]:.1f}/{load[2]:.1f}" if load else ""), fontsize=11)
+        f"{min(loads):.0f}-{max(loads):.0f}" if loads else "?"), fontsize=10.5)
     ax.grid(True, which="major", alpha=0.4)
     ax.grid(True, which="minor", alpha=0.12)
     ax.legend(fontsize=8.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
