@@ -150,8 +150,11 @@ def cmd_monitor(args) -> int:
     def factory(target, reports):
         infos = [AgentInfo(id=a.id, name=a.name, m=a.plant.m, controller=a.controller,
                            report=reports.get(a.id, "(no design report received)")) for a in spec.agents]
-        return Recording(run_id=run_id, scenario_name=spec.name, agents=infos, average=target,
-                         average_label=spec.target_label, sinks=sinks)
+        rec = Recording(run_id=run_id, scenario_name=spec.name, agents=infos, average=target,
+                        average_label=spec.target_label, sinks=sinks)
+        for what, url in getattr(rec, "urls", {}).items():
+            logging.getLogger("consensus.monitor").info("monitor: live viewer (%s): %s", what, url)
+        return rec
 
     mon = Monitor(spec, run_id, options_from_args(args), factory, barrier_timeout=args.barrier_timeout,
                   summary_path=args.summary)
@@ -260,7 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Spawn one agent process per agent and the monitor, show progress, print a "
                                    "summary (final outputs, the average, the largest error, the sum drift, "
                                    "the deviation from the in-process reference). Exit code 0 when every "
-                                   "agent finished.")
+                                   "agent finished. The launcher opens its own Zenoh router on a free "
+                                   "loopback port; with --connect (or --zenoh-config) the agents and the "
+                                   "monitor join that router instead, in --mode.")
     _scenario_args(p)
     _run_id_arg(p, "default: <scenario name>-<time>-<random>")
     p.add_argument("--runs-dir", default="runs", help="where recordings and logs go (default: runs/)")

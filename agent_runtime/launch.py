@@ -188,6 +188,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
             procs["monitor"] = _spawn(mcmd, opts.out_dir / "monitor.log")
         for a in spec.agents:
             procs[f"agent {a.id}"] = _spawn(_agent_cmd(opts, child_z, a.id), opts.out_dir / f"agent-{a.id}.log")
+        if "serve" in opts.viewer_args:
+            print("live web viewer: http://localhost:9090 once the run starts (served by the monitor until it "
+                  f"ends; the exact URL is in {opts.out_dir / 'monitor.log'})", file=sys.stderr)
         print(f"run {opts.run_id}: {len(spec.agents)} agent processes + "
               f"{'monitor' if opts.monitor else 'no monitor'}, {spec.n_steps} RK4 steps of h = {spec.h:g} "
               f"(t_final = {spec.t_final:g}); logs in {opts.out_dir}", file=sys.stderr, flush=True)
