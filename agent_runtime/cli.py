@@ -132,8 +132,9 @@ def cmd_agent(args) -> int:
 
 
 def _default_run_id(args) -> str:
-    stem = Path(args.scenario).stem
-    return "".join(c if c.isalnum() or c in "_.-" else "-" for c in stem)
+    from agent_runtime.keys import run_id_from
+
+    return run_id_from(Path(args.scenario).stem)
 
 
 def cmd_monitor(args) -> int:

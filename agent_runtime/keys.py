@@ -28,6 +28,11 @@ def check_run_id(run_id: str) -> str:
     return run_id
 
 
+def run_id_from(name: str) -> str:
+    """A valid run id made from a free-form name (scenario name or file stem)."""
+    return "".join(c if c.isalnum() or c in "_.-" else "-" for c in name) or "run"
+
+
 def z_key(run: str, agent: int) -> str:
     return f"{PREFIX}/{run}/z/{agent}"
 

@@ -55,8 +55,7 @@ class LaunchOptions:
 
 
 def new_run_id(name: str) -> str:
-    base = "".join(c if c.isalnum() or c in "_.-" else "-" for c in name) or "run"
-    return f"{base}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
+    return f"{keys.run_id_from(name)}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
 
 
 def free_port() -> int:

@@ -34,6 +34,14 @@ def wait_for_log(procs: Procs, name: str, text: str, timeout: float = 60.0) -> N
     raise AssertionError(f"{name} never logged {text!r}:\n{procs.log(name)}")
 
 
+def wait_until_started(launcher: subprocess.Popen, agent_log: Path, timeout: float = 60.0) -> None:
+    """Until the agent behind ``agent_log`` (a child of a `consensus run`) has passed the barrier."""
+    deadline = time.monotonic() + timeout
+    while not (agent_log.exists() and "every agent is ready" in agent_log.read_text()):
+        assert time.monotonic() < deadline and launcher.poll() is None, "agents never started"
+        time.sleep(0.1)
+
+
 @pytest.fixture
 def net(tmp_path):
     """A router on a free loopback port, and a Procs that kills whatever is left."""
@@ -99,11 +107,7 @@ def test_launcher_reports_a_dead_agent_and_exits_nonzero(tmp_path):
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
                            start_new_session=True)
     try:
-        log = tmp_path / "lf" / "agent-2.log"
-        deadline = time.monotonic() + 60
-        while not (log.exists() and "every agent is ready" in log.read_text()):
-            assert time.monotonic() < deadline and run.poll() is None, "agents never started"
-            time.sleep(0.1)
+        wait_until_started(run, tmp_path / "lf" / "agent-2.log")
         time.sleep(0.5)
         (pid,) = [p for p in pids_with("agent", "2", "lf") if "--id" in Path(f"/proc/{p}/cmdline").read_text()]
         os.kill(pid, signal.SIGKILL)
@@ -122,11 +126,7 @@ def test_ctrl_c_stops_every_child(tmp_path):
                                      "--realtime", "1"),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
-        log = tmp_path / "cc" / "agent-1.log"
-        deadline = time.monotonic() + 60
-        while not (log.exists() and "every agent is ready" in log.read_text()):
-            assert time.monotonic() < deadline and run.poll() is None, "agents never started"
-            time.sleep(0.1)
+        wait_until_started(run, tmp_path / "cc" / "agent-1.log")
         run.send_signal(signal.SIGINT)
         out, err = run.communicate(timeout=30)
     finally:

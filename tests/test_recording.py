@@ -13,7 +13,6 @@ import math
 import os
 import signal
 import shutil
-import socket
 import struct
 import subprocess
 import sys
@@ -22,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from agent_runtime.launch import free_port
 
 from agent_runtime.errors import ConsensusError, GraphError, ShapeError
 from viewer import readback
@@ -399,12 +400,6 @@ def _rerun_exe() -> str:
     return exe
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.viewer
 def test_real_viewer_screenshot(run_state: tuple[Path, dict], tmp_path: Path) -> None:
     """`rerun --headless FILE --screenshot-to` opens the file, applies the blueprint and exits 0.
@@ -415,7 +410,7 @@ def test_real_viewer_screenshot(run_state: tuple[Path, dict], tmp_path: Path) ->
     shot = tmp_path / "shot.png"
     cmd = [exe, "--headless", str(run_state[0]), "--screenshot-to", str(shot), "--window-size", "1400x900"]
     # An explicit free port: the default 9876 may be taken (and `--port auto` failed to load files here).
-    cmd += ["--port", str(_free_port())]
+    cmd += ["--port", str(free_port())]
     env = dict(os.environ, RERUN_ANALYTICS="0")
     # The `rerun` entry point starts the viewer binary as a child: on a timeout kill the whole group.
     with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
@@ -446,7 +441,7 @@ def test_real_viewer_shows_every_view_healthy(run_state: tuple[Path, dict], tmp_
     _rerun_exe()
     experimental = pytest.importorskip("rerun.experimental")
     try:
-        viewer = experimental.ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True)
+        viewer = experimental.ViewerClient.spawn(headless=True, port=free_port(), hide_welcome_screen=True)
     except Exception as exc:  # pragma: no cover - depends on the machine
         if any(s in str(exc).lower() for s in _NO_ADAPTER):
             pytest.skip("rerun found no Vulkan adapter: apt-get install mesa-vulkan-drivers")

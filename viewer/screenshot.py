@@ -9,7 +9,6 @@ chunks are fetched, so the viewer-control API is used instead.
 from __future__ import annotations
 
 import os
-import socket
 import time
 from pathlib import Path
 
@@ -17,12 +16,6 @@ from agent_runtime.errors import ConsensusError
 
 NO_ADAPTER = ("no graphics adapter", "no wgpu adapter", "no suitable adapter",
               "failed to find an appropriate adapter")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def screenshot(recording: str | Path, out_png: str | Path, *, settle: float = 3.0,
@@ -35,8 +28,10 @@ def screenshot(recording: str | Path, out_png: str | Path, *, settle: float = 3.
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     from rerun import experimental
 
+    from agent_runtime.launch import free_port
+
     try:
-        viewer = experimental.ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True)
+        viewer = experimental.ViewerClient.spawn(headless=True, port=free_port(), hide_welcome_screen=True)
     except Exception as exc:
         if any(s in str(exc).lower() for s in NO_ADAPTER):
             raise ConsensusError("the Rerun viewer found no graphics adapter: on Debian, "
