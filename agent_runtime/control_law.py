@@ -181,26 +181,42 @@ def iss_gain(gamma: float, v: np.ndarray) -> float:
     return gamma * float(v @ v)
 
 
-def consensus_input(z_self: np.ndarray, neighbours: Sequence[tuple[float, np.ndarray]],
+def edge_terms(z_self: np.ndarray, neighbours: Sequence[tuple[float, Any]]) -> list:
+    """The terms a_ij (z_j - z_i) of v_i, one per neighbour, in the order given.
+
+    For one output (m = 1) they are Python floats (the same IEEE operations as
+    numpy's, without its per-call cost), otherwise arrays.  They are also the
+    stage values of the per-edge flows of open membership (docs/membership.md).
+    """
+    if len(z_self) == 1:
+        zi = float(z_self[0])
+        return [a_ij * (float(z_j[0]) - zi) for a_ij, z_j in neighbours]
+    return [a_ij * (np.asarray(z_j) - z_self) for a_ij, z_j in neighbours]
+
+
+def sum_terms(terms: Sequence[Any], z_self: np.ndarray, weight: float = 1.0) -> np.ndarray:
+    """(1/w_i) times the sum of ``edge_terms``, added in the order given."""
+    if len(z_self) == 1:
+        acc1 = 0.0
+        for t in terms:
+            acc1 = acc1 + t
+        if weight != 1.0:
+            acc1 = acc1 / weight
+        return np.array((acc1,))
+    acc = np.zeros_like(z_self)
+    for t in terms:
+        acc = acc + t
+    if weight != 1.0:
+        acc = acc / weight
+    return acc
+
+
+def consensus_input(z_self: np.ndarray, neighbours: Sequence[tuple[float, Any]],
                     weight: float = 1.0) -> np.ndarray:
     """v_i = (1/w_i) sum_j a_ij (z_j - z_i)  (ctr:abs; rem:weighted for w_i != 1).
 
     ``neighbours`` are ``(a_ij, z_j)`` in increasing j: the summation order is
     fixed so that every process computes the same bits.  ``z_j`` may be an
-    array or a sequence of floats.  For one output (m = 1) the sum runs on
-    Python floats: the same IEEE operations as numpy's, without its per-call cost.
+    array or a sequence of floats.
     """
-    if len(z_self) == 1:
-        zi = float(z_self[0])
-        acc1 = 0.0
-        for a_ij, z_j in neighbours:
-            acc1 = acc1 + a_ij * (float(z_j[0]) - zi)
-        if weight != 1.0:
-            acc1 = acc1 / weight
-        return np.array((acc1,))
-    acc = np.zeros_like(z_self)
-    for a_ij, z_j in neighbours:
-        acc = acc + a_ij * (np.asarray(z_j) - z_self)
-    if weight != 1.0:
-        acc = acc / weight
-    return acc
+    return sum_terms(edge_terms(z_self, neighbours), z_self, weight)
