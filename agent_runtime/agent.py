@@ -59,8 +59,9 @@ from agent_runtime.inbox import Empty, Inbox
 from agent_runtime.lockstep import Member, run_lockstep
 from agent_runtime.network import initial_state, member
 from agent_runtime.ports import die_with_parent
-from agent_runtime.protocol import (AbortMessage, AgentResult, AgentStatus, EventKind, FaultKind, Reject,
-                                    StageMessage)
+from agent_runtime.membership import EdgeBook, plan_from_scenario
+from agent_runtime.protocol import (HELLO_STEP, AbortMessage, AgentResult, AgentStatus, EventKind, FaultKind,
+                                    MemberMessage, Reject, StageMessage)
 from agent_runtime.run_options import RunOptions, design_argv
 from agent_runtime.scenario import ScenarioSpec, load_scenario
 from agent_runtime.zenoh_session import open_session
@@ -74,6 +75,9 @@ DEATH_GRACE = 0.5  # s to drain what a departed neighbour sent before it counts 
 DESIGN_TIMEOUT = 300.0  # s for the design process of one agent
 ROUTER_QUERY_TIMEOUT = 2.0  # s for the router to answer the liveliness query of a waiting agent
 ABORT_GRACE = 0.5  # s for a silent in-neighbour's abort to arrive: it may be stuck behind the real culprit
+OFFER_AHEAD = 25  # steps ahead of its own at which a member offers a joiner an edge
+LEAVE_AHEAD = 2  # steps ahead at which an agent told to leave announces its last one
+JOIN_PERIOD = 0.1  # s between a joiner's requests
 CLOSE_WAIT = 2.0  # s to let the session close; over a dead link zenoh's own close times out after 10 s
 
 
@@ -196,6 +200,12 @@ class StageSlots:
     def get(self, j: int, step: int, stage: int) -> tuple[float, ...] | None:
         return self.values[j].get((step, stage))
 
+    def renew(self, j: int, incarnation: int) -> None:
+        """A new life of the edge from j (open membership): pin its incarnation afresh, forget its values."""
+        self.incarnation[j] = incarnation
+        self.last_seq.pop(j, None)
+        self.values[j] = {}
+
     def forget_before(self, step: int) -> None:
         """Drop remembered values older than the window behind ``step``."""
         horizon = step - self.window
@@ -293,6 +303,18 @@ class Agent:
         self._gone_at: dict[int, float] = {}  # in-neighbour -> when its token disappeared
         self._aborted: dict[int, AbortMessage] = {}  # in-neighbour -> the abort it sent
         self.session = None
+        # Open membership (docs/membership.md): which in-edges live when, their flows, this agent's steps.
+        self.open_membership = spec.open_membership
+        self.window = list(spec.window(self.i))  # [first, last] steps this agent computes; last may move
+        self.book: EdgeBook | None = plan_from_scenario(spec).books[self.i] if self.open_membership else None
+        self.flows: dict[int, dict[int, object]] | None = {} if self.open_membership else None
+        self.phase = "barrier"
+        self._offers: dict[int, int] = {}  # joiner -> the step this agent offered it
+        self._answers: dict[tuple[int, int], bool] = {}  # (neighbour, offered step) -> accepted
+        self._leave_requested = False
+        self._leave_signalled = False
+        self._run_in_progress = False  # seen at the barrier: the others already step (this one joins)
+        self.joined_late = False
 
     def _t(self, step: int) -> float:
         return step * self.spec.h
@@ -419,9 +441,17 @@ class Agent:
             _, j, msg = item
             if isinstance(msg, AbortMessage):
                 if msg.incarnation == self.slots.incarnation.get(j, msg.incarnation):
+                    if self.open_membership and msg.fault == FaultKind.LEFT:
+                        self._depart(j, msg.step, 0, "left as it announced")
+                        return
                     self.presence.gone.add(j)
                     self._aborted[j] = msg
                 return
+            if isinstance(msg, MemberMessage):
+                self._membership_message(j, msg)
+                return
+            if self.open_membership and not self._expects(j, msg):
+                return  # a neighbour outside its edge's life: expected around leaves and joins, not junk
             verdict = self.slots.offer(msg, self.step)
             if verdict == Offer.CONFLICT:
                 self.result.conflicts.append(self.slots.conflict)
@@ -453,6 +483,100 @@ class Agent:
             self._note_rejection(j, str(err))
         elif kind == "stop":
             raise item[1]
+        elif kind == "leave":
+            self._leave_requested = True
+
+    # --- open membership ------------------------------------------------------------------------
+    def _expects(self, j: int, msg: StageMessage) -> bool:
+        """Is a stage message of j one this agent can use now (or soon)? Others are ignored, not counted."""
+        if msg.is_hello:
+            return True
+        if self.phase == "barrier" and msg.step > self.slots.window:
+            self._run_in_progress = True  # the others already step: this agent must join
+            return False
+        return self.book.is_open(j) and msg.step >= self.step - self.slots.window
+
+    def _depart(self, j: int, step: int, stage: int, why: str) -> None:
+        """In-neighbour j is gone from (step, stage) on: its flow leaves z_i at the end of that step."""
+        if not self.book.end(j, step, stage):
+            return
+        self._gone_at.pop(j, None)
+        text = (f"agent {self.i}: in-neighbour agent {j} left at step {step} stage {stage} (t = {self._t(step):g}): "
+                f"{why}; its flow is subtracted at the end of step {step} and the run goes on")
+        log.info("%s", text)
+        self._event(EventKind.LEFT, text, neighbour=j)
+
+    def _membership_message(self, j: int, msg: MemberMessage) -> None:
+        if not self.open_membership:
+            self._count(j, Reject.TYPE, f"{msg.kind} message without open membership")
+            return
+        if msg.kind == "drop" and msg.target == self.i:
+            lives = self.book.lives.get(j, [])
+            if lives and lives[-1].start <= (msg.step, msg.stage):  # not a drop of an earlier life of ours
+                raise AgentFault(f"agent {self.i}: dropped by agent {j} at step {msg.step} stage {msg.stage} "
+                                 "(it found this agent silent); leaving the run", FaultKind.DROPPED, j)
+        elif msg.kind == "join" and self.phase == "stepping" and j in self.union_in and not self.book.is_open(j):
+            if j not in self._offers:
+                start = max(self.step, self.window[0]) + OFFER_AHEAD
+                if start <= self.window[1]:
+                    self._offers[j] = start
+                    self.z_pub.put(self.z_writer.member("offer", start, j))
+                    log.info("agent %d: agent %d wants to join: offered an edge from step %d", self.i, j, start)
+        elif msg.kind == "offer" and msg.target == self.i:
+            started = self.phase == "stepping"
+            ok = (msg.step <= self.spec.n_steps and not self.book.is_open(j)
+                  and (self.window[0] is None or msg.step >= self.window[0]) and (not started or self.step < msg.step))
+            if ok:
+                if self.window[0] is None:
+                    self.window[0] = msg.step
+                self.book.start(j, msg.step)
+                self.slots.renew(j, msg.incarnation)
+            self.z_pub.put(self.z_writer.member("answer", msg.step, j, stage=1 if ok else 0))
+        elif msg.kind == "answer" and msg.target == self.i:
+            self._answers[(j, msg.step)] = msg.stage == 1
+            self.slots.renew(j, msg.incarnation)
+
+    def _settle_offers(self, k: int) -> None:
+        """At the step this agent offered a joiner, wait for its answer: the edge starts on both ends, or not."""
+        for joiner, start in list(self._offers.items()):
+            if start != k:
+                continue
+            deadline = time.monotonic() + self.opts.stage_timeout
+            while (joiner, start) not in self._answers and time.monotonic() < deadline:
+                try:
+                    self._handle(self.inbox.get(deadline - time.monotonic()))
+                except Empty:
+                    pass
+            del self._offers[joiner]
+            if self._answers.pop((joiner, start), False):
+                self.book.start(joiner, start)
+                text = f"agent {self.i}: agent {joiner} joined: their edge starts at step {start} (t = {self._t(start):g})"
+                log.info("%s", text)
+                self._event(EventKind.JOINED, text, neighbour=joiner)
+
+    def _leave_now(self, k: int) -> None:
+        """SIGTERM or `consensus leave` with open membership: announce the last step, leave after it."""
+        self._leave_requested = False
+        leave = min(k + LEAVE_AHEAD, self.spec.n_steps)
+        if leave <= self.window[0] or leave - 1 >= self.window[1]:
+            return
+        self.window[1] = leave - 1
+        self.z_pub.put(self.z_writer.abort(leave, FaultKind.LEFT, None))
+        log.info("agent %d: leaving: step %d is this agent's last", self.i, leave - 1)
+
+    def join(self) -> None:
+        """Join a run in progress: ask the neighbours, take the first offered step, start there."""
+        self.joined_late = True
+        self.window[0] = None
+        deadline = time.monotonic() + self.opts.barrier_timeout
+        log.info("agent %d: the run is in progress: asking its neighbours %s to join", self.i, list(self.union_in))
+        while self.window[0] is None:
+            self.z_pub.put(self.z_writer.member("join", HELLO_STEP, self.i))
+            self._drain(JOIN_PERIOD)
+            if time.monotonic() > deadline:
+                raise AgentFault(f"agent {self.i}: no neighbour offered to let it join within "
+                                 f"{self.opts.barrier_timeout:g} s in run {self.env.run!r}", FaultKind.BARRIER)
+        self.step = self.window[0]
 
     def _drain(self, timeout: float) -> None:
         """Handle inbox items for up to ``timeout`` seconds (at least one wait)."""
@@ -487,6 +611,8 @@ class Agent:
                                  + f") in run {self.env.run!r}: " + self._barrier_missing(want_monitor)
                                  + "; stopping", FaultKind.ABORTED, j)
             p = self.presence
+            if self._run_in_progress:
+                return  # the others already step: this agent joins (Agent.join)
             if p.ready >= need and (p.monitor or not want_monitor):
                 return
             now = time.monotonic()
@@ -517,8 +643,12 @@ class Agent:
         return "; ".join(parts) or "unknown (every token was seen)"
 
     # --- the lockstep exchange -------------------------------------------------------------
-    def await_stage(self, j: int, step: int, stage: int) -> tuple[float, ...]:
-        """The stage value of in-neighbour j, or the fault that explains why it cannot come."""
+    def await_stage(self, j: int, step: int, stage: int) -> tuple[float, ...] | None:
+        """The stage value of in-neighbour j, or the fault that explains why it cannot come.
+
+        With open membership a neighbour that left, crashed or went silent is a
+        departure instead: None, and the edge ends at (step, stage).
+        """
         started = time.monotonic()
         rejected_before = self.inbox.rejected_on(j)
         while True:
@@ -526,13 +656,21 @@ class Agent:
             if value is not None:
                 return value  # a tuple of floats: consensus_input takes it as it is
             now = time.monotonic()
+            if self.open_membership and not self.book.live(self.i, j, step, stage):
+                return None  # it left while this agent waited (its notice came)
             if j in self._aborted:
                 a = self._aborted[j]
                 cause = f" because of agent {a.culprit}" if a.culprit is not None else ""
+                if self.open_membership:
+                    self._depart(j, step, stage, f"it stopped ({a.fault}{cause})")
+                    return None
                 raise AgentFault(f"agent {self.i}: in-neighbour agent {j} stopped at step {a.step} ({a.fault}"
                                  f"{cause}); stopping at step {step}, t = {self._t(step):g}", FaultKind.ABORTED, j)
             gone = self._gone_at.get(j)
             if gone is not None and now - max(gone, started) > DEATH_GRACE and self._still_gone(j):
+                if self.open_membership:
+                    self._depart(j, step, stage, "crashed (its liveliness token disappeared)")
+                    return None
                 raise AgentFault(f"agent {self.i}: in-neighbour agent {j} died (its liveliness token disappeared "
                                  f"before its step {step} stage {stage}) at step {step}, t = {self._t(step):g}; "
                                  "stopping", FaultKind.DIED, j)
@@ -543,6 +681,10 @@ class Agent:
                                      f"the router ({self.opts.zenoh.describe()}) while waiting for agent {j}'s step "
                                      f"{step} (t = {self._t(step):g}) for {self.opts.stage_timeout:g} s; stopping",
                                      FaultKind.TRANSPORT, None)
+                if self.open_membership:  # drop it, and tell it so: a slow neighbour must not go on with us
+                    self.z_pub.put(self.z_writer.member("drop", step, j, stage=stage))
+                    self._depart(j, step, stage, f"silent for {self.opts.stage_timeout:g} s: dropped")
+                    return None
                 # Committed to stop: say so at once, since the out-neighbours may be timing out on this
                 # agent right now; then give j a moment to say whom it was waiting for.
                 self._send_abort(FaultKind.SILENT, j)
@@ -581,7 +723,9 @@ class Agent:
     # --- stepping ---------------------------------------------------------------------------
     def run_steps(self) -> np.ndarray:
         spec, opts, dyn = self.spec, self.opts, self.dyn
-        tel = _TelemetryBuffer(dyn, self.tel_writer, spec.telemetry_every, spec.n_steps, spec.h) if opts.telemetry else None
+        first = self.window[0]
+        tel = (_TelemetryBuffer(dyn, self.tel_writer, spec.telemetry_every, spec.n_steps, spec.h, first)
+               if opts.telemetry else None)
         t_start = time.monotonic()
         cpu_start = time.process_time()
         exchange = ZenohExchange(self)
@@ -590,26 +734,37 @@ class Agent:
             self.step = k
             if k % 64 == 0:
                 self.slots.forget_before(k)
+            if self.open_membership:
+                if self._leave_requested:
+                    self._leave_now(k)
+                if self._offers:
+                    self._settle_offers(k)
             if opts.realtime:
                 delay = t_start + k * spec.h / opts.realtime - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            if k == 1:
+            if k == first + 1:
                 self.result.launch_to_first_step = time.monotonic() - _LAUNCH_TIME
 
         def record(k: int, mem: Member, s: np.ndarray, v: np.ndarray) -> None:
             if tel is not None:
-                payload = tel.add(k, s, v)
+                payload = tel.add(k, s, v, final=k == self.window[1])
                 if payload is not None:
                     self.tel_pub.put(payload)
 
+        extra = {}
+        if self.open_membership:
+            extra = {"links": self.book, "flows": self.flows, "windows": {self.i: self.window}}
+        self.phase = "stepping"
         final = run_lockstep([self.member], {self.i: initial_state(spec, self.i, dyn)}, h=spec.h,
                              n_steps=spec.n_steps, switches=self.switches, exchange=exchange, record=record,
-                             before_step=before_step)[self.i]
+                             before_step=before_step, **extra)[self.i]
+        self.phase = "finished"
         elapsed = time.monotonic() - t_start
         self.result.cpu_seconds = time.process_time() - cpu_start
         self.result.rounds = exchange.rounds
-        self.result.steps_per_second = spec.n_steps / elapsed if elapsed > 0 else None
+        steps = self.window[1] - first + (0 if self.window[1] == spec.n_steps else 1)
+        self.result.steps_per_second = steps / elapsed if elapsed > 0 else None
         return final
 
     def finish(self) -> None:
@@ -635,12 +790,28 @@ class Agent:
                     return
                 log.error("%s (after the last step: the run cannot be trusted)", fault)
 
+    def finish_leave(self, leave: int) -> None:
+        """After its last step: leave once each neighbour took its step ``leave`` without it (or is gone)."""
+        deadline = time.monotonic() + self.opts.stage_timeout
+        waiting = {o for o in self.union_out if o in self.union_in and self.book.is_open(o)}
+        while waiting and time.monotonic() < deadline:
+            waiting = {o for o in waiting if self.slots.get(o, leave, 0) is None and o not in self.presence.gone}
+            try:
+                self._handle(self.inbox.get(0.05))
+            except Empty:
+                pass
+            except AgentFault as fault:
+                log.warning("%s (after its last step)", fault)
+                return
+
     def run(self) -> None:
         self.open()
         try:
             log.info("agent %d: run %r, scenario %s (digest %s), in-neighbours %s, waiting at the start barrier",
                      self.i, self.env.run, self.opts.scenario, self.env.digest, list(self.union_in))
             self.barrier()
+            if self._run_in_progress:
+                self.join()
             self._event(EventKind.STARTED, f"agent {self.i} started ({self.dyn.controller} feedback)",
                         report=self.report)
             log.info("agent %d: every agent is ready, stepping %d steps of h = %g", self.i, self.spec.n_steps,
@@ -648,13 +819,20 @@ class Agent:
             self.result.status = AgentStatus.RUNNING
             self.result.write(self.cfg.result)
             final = self.run_steps()
-            self.step = self.spec.n_steps
             self.result.final_state = final.tolist()
             self.result.final_y = self.dyn.output(final).tolist()
             self.result.final_z = self.dyn.abstraction(final).tolist()
-            self.result.status = AgentStatus.DONE
-            self._event(EventKind.DONE, f"agent {self.i} done at step {self.spec.n_steps}")
-            self.finish()
+            if self.window[1] < self.spec.n_steps:  # open membership: this agent left the run
+                self.step = self.window[1] + 1
+                self.result.status = AgentStatus.LEFT
+                self._event(EventKind.LEFT, f"agent {self.i} left after step {self.window[1]} "
+                            f"(t = {self._t(self.window[1] + 1):g})")
+                self.finish_leave(self.window[1] + 1)
+            else:
+                self.step = self.spec.n_steps
+                self.result.status = AgentStatus.DONE
+                self._event(EventKind.DONE, f"agent {self.i} done at step {self.spec.n_steps}")
+                self.finish()
             rejected = self._rejected()
             if rejected:
                 log.warning("agent %d: rejected messages: %s", self.i, rejected)
@@ -674,6 +852,9 @@ class Agent:
             self.result.t = self._t(self.step)
             self.result.rejected = self._rejected()
             self.result.rss_mb = rss_mb()
+            if self.book is not None:
+                self.result.membership = {"first": self.window[0], "last": self.window[1], "joined": self.joined_late,
+                                          "edges": self.book.records()}
             self.result.write(self.cfg.result)
             self.close()
 
@@ -688,6 +869,10 @@ class Agent:
             self.result.status, self.result.error, self.result.fault = AgentStatus.STOPPED, str(fault), fault.kind
             self.result.write(self.cfg.result)
             os._exit(130)
+        if self.open_membership and self.phase == "stepping" and not self._leave_signalled:
+            self._leave_signalled = True  # the first signal: leave at a step announced to the neighbours
+            self.inbox.put("leave")
+            return
         self.inbox.put("stop", fault)
 
 
@@ -705,20 +890,30 @@ class ZenohExchange:
     def exchange(self, step: int, stage: int, own: Mapping[int, np.ndarray]) -> Mapping[int, np.ndarray]:
         self.pub.put(self.writer.stage(step, stage, own[self.i].tolist()))
         self.rounds += 1
-        return {j: self.agent.await_stage(j, step, stage) for j in self.union_in}
+        book = self.agent.book
+        if book is None:
+            return {j: self.agent.await_stage(j, step, stage) for j in self.union_in}
+        heard = {}
+        for j in self.union_in:  # open membership: only live edges, and a departure is no value
+            if book.live(self.i, j, step, stage):
+                value = self.agent.await_stage(j, step, stage)
+                if value is not None:
+                    heard[j] = value
+        return heard
 
 
 class _TelemetryBuffer:
     """Rows of (t, y, z, u, V, gamma(|v|)) waiting to be published as one batch."""
 
-    def __init__(self, dyn: LocalDynamics, writer: protocol.Writer, every: int, n_steps: int, h: float) -> None:
+    def __init__(self, dyn: LocalDynamics, writer: protocol.Writer, every: int, n_steps: int, h: float,
+                 first: int = 0) -> None:
         self.dyn = dyn
         self.h = h
         self.writer = writer
         self.every = every
         self.n_steps = n_steps
         self.with_v = dyn.controller != "output"
-        self._k0 = 0  # the step of the first row of the next batch
+        self._k0 = first  # the step of the first row of the next batch
         self._clear()
 
     def _clear(self) -> None:
@@ -729,8 +924,8 @@ class _TelemetryBuffer:
         self.V: list[float] = []
         self.gv: list[float] = []
 
-    def add(self, k: int, s: np.ndarray, v: np.ndarray) -> bytes | None:
-        """Add step k's row; return a packed batch when one is full (or k is the last step)."""
+    def add(self, k: int, s: np.ndarray, v: np.ndarray, final: bool = False) -> bytes | None:
+        """Add step k's row; return a packed batch when one is full (or k is this agent's last step)."""
         dyn = self.dyn
         self.t.append(k * self.h)
         self.y.extend(dyn.output(s).tolist())
@@ -739,7 +934,7 @@ class _TelemetryBuffer:
         if self.with_v:
             self.V.append(dyn.simulation_value(s))
             self.gv.append(dyn.gain_of(v))
-        if len(self.t) < self.every and k < self.n_steps:
+        if len(self.t) < self.every and k < self.n_steps and not final:
             return None
         payload = self.writer.telemetry(self._k0, self.t, self.y, self.z, self.u, self.V if self.with_v else None,
                                         self.gv if self.with_v else None)

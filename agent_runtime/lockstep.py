@@ -154,15 +154,18 @@ def run_lockstep(members: Sequence[Member], states: Mapping[int, np.ndarray], *,
     computes (default: all): it enters at ``first`` with its state from
     ``states`` and, if ``last < n_steps``, steps ``last`` and leaves.
     """
-    span = {m.id: (windows or {}).get(m.id, (0, n_steps)) for m in members}
-    start = min(first for first, _ in span.values())
-    stop = max(last for _, last in span.values())
+    spans = windows if windows is not None else {}
+
+    def span(i: int) -> tuple[int, int]:  # read at every step: an agent may decide to leave while it runs
+        return spans.get(i, (0, n_steps))
+
+    k = min(span(m.id)[0] for m in members)
     entry = dict(states)
     current: dict[int, np.ndarray] = {}
-    mode = switches[max(k for k in switches if k <= start)]
-    for k in range(start, stop + 1):
+    mode = switches[max(s for s in switches if s <= k)]
+    while k <= max(span(m.id)[1] for m in members):
         mode = switches.get(k, mode)
-        active = [m for m in members if span[m.id][0] <= k <= span[m.id][1]]
+        active = [m for m in members if span(m.id)[0] <= k <= span(m.id)[1]]
         for m in active:
             if m.id not in current:
                 current[m.id] = entry[m.id]
@@ -170,4 +173,5 @@ def run_lockstep(members: Sequence[Member], states: Mapping[int, np.ndarray], *,
             before_step(k, mode)
         current.update(step_once(active, {m.id: current[m.id] for m in active}, k, mode, h, exchange,
                                  last=k == n_steps, record=record, links=links, flows=flows))
+        k += 1
     return current

@@ -13,12 +13,13 @@ step boundaries.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from agent_runtime.control_law import LocalDynamics
 from agent_runtime.lockstep import InMemoryExchange, Member, run_lockstep
+from agent_runtime.membership import Plan, plan_from_scenario
 from agent_runtime.scenario import ScenarioSpec
 
 
@@ -39,6 +40,8 @@ class NetworkResult:
     v: np.ndarray
     modes: np.ndarray
     target: np.ndarray
+    #: each agent's state after its last step (a leaver's differs from its last recorded row)
+    final_states: Mapping[int, np.ndarray] = field(default_factory=dict)
 
     def error(self) -> np.ndarray:
         """e_i(t) = y_i(t) - Ave(y(0)) (or the weighted target)."""
@@ -57,19 +60,25 @@ def initial_state(spec: ScenarioSpec, agent_id: int, dynamics: LocalDynamics) ->
     return dynamics.initial_state(a.x0, a.xi0)
 
 
-def simulate(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics],
-             n_steps: int | None = None) -> NetworkResult:
-    """Step the whole network ``n_steps`` (default: the scenario's) RK4 steps, in this process."""
+def simulate(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], n_steps: int | None = None,
+             plan: Plan | None = None) -> NetworkResult:
+    """Step the whole network ``n_steps`` (default: the scenario's) RK4 steps, in this process.
+
+    With open membership (``on_departure = "continue"``) the agents' windows and edge
+    lives come from ``plan`` (default: the scenario's scheduled leaves and joins), the
+    flows are tracked and subtracted as every agent does (docs/membership.md); a
+    member's rows outside its window are NaN.
+    """
     n_steps = spec.n_steps if n_steps is None else n_steps
     ids = spec.ids
     index = {i: n for n, i in enumerate(ids)}
     members = [member(spec, i, dynamics[i]) for i in ids]
     m = dynamics[ids[0]].m
-    states = {i: np.empty((n_steps + 1, dynamics[i].size)) for i in ids}
-    y = np.empty((n_steps + 1, len(ids), m))
-    z = np.empty_like(y)
-    u = np.empty_like(y)
-    v = np.empty_like(y)
+    states = {i: np.full((n_steps + 1, dynamics[i].size), np.nan) for i in ids}
+    y = np.full((n_steps + 1, len(ids), m), np.nan)
+    z = np.full_like(y, np.nan)
+    u = np.full_like(y, np.nan)
+    v = np.full_like(y, np.nan)
     modes = np.empty(n_steps + 1, dtype=int)
 
     def record(k: int, mem: Member, s: np.ndarray, vi: np.ndarray) -> None:
@@ -83,8 +92,13 @@ def simulate(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics],
     def note_mode(k: int, mode: int) -> None:
         modes[k] = mode
 
-    run_lockstep(members, {i: initial_state(spec, i, dynamics[i]) for i in ids}, h=spec.h, n_steps=n_steps,
-                 switches=dict(spec.schedule.switch_steps(spec.h, n_steps + 1)), exchange=InMemoryExchange(),
-                 record=record, before_step=note_mode)
+    if plan is None and spec.open_membership:
+        plan = plan_from_scenario(spec)
+    extra = {}
+    if plan is not None:
+        extra = {"links": plan.links(), "flows": {}, "windows": plan.windows}
+    last = run_lockstep(members, {i: initial_state(spec, i, dynamics[i]) for i in ids}, h=spec.h, n_steps=n_steps,
+                        switches=dict(spec.schedule.switch_steps(spec.h, n_steps + 1)), exchange=InMemoryExchange(),
+                        record=record, before_step=note_mode, **extra)
     return NetworkResult(t=np.arange(n_steps + 1) * spec.h, ids=ids, states=states, y=y, z=z, u=u, v=v,
-                         modes=modes, target=spec.target())
+                         modes=modes, target=spec.target(), final_states=last)

@@ -106,6 +106,8 @@ class FaultKind(enum.StrEnum):
     FLOOD = "flood"  # so much junk on a key that real messages could not get through
     STOPPED = "stopped"  # SIGTERM / SIGINT
     TRANSPORT = "transport"  # the Zenoh session could not open or broke
+    LEFT = "left"  # open membership: the agent left at a step it announced (abort message: that step)
+    DROPPED = "dropped"  # open membership: its neighbours dropped it (it went silent)
 
 
 #: FaultKind <-> its one-byte code in an abort message
@@ -114,6 +116,9 @@ FAULT_OF_CODE: dict[int, FaultKind] = {n: kind for kind, n in FAULT_CODES.items(
 
 STAGE_MAGIC = b"CZ"
 STAGE_TYPE, ABORT_TYPE = 1, 2
+#: open membership (docs/membership.md): the same header, then the target agent (i64)
+MEMBER_TYPES = {3: "drop", 4: "join", 5: "offer", 6: "answer"}
+MEMBER_CODES = {kind: code for code, kind in MEMBER_TYPES.items()}
 #: magic, version, type, run hash, digest, sender, incarnation, sequence, step, stage (or fault code), m
 STAGE_HEADER = struct.Struct("<2sBB8s8sIQQqBB")
 STAGE_HEADER_SIZE = STAGE_HEADER.size
@@ -141,6 +146,7 @@ class AgentStatus(enum.StrEnum):
     STARTING = "starting"
     RUNNING = "running"
     DONE = "done"
+    LEFT = "left"  # open membership: it left the run as planned (its numbers up to then are good)
     FAULT = "fault"
     STOPPED = "stopped"
     INVALID = "invalid"  # the scenario or the design was refused before the start
@@ -221,6 +227,21 @@ class AbortMessage:
 
 
 @dataclass(frozen=True, slots=True)
+class MemberMessage:
+    """Open membership on ``z/<i>``: ``drop`` (i dropped ``target`` at (step, stage)), ``join`` (i wants
+    in), ``offer`` (i offers ``target`` an edge from ``step``), ``answer`` (i accepts, stage = 1, or
+    declines, stage = 0, ``target``'s offer of ``step``)."""
+
+    sender: int
+    incarnation: int
+    seq: int
+    kind: str
+    step: int
+    stage: int
+    target: int
+
+
+@dataclass(frozen=True, slots=True)
 class TelemetryBatch:
     sender: int
     incarnation: int
@@ -290,6 +311,14 @@ class Writer:
         return self._stage_head.pack(STAGE_MAGIC, SCHEMA_VERSION, ABORT_TYPE, self._run_hash, self._digest,
                                      self.origin.sender, self.origin.incarnation, seq, step, FAULT_CODES[fault],
                                      0) + _CULPRIT.pack(-1 if culprit is None else culprit)
+
+    def member(self, kind: str, step: int, target: int, stage: int = 0) -> bytes:
+        """An open-membership message (``MemberMessage``)."""
+        seq = self.seq
+        self.seq += 1
+        return self._stage_head.pack(STAGE_MAGIC, SCHEMA_VERSION, MEMBER_CODES[kind], self._run_hash, self._digest,
+                                     self.origin.sender, self.origin.incarnation, seq, step, stage,
+                                     0) + _CULPRIT.pack(target)
 
     def telemetry(self, k0: int, t: list[float], y: list[float], z: list[float], u: list[float],
                   V: list[float] | None, gv: list[float] | None) -> bytes:
@@ -391,7 +420,8 @@ def _header(msg: Mapping[str, Any], env: Envelope, key_sender: int, typ: str | t
     return _int(msg, "inc", 0), _int(msg, "seq", 0)
 
 
-def decode_z(payload: bytes, env: Envelope, *, key_sender: int, m: int) -> StageMessage | AbortMessage:
+def decode_z(payload: bytes, env: Envelope, *, key_sender: int,
+             m: int) -> StageMessage | AbortMessage | MemberMessage:
     """A message from the subscription on ``z/<key_sender>``: a stage value, a hello, or an abort.
 
     This runs four times per step per neighbour: the common case is one
@@ -409,7 +439,8 @@ def decode_z(payload: bytes, env: Envelope, *, key_sender: int, m: int) -> Stage
     return _explain_z(payload, env, key_sender, m)
 
 
-def _explain_z(payload: bytes, env: Envelope, key_sender: int, m: int) -> StageMessage | AbortMessage:
+def _explain_z(payload: bytes, env: Envelope, key_sender: int,
+               m: int) -> StageMessage | AbortMessage | MemberMessage:
     """Decode a message that missed the fast path: an abort, or the ``WireError`` that says what is wrong."""
     if len(payload) > MAX_STAGE_BYTES:
         raise _fail(Reject.TOO_LARGE, f"{len(payload)} bytes, at most {MAX_STAGE_BYTES} expected")
@@ -433,6 +464,13 @@ def _explain_z(payload: bytes, env: Envelope, key_sender: int, m: int) -> StageM
         if not -1 <= culprit <= MAX_ID:
             raise _fail(Reject.OUT_OF_RANGE, f"culprit {culprit}")
         return AbortMessage(key_sender, inc, seq, k, FAULT_OF_CODE[s], None if culprit < 0 else culprit)
+    if typ in MEMBER_TYPES:
+        if len(payload) != STAGE_HEADER_SIZE + _CULPRIT.size or not 0 <= s < 4:
+            raise _fail(Reject.FIELD, f"a {MEMBER_TYPES[typ]} message of {len(payload)} bytes, stage {s}")
+        (target,) = _CULPRIT.unpack_from(payload, STAGE_HEADER_SIZE)
+        if not 0 <= target <= MAX_ID or k < HELLO_STEP:
+            raise _fail(Reject.OUT_OF_RANGE, f"a {MEMBER_TYPES[typ]} message for agent {target} at step {k}")
+        return MemberMessage(key_sender, inc, seq, MEMBER_TYPES[typ], k, s, target)
     if typ != STAGE_TYPE:
         raise _fail(Reject.TYPE, f"{typ} on this key, expected {STAGE_TYPE} (stage) or {ABORT_TYPE} (abort)")
     if k < HELLO_STEP or not 0 <= s < 4:
@@ -554,6 +592,8 @@ class AgentResult:
     rss_mb: float | None = None
     cpu_seconds: float | None = None  # user + sys of this process while stepping
     rounds: int = 0  # exchange rounds done (4 per step)
+    #: open membership: {"first", "last": steps computed, "edges": EdgeBook.records(), "flows": {j: [...]}}
+    membership: dict | None = None
 
     def write(self, path: str | Path | None) -> None:
         if path:

@@ -34,6 +34,7 @@ from agent_runtime.errors import ConsensusError, ScenarioError
 from agent_runtime.options import DesignOptions, GainSpec
 from agent_runtime.plant import Plant, check_assumptions, make_plant
 from agent_runtime.scenario_schema import (
+    DEPARTURE_POLICIES,
     AGENT,
     DEFAULTS,
     GAIN,
@@ -87,6 +88,8 @@ class AgentSpec:
     options: DesignOptions
     x0: np.ndarray
     xi0: np.ndarray
+    leave_at: float | None = None  # open membership: the time this agent leaves (docs/membership.md)
+    join_at: float | None = None  # open membership: the time this agent joins, with z = y(join_at)
 
     @property
     def controller(self) -> str:
@@ -113,6 +116,19 @@ class ScenarioSpec:
     schedule_report: tuple[str, ...] = field(default=())
     #: the tables it was built from (after overrides): what ``save_scenario`` writes back
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    #: "stop" (a departure stops the run) or "continue" (the survivors re-average: docs/membership.md)
+    on_departure: str = "stop"
+
+    @property
+    def open_membership(self) -> bool:
+        return self.on_departure == "continue"
+
+    def window(self, agent_id: int) -> tuple[int, int]:
+        """The steps (first, last) agent ``agent_id`` computes by the scenario: its join and leave."""
+        a = self.agent(agent_id)
+        first = 0 if a.join_at is None else round(a.join_at / self.h)  # past the horizon: it never joins
+        last = self.n_steps if a.leave_at is None else min(self.n_steps, round(a.leave_at / self.h) - 1)
+        return first, last
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -462,7 +478,11 @@ def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> tuple[list[Agent
         xi0 = _vector(p, where + ".xi0", a.get("xi0", [0.0] * plant.n), plant.n)
         if x0 is None or xi0 is None:
             continue
-        specs.append(AgentSpec(id=aid, name=name, plant=plant, options=options, x0=x0, xi0=xi0))
+        leave_at = _number(p, a, "leave_at", None, AGENT["leave_at"], where=where + ".")
+        join_at = _number(p, a, "join_at", None, AGENT["join_at"], where=where + ".")
+        specs.append(AgentSpec(id=aid, name=name, plant=plant, options=options, x0=x0, xi0=xi0,
+                               leave_at=None if leave_at is None else float(leave_at),
+                               join_at=None if join_at is None else float(join_at)))
     return specs, declared
 
 
@@ -735,6 +755,11 @@ def scenario_from_dict(raw: Mapping[str, Any], *, source: str = "<scenario>") ->
         by_id = dict(zip(sorted(ids), weights)) if weights and len(weights) == len(ids) else {}
         schedule, report = _topology(p, raw, sorted(ids), h, allow_unbalanced,
                                      {i: by_id.get(i, 1.0) for i in ids})
+    on_departure = raw.get("on_departure", "stop")
+    if on_departure not in DEPARTURE_POLICIES:
+        p.add("on_departure", f"expected one of {list(DEPARTURE_POLICIES)}, found {on_departure!r}")
+        on_departure = "stop"
+    _membership_problems(p, agents, schedule, on_departure, h, t_final)
     if p.items:
         raise ScenarioError(p.items, header=f"{source}: {len(p.items)} problem(s) in the scenario")
     agents.sort(key=lambda a: a.id)
@@ -743,4 +768,38 @@ def scenario_from_dict(raw: Mapping[str, Any], *, source: str = "<scenario>") ->
         t_final=float(t_final), n_steps=n_steps, seed=int(seed), agents=tuple(agents),
         schedule=schedule, weights=weights, allow_unbalanced=allow_unbalanced,
         telemetry_every=int(every), digest=digest_of(raw), schedule_report=report, raw=copy.deepcopy(dict(raw)),
+        on_departure=on_departure,
     )
+
+
+def _membership_problems(p: _Problems, agents: Sequence[AgentSpec], schedule: Schedule | None, policy: str,
+                         h: float | None, t_final: float | None) -> None:
+    """Open membership is valid only where its bookkeeping is exact (docs/membership.md)."""
+    timed = [(a, key, getattr(a, key)) for a in agents for key in ("leave_at", "join_at")
+             if getattr(a, key) is not None]
+    if policy != "continue":
+        for a, key, _ in timed:
+            p.add(f"agents ({a.name}).{key}", 'needs on_departure = "continue" (with "stop" a departure stops '
+                  "the run)")
+        return
+    if schedule is not None:
+        for n in sorted(set(schedule.used_modes)):
+            g = schedule.modes[n]
+            weight = {(e.src, e.dst): e.weight for e in g.edges}
+            one_way = sorted((j, i) for (j, i), a in weight.items() if weight.get((i, j)) != a)
+            if one_way:
+                p.add("on_departure", f'"continue" needs undirected graphs (a_ij = a_ji): graph '
+                      f"{g.name or n} has one-way or unequal edges {one_way[:6]}; after a departure the "
+                      "flow bookkeeping needs f_ij = -f_ji, and a digraph left unbalanced would not reach "
+                      "the survivors' average")
+    if not h or not t_final:
+        return
+    for a, key, t in timed:
+        ratio = t / h
+        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+            p.add(f"agents ({a.name}).{key}", f"must be a whole number of steps h = {h}; {key} / h = {ratio}")
+        elif not t > 0:
+            p.add(f"agents ({a.name}).{key}", f"must be after the start, found {t}")
+    for a in agents:
+        if a.leave_at is not None and a.join_at is not None and a.join_at >= a.leave_at:
+            p.add(f"agents ({a.name})", f"join_at = {a.join_at} must come before leave_at = {a.leave_at}")

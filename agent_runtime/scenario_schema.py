@@ -53,6 +53,7 @@ GAIN_METHODS = ("lqr", "place", "given")
 SCHEDULE_KINDS = ("fixed", "periodic", "times")
 PRESETS = ("path", "ring", "directed_ring", "complete", "star", "random_balanced")
 GRAPH_FORMS = ("edges", "undirected", "preset")
+DEPARTURE_POLICIES = ("stop", "continue")
 
 #: the keys of a gain table that each method uses (``method`` itself aside)
 METHOD_KEYS: Mapping[str, tuple[str, ...]] = {"lqr": ("q", "r"), "place": ("poles",), "given": ("value",)}
@@ -138,6 +139,9 @@ TOP = Table("scenario", "the top level", "A scenario: agents, graphs and how the
         "ctr:state, ctr:output or thm:static-output (default \"state\")."),
     Key("telemetry_every", _integer(1, MAX_INT), "Steps per telemetry message (default 50)."),
     Key("allow_unbalanced", BOOLEAN, "Accept a fixed unbalanced strongly connected digraph (default false)."),
+    Key("on_departure", {"enum": list(DEPARTURE_POLICIES)}, "What a departed agent does to the run: \"stop\" "
+        "it (default) or \"continue\" among the survivors, who re-average (undirected graphs only; "
+        "docs/membership.md)."),
     Key("weights", {"type": "array", "minItems": 1, "items": POSITIVE},
         "rem:weighted: one weight per agent, in increasing agent id."),
     Key("defaults", _ref("defaults"), "The gain tables of agents that give none."),
@@ -174,6 +178,10 @@ AGENT = Table("agent", "an [[agents]] table", "One agent: x' = A x + B u, y = C 
     Key("R", MATRIX, "m x m free gain of lem:ab:integrator; default: the R minimising ||P (B R - X)||."),
     Key("static_lambda", {"type": "number", "exclusiveMinimum": 1, "maximum": MAX_ABS},
         "lambda_hat > 1 of thm:static-output (default 2)."),
+    Key("leave_at", POSITIVE, "on_departure = \"continue\": the agent leaves the run at this time (a "
+        "multiple of h; at or after t_final: never)."),
+    Key("join_at", POSITIVE, "on_departure = \"continue\": the agent joins the run at this time (a "
+        "multiple of h; at or after t_final: never), with z = y(join_at)."),
 ))
 
 TOPOLOGY = Table("topology", "[topology]", "The graphs and how they switch (ctr:abs, rem:switch).", (

@@ -16,7 +16,7 @@ PACKAGES = ("agent_runtime", "topology", "viewer")
 
 CORE = {"errors", "options", "plant", "design", "control_law", "rk4", "lockstep", "network", "scenario", "budget",
         "fast_reference",
-        "invariant", "designs", "scenario_schema"}
+        "invariant", "designs", "scenario_schema", "membership"}
 CONTRACT = {"protocol", "keys", "run_options", "zenoh_session", "inbox", "ports", "security", "design_cache"}
 RUNTIME = {"agent", "design_worker", "launch", "cli", "api"}
 

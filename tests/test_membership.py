@@ -1,0 +1,99 @@
+"""Open membership, pure: the survivors' flow bookkeeping, checked against quantities computed here."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agent_runtime import lockstep, network
+from agent_runtime.designs import dynamics_of
+from agent_runtime.errors import ScenarioError
+from agent_runtime.membership import EdgeBook, plan_from_scenario
+from agent_runtime.scenario import load_scenario, scenario_from_dict
+from tests.procs import SCENARIOS
+
+MEMBERSHIP = SCENARIOS / "membership.toml"
+
+
+def y0_of(spec, i):
+    a = spec.agent(i)
+    return float((np.asarray(a.plant.C) @ np.asarray(a.x0))[0])
+
+
+def test_survivors_reach_the_average_of_their_own_entry_values_per_component():
+    spec = load_scenario(MEMBERSHIP)
+    res = network.simulate(spec, dynamics_of(spec))
+    # computed here: 6 enters at t = 4 with its own output (its plant started at x0 then), 3 leaves at 12
+    left = np.mean([y0_of(spec, 1), y0_of(spec, 2)])
+    right = np.mean([y0_of(spec, 4), y0_of(spec, 5), y0_of(spec, 6)])
+    final = res.y[-1, :, 0]
+    for i, target in ((1, left), (2, left), (4, right), (5, right), (6, right)):
+        assert abs(final[spec.ids.index(i)] - target) < 1e-6, (i, final, left, right)
+    assert np.isnan(final[spec.ids.index(3)]), "agent 3 is gone at the end"
+    assert np.isnan(res.y[: 400, spec.ids.index(6), 0]).all() and not np.isnan(res.y[400, spec.ids.index(6), 0])
+
+
+def test_the_survivors_sum_equals_their_entry_values_after_every_change():
+    spec = load_scenario(MEMBERSHIP)
+    res = network.simulate(spec, dynamics_of(spec))
+    z = res.z[:, :, 0]
+    k_join, k_leave = 400, 1200
+    members_before = [1, 2, 3, 4, 5]
+    idx = [spec.ids.index(i) for i in members_before]
+    assert abs(z[k_join - 1, idx].sum() - sum(y0_of(spec, i) for i in members_before)) < 1e-12
+    all_six = [spec.ids.index(i) for i in spec.ids]
+    assert abs(z[k_leave - 1, all_six].sum() - sum(y0_of(spec, i) for i in spec.ids)) < 1e-12
+    for part in ([1, 2], [4, 5, 6]):
+        cols = [spec.ids.index(i) for i in part]
+        drift = np.abs(z[k_leave + 1:, cols].sum(axis=1) - sum(y0_of(spec, i) for i in part)).max()
+        assert drift < 1e-12, (part, drift)
+
+
+def test_flows_are_exact_negatives_on_both_ends_of_an_edge():
+    spec = load_scenario(MEMBERSHIP, t_final=10.0)
+    dyn = dynamics_of(spec)
+    plan = plan_from_scenario(spec)
+    flows: dict = {}
+    members = [network.member(spec, i, dyn[i]) for i in spec.ids]
+    lockstep.run_lockstep(members, {i: network.initial_state(spec, i, dyn[i]) for i in spec.ids}, h=spec.h,
+                          n_steps=spec.n_steps, switches={0: 0}, exchange=lockstep.InMemoryExchange(),
+                          links=plan.links(), flows=flows, windows=plan.windows)
+    pairs = [(i, j) for i in flows for j in flows[i]]
+    assert pairs, flows
+    for i, j in pairs:
+        assert flows[j][i] == -flows[i][j], (i, j)  # bit for bit
+        assert flows[i][j] != 0.0
+
+
+def test_an_edge_book_lives_and_ends_by_stage():
+    book = EdgeBook(1)
+    book.start(2, 0)
+    assert book.live(1, 2, 5, 3)
+    book.end(2, 7, 2)
+    assert book.live(1, 2, 7, 1) and not book.live(1, 2, 7, 2) and not book.live(1, 2, 8, 0)
+    assert book.ended(1, 7) == [2] and book.ended(1, 6) == []
+    book.start(2, 20)
+    assert book.live(1, 2, 20, 0) and not book.live(1, 2, 19, 3)
+    back = EdgeBook.from_records(1, book.records())
+    assert back.records() == book.records()
+
+
+def test_continue_is_refused_on_directed_graphs_and_timed_changes_need_it():
+    raw = {"h": 0.01, "t_final": 2.0, "on_departure": "continue",
+           "agents": [{"id": i, "A": [[-1.0]], "B": [[1.0]], "C": [[1.0]], "x0": [float(i)]} for i in (1, 2, 3)],
+           "topology": {"graphs": {"ring": {"preset": "directed_ring"}}}}
+    with pytest.raises(ScenarioError) as info:
+        scenario_from_dict(raw)
+    assert '"continue" needs undirected graphs' in str(info.value) and "one-way" in str(info.value)
+    raw["on_departure"] = "stop"
+    raw["topology"] = {"graphs": {"p": {"undirected": [[1, 2], [2, 3]]}}}
+    raw["agents"][1]["leave_at"] = 1.0
+    with pytest.raises(ScenarioError, match='needs on_departure = "continue"'):
+        scenario_from_dict(raw)
+    raw["on_departure"] = "continue"
+    raw["agents"][1]["leave_at"] = 1.005
+    with pytest.raises(ScenarioError, match="whole number of steps"):
+        scenario_from_dict(raw)
+    raw["agents"][1]["leave_at"] = 1.0
+    raw["agents"][1]["join_at"] = 1.5
+    with pytest.raises(ScenarioError, match="must come before leave_at"):
+        scenario_from_dict(raw)
