@@ -323,6 +323,7 @@ class Agent:
         self._leave_requested = False
         self._leave_signalled = False
         self._run_in_progress = False  # seen at the barrier: the others already step (this one joins)
+        self._run_step = 0  # the latest step seen from a neighbour while at the barrier
         self.joined_late = False
 
     def _t(self, step: int) -> float:
@@ -467,7 +468,7 @@ class Agent:
         elif kind == "token":
             _, tok, appeared = item
             meaning = self.presence.update(tok, appeared)
-            if meaning == "gone":
+            if meaning == "gone" and (self.book is None or self.book.is_open(tok.agent)):
                 self._gone_at.setdefault(tok.agent, time.monotonic())
             elif meaning == "foreign":
                 text = (f"agent {self.i}: agent {tok.agent} announces scenario digest {tok.digest} in run "
@@ -493,11 +494,15 @@ class Agent:
     # --- open membership ------------------------------------------------------------------------
     def _expects(self, j: int, msg: StageMessage) -> bool:
         """Is a stage message of j one this agent can use now (or soon)? Others are ignored, not counted."""
-        if msg.is_hello:
-            return True
-        if self.phase == "barrier" and msg.step > self.slots.window:
-            self._run_in_progress = True  # the others already step: this agent must join
-            return False
+        if msg.is_hello:  # only the barrier needs hellos; a restarted neighbour's must not conflict
+            return self.phase == "barrier"
+        if self.phase in ("barrier", "waiting"):
+            self._run_step = max(self._run_step, msg.step)
+            if self.phase == "barrier" and msg.step > self.slots.window:
+                self._run_in_progress = True  # the others already step: this agent must join
+                return False
+            if self.phase == "waiting" and msg.step < self.window[0] - self.slots.window:
+                return False
         return self.book.is_open(j) and msg.step >= self.step - self.slots.window
 
     def _depart(self, j: int, step: int, stage: int, why: str) -> None:
@@ -540,6 +545,22 @@ class Agent:
             self._answers[(j, msg.step)] = msg.stage == 1
             self.slots.renew(j, msg.incarnation)
 
+    def _wait_for_the_run(self, first: int) -> None:
+        """A scheduled joiner: start only when the neighbours are near its first step (its values must not be
+        so far ahead that they would be refused); give up if the run makes no progress for a stage timeout."""
+        self.phase = "waiting"
+        self._run_step = max(self._run_step, 0)
+        progress_at, seen = time.monotonic(), self._run_step
+        while self._run_step < first - self.slots.window // 2:
+            self._wait_any(0.05)
+            if self._run_step > seen:
+                progress_at, seen = time.monotonic(), self._run_step
+            elif time.monotonic() - progress_at > self.opts.stage_timeout + self.opts.barrier_timeout:
+                raise AgentFault(f"agent {self.i}: waiting to join at step {first}, the run made no progress "
+                                 f"for {self.opts.stage_timeout + self.opts.barrier_timeout:g} s (last step seen "
+                                 f"{self._run_step})", FaultKind.SILENT)
+        self.step = first
+
     def _settle_offers(self, k: int) -> None:
         """At the step this agent offered a joiner, wait for its answer: the edge starts on both ends, or not."""
         for joiner, start in list(self._offers.items()):
@@ -568,7 +589,13 @@ class Agent:
     def join(self) -> None:
         """Join a run in progress: ask the neighbours, take the first offered step, start there."""
         self.joined_late = True
+        scheduled = self.window[0]
+        if scheduled > self._run_step + OFFER_AHEAD:  # a scheduled joiner in time: it enters as planned
+            self.step = scheduled
+            log.info("agent %d: joining at its scheduled step %d", self.i, scheduled)
+            return
         self.window[0] = None
+        self.book.lives.clear()  # its scheduled edges are gone by now: each one starts where it is offered
         deadline = time.monotonic() + self.opts.barrier_timeout
         log.info("agent %d: the run is in progress: asking its neighbours %s to join", self.i, list(self.union_in))
         while self.window[0] is None:
@@ -655,8 +682,9 @@ class Agent:
         deadline = time.monotonic() + self.opts.barrier_timeout
         next_refresh = time.monotonic() + REFRESH_PERIOD
         want_monitor = self.opts.monitor and self.opts.telemetry
-        need = set(self.spec.ids)
-        in_set = set(self.union_in)
+        # with open membership the run starts without its scheduled joiners: they enter at their step
+        need = {i for i in self.spec.ids if not self.open_membership or self.spec.window(i)[0] == 0}
+        in_set = {j for j in self.union_in if j in need}
         while True:
             self.z_pub.put(self.z_writer.hello())
             if want_monitor:
@@ -806,7 +834,7 @@ class Agent:
                 if self._offers:
                     self._settle_offers(k)
             if opts.realtime:
-                delay = t_start + k * spec.h / opts.realtime - time.monotonic()
+                delay = t_start + (k - first) * spec.h / opts.realtime - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
             if k == first + 1:
@@ -821,6 +849,8 @@ class Agent:
         extra = {}
         if self.open_membership:
             extra = {"links": self.book, "flows": self.flows, "windows": {self.i: self.window}}
+            if first > 0 and not self.joined_late:
+                self._wait_for_the_run(first)
         self.phase = "stepping"
         final = run_lockstep([self.member], {self.i: initial_state(spec, self.i, dyn)}, h=spec.h,
                              n_steps=spec.n_steps, switches=self.switches, exchange=exchange, record=record,

@@ -46,8 +46,8 @@ class RunBudget:
     every agent's state trajectory, y, z, u, v, the mode per step) plus the two
     arrays of y's size that ``consensus simulate`` derives from them at once
     (``|y - target|`` and the weighted sum of z).  ``monitor_bytes``: what the
-    monitor's ``TelemetryLedger`` holds (y, z and u of every agent, one flag per
-    row and agent).
+    monitor's ``TelemetryLedger`` holds (y, z and u of every agent, V and
+    gamma(|v|) per agent, one flag per row and agent).
     """
 
     n_steps: int
@@ -75,7 +75,7 @@ def run_budget(spec: ScenarioSpec) -> RunBudget:
     state = sum(a.plant.n * (2 if a.controller == "output" else 1) + a.plant.m for a in spec.agents)
     per_y = rows * n_agents * m * _FLOAT
     simulate = rows * (_FLOAT + state * _FLOAT + _INT) + 4 * per_y + 2 * per_y
-    monitor = 3 * per_y + rows * n_agents * _BOOL
+    monitor = 3 * per_y + 2 * rows * n_agents * _FLOAT + rows * n_agents * _BOOL
     return RunBudget(n_steps=spec.n_steps, n_agents=n_agents, m=m, simulate_bytes=simulate,
                      monitor_bytes=monitor)
 

@@ -398,6 +398,31 @@ def cmd_secure_init(args) -> int:
     return 0
 
 
+def cmd_leave(args) -> int:
+    """SIGTERM to one agent of a run `consensus run` started: with open membership it announces its last step."""
+    import json
+    import signal
+
+    from agent_runtime.launch import AGENTS_FILE
+
+    run_id = _run_id(args, "")
+    path = Path(args.runs_dir) / run_id / AGENTS_FILE
+    try:
+        pids = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise ConsensusError(f"{path}: no agents file: is {run_id!r} a run of `consensus run` in {args.runs_dir}?") from None
+    pid = pids.get(str(args.id))
+    if pid is None:
+        raise ConsensusError(f"run {run_id!r} has no agent {args.id}; its agents are {sorted(map(int, pids))}")
+    try:
+        os.kill(int(pid), signal.SIGTERM)
+    except ProcessLookupError:
+        raise ConsensusError(f"agent {args.id} of run {run_id!r} (pid {pid}) is not running") from None
+    print(f"asked agent {args.id} of run {run_id!r} to leave (SIGTERM to pid {pid}); with on_departure = "
+          '"continue" it announces its last step and the others go on without it')
+    return 0
+
+
 def cmd_export(args) -> int:
     from viewer.readback import export
 
@@ -529,6 +554,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_arguments(p, ["secure"])
     add_zenoh_arguments(p, default_mode="router")
     p.set_defaults(func=cmd_router)
+
+    p = command("leave", help="one agent of a running `consensus run` leaves (open membership)",
+                description="Send SIGTERM to agent ID of a run started by `consensus run`. With on_departure = "
+                            "\"continue\" the agent announces its last step, its neighbours subtract its flow and "
+                            "the run goes on among the survivors (docs/membership.md); with \"stop\" the run stops. "
+                            "An agent started by hand leaves the same way on Ctrl-C or SIGTERM.")
+    p.add_argument("run_id", metavar="RUN_ID", help="the run's id (its folder under --runs-dir)")
+    p.add_argument("--id", type=int, required=True, help="the agent that leaves")
+    p.add_argument("--runs-dir", default="runs", help="where `consensus run` put the run (default: runs/)")
+    p.set_defaults(func=cmd_leave)
 
     p = command("secure", help="certificates and configs for a secure run across machines")
     secure = p.add_subparsers(dest="secure_command", required=True, metavar="ACTION")

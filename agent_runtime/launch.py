@@ -19,6 +19,7 @@ SIGTERM, then SIGKILL, on Ctrl-C: no orphan survives.
 """
 from __future__ import annotations
 
+import json
 import logging
 import secrets
 import signal
@@ -41,7 +42,8 @@ from agent_runtime.zenoh_session import open_session
 
 log = logging.getLogger("consensus.run")
 
-SUMMARY_FILE = "summary.txt"  # the summary as printed, kept in the run's folder
+SUMMARY_FILE = "summary.txt"
+AGENTS_FILE = "agents.json"  # agent id -> pid, for `consensus leave`  # the summary as printed, kept in the run's folder
 DESIGNS_DIR = "designs"  # the agents' shared designs, in the run's folder (unless --design-cache names one)
 MONITOR_GRACE = 30.0  # s the monitor may take to close its recording after the agents left
 MONITOR_READY_TIMEOUT = 90.0  # s the monitor may take to attach its live viewers (a spawned viewer starts slowly)
@@ -238,6 +240,8 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
             cmd = agent_argv(child_run, a.id, result=str(opts.out_dir / f"agent-{a.id}.json"))
             procs[f"agent {a.id}"] = spawn(cmd + list(opts.extra_agent_args.get(a.id, ())),
                                            opts.out_dir / f"agent-{a.id}.log")
+        (opts.out_dir / AGENTS_FILE).write_text(json.dumps({str(a.id): procs[f"agent {a.id}"].pid
+                                                            for a in spec.agents}))
         security = "plain TCP (--insecure: no authentication)" if bundle is None else "mutual TLS + access control"
         print(f"run {run.run_id}: {len(spec.agents)} agent processes + "
               f"{'monitor' if 'monitor' in procs else 'no monitor'}, {spec.n_steps} RK4 steps of h = {spec.h:g} "
@@ -339,17 +343,29 @@ def summary(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> tuple[str, 
     results = {a.id: _read_result(opts.out_dir / f"agent-{a.id}.json") for a in spec.agents}
     target = spec.target()
     q = spec.consensus_weights()
+    targets = _component_targets(spec, results) if spec.open_membership else {}
     lines = [f"run {run.run_id} ({spec.name}, {len(spec.agents)} agents, "
              f"{run.controller or 'scenario'} controllers) finished in {wall:.1f} s"]
     lines.append(f"  target {spec.target_label} = {np.array2string(target, precision=6)}")
     failures: list[str] = []
     worst = 0.0
-    done = {}
+    done: dict[int, AgentResult] = {}
+    departed: dict[int, AgentResult] = {}
     for a in spec.agents:
         r = results[a.id]
         agent_log = opts.out_dir / f"agent-{a.id}.log"
         if isinstance(r, str):
+            if spec.open_membership:
+                lines.append(f"  agent {a.id:>3}: left the run without a result (killed?): {r}")
+                continue
             failures.append(f"agent {a.id}: {r} (see {agent_log})")
+            continue
+        if spec.open_membership and r.status != AgentStatus.DONE:
+            departed[a.id] = r  # open membership: a departure is the run going on without it, not a failure
+            if r.status == AgentStatus.LEFT:
+                done[a.id] = r
+            lines.append(f"  agent {a.id:>3}: {r.status} at step {r.step} (t = {r.t:g})"
+                         + (f": {r.error}" if r.error else ""))
             continue
         if r.status != AgentStatus.DONE:
             failures.append(f"agent {a.id}: {r.status}: {r.error or 'no error text'}\n      log: {agent_log}\n      "
@@ -357,7 +373,7 @@ def summary(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> tuple[str, 
             continue
         done[a.id] = r
         y = np.array(r.final_y)
-        err = float(np.abs(y - target).max())
+        err = float(np.abs(y - targets.get(a.id, target)).max())
         worst = max(worst, err)
         rej = sum(r.rejected.values())
         lines.append(f"  agent {a.id:>3}: y(T) = {np.array2string(y, precision=6):<16} |e| = {err:.2e}  "
@@ -368,7 +384,9 @@ def summary(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> tuple[str, 
         if rej:
             failures.append(f"agent {a.id} rejected {rej} messages ({_reasons(r.rejected)}): a spoofing attempt, "
                             "a second process with a run's id, or a misconfigured process on this run id")
-    if len(done) == len(spec.agents):
+    if spec.open_membership:
+        _membership_lines(spec, results, targets, lines, failures)
+    elif len(done) == len(spec.agents):
         z_final = np.array([done[i].final_z for i in spec.ids])
         drift = float(invariant.drift(q, z_final, spec.initial_outputs()))
         tol = invariant.drift_tolerance(q, spec.initial_outputs())
@@ -378,8 +396,8 @@ def summary(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> tuple[str, 
                             "that round-off explains: the numbers are wrong")
     if run.monitor and run.telemetry:
         lines.append("  " + _recording_line(opts, failures))
-    if opts.check_reference and len(done) == len(spec.agents):
-        line, same = _reference_check(spec, done)
+    if opts.check_reference and (len(done) == len(spec.agents) or (spec.open_membership and done)):
+        line, same = _reference_check(spec, done, results)
         lines.append("  " + line)
         if not same:
             failures.append("the final states differ from the in-process reference (same RK4, same arithmetic)")
@@ -410,15 +428,77 @@ def _recording_line(opts: LaunchOptions, failures: list[str]) -> str:
         failures.append(f"the monitor rejected {sum(mon.rejected.values())} messages ({_reasons(mon.rejected)})")
     if mon.viewer_error:
         failures.append(f"viewer: {mon.viewer_error}")
-    return f"recording {where}: {state}, rows per agent {mon.rows}"
+    changes = "".join(f"\n  membership: {change}" for change in mon.membership)
+    return f"recording {where}: {state}, rows per agent {mon.rows}{changes}"
 
 
-def _reference_check(spec: ScenarioSpec, results: dict[int, AgentResult]) -> tuple[str, bool]:
-    """Compare the final states with the in-process reference (same kernel, in one process)."""
+def _records(results: dict[int, AgentResult | str]) -> dict[int, dict | None]:
+    return {i: (r.membership if isinstance(r, AgentResult) else None) for i, r in results.items()}
+
+
+def _component_targets(spec: ScenarioSpec, results: dict[int, AgentResult | str]) -> dict[int, np.ndarray]:
+    """Open membership: each survivor's target, the weighted average of its final component's entry values."""
+    from agent_runtime.membership import plan_from_records
+
+    plan = plan_from_records(spec, _records(results))
+    members = set(plan.members_at(spec.n_steps))
+    union = spec.schedule.union()
+    out: dict[int, np.ndarray] = {}
+    for i in sorted(members):
+        if i in out:
+            continue
+        comp, todo = {i}, [i]
+        while todo:
+            a = todo.pop()
+            for b, _ in union.in_neighbours(a):
+                if b in members and b not in comp:
+                    comp.add(b)
+                    todo.append(b)
+        idx = [spec.ids.index(j) for j in sorted(comp)]
+        value = invariant.target(spec.consensus_weights()[idx], spec.initial_outputs()[idx])
+        out.update({j: value for j in comp})
+    return out
+
+
+def _membership_lines(spec: ScenarioSpec, results, targets: dict[int, np.ndarray], lines: list[str],
+                      failures: list[str]) -> None:
+    """Open membership: each final component, the average it reached, the drift of its sum."""
+    q = spec.consensus_weights()
+    comps: dict[tuple, list[int]] = {}
+    for i, value in targets.items():
+        comps.setdefault(tuple(value.tolist()), []).append(i)
+    for value, comp in sorted(comps.items(), key=lambda kv: min(kv[1])):
+        finished = [i for i in comp if isinstance(results[i], AgentResult) and results[i].status == AgentStatus.DONE]
+        if len(finished) != len(comp):
+            failures.append(f"component {sorted(comp)}: agents {sorted(set(comp) - set(finished))} did not finish")
+            continue
+        idx = [spec.ids.index(i) for i in comp]
+        z = np.array([results[i].final_z for i in comp])
+        drift = float(invariant.drift(q[idx], z, spec.initial_outputs()[idx]))
+        tol = invariant.drift_tolerance(q[idx], spec.initial_outputs()[idx])
+        worst = max(float(np.abs(np.array(results[i].final_y) - np.array(value)).max()) for i in comp)
+        lines.append(f"  component {sorted(comp)}: the average of its own entry values {np.round(value, 6).tolist()}, "
+                     f"largest |e_i(T)| = {worst:.3e}, drift of its sum {drift:.3e} (tolerance {tol:.1e})")
+        if not drift <= tol:
+            failures.append(f"component {sorted(comp)}: its sum drifted by {drift:.3e}, beyond {tol:.1e}")
+
+
+def _reference_check(spec: ScenarioSpec, results: dict[int, AgentResult],
+                     all_results: dict[int, AgentResult | str] | None = None) -> tuple[str, bool]:
+    """Compare the final states with the in-process reference (same kernel, in one process).
+
+    With open membership the reference replays the run's membership, edge by edge, from what
+    the agents recorded (``membership.plan_from_records``).
+    """
     from agent_runtime.designs import dynamics_of
     from agent_runtime.network import simulate
 
-    ref = simulate(spec, dynamics_of(spec))
-    dev = max(float(np.abs(np.array(results[i].final_state) - ref.states[i][-1]).max()) for i in spec.ids)
+    plan = None
+    if spec.open_membership:
+        from agent_runtime.membership import plan_from_records
+
+        plan = plan_from_records(spec, _records(all_results or results))
+    ref = simulate(spec, dynamics_of(spec), plan=plan)
+    dev = max(float(np.abs(np.array(results[i].final_state) - ref.final_states[i]).max()) for i in results)
     verdict = "identical" if dev == 0 else ("agrees" if dev <= 1e-12 else "DIFFERS")
     return f"in-process reference: largest state deviation {dev:.1e} ({verdict})", dev <= 1e-12

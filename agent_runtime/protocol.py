@@ -628,6 +628,8 @@ class MonitorSummary:
     conflicts: list[str] = field(default_factory=list)
     viewer_error: str | None = None  # a live viewer sink that failed
     status: str = "running"
+    membership: list[str] = field(default_factory=list)  # open membership: who left and joined, when
+    components: list[dict] = field(default_factory=list)  # at the end: members, target, largest |e|
 
     def write(self, path: str | Path | None) -> None:
         if path:

@@ -87,7 +87,8 @@ def test_the_figures_are_what_simulate_and_the_monitor_allocate(name: str, contr
     derived = 2 * res.y.nbytes  # consensus simulate's |y - target| and the weighted sum of z
     assert budget.simulate_bytes == sum(a.nbytes for a in arrays) + derived
     led = TelemetryLedger(spec)
-    assert budget.monitor_bytes == led.y.nbytes + led.z.nbytes + led.u.nbytes + led.have.nbytes
+    assert budget.monitor_bytes == (led.y.nbytes + led.z.nbytes + led.u.nbytes + led.V.nbytes + led.gv.nbytes
+                                    + led.have.nbytes)
     assert budget.rows == len(res.t) == spec.n_steps + 1
 
 

@@ -97,3 +97,53 @@ def test_continue_is_refused_on_directed_graphs_and_timed_changes_need_it():
     raw["agents"][1]["join_at"] = 1.5
     with pytest.raises(ScenarioError, match="must come before leave_at"):
         scenario_from_dict(raw)
+
+
+# --------------------------------------------------------------------------- the monitor follows membership
+
+
+def rows(spec, res, i, k0, k1, seq, inc=1):
+    from agent_runtime.protocol import TelemetryBatch
+
+    n = spec.ids.index(i)
+    ks = range(k0, k1)
+    return TelemetryBatch(i, inc, seq, k0, [k * spec.h for k in ks], [float(res.y[k, n, 0]) for k in ks],
+                          [float(res.z[k, n, 0]) for k in ks], [float(res.u[k, n, 0]) for k in ks], None, None)
+
+
+def test_the_ledger_expects_each_agent_only_while_it_is_a_member_and_targets_its_component():
+    from viewer.monitor import TelemetryLedger
+
+    spec = load_scenario(MEMBERSHIP)
+    res = network.simulate(spec, dynamics_of(spec))
+    led = TelemetryLedger(spec)
+    assert led.lives[6][0].first == 400 and led.lives[3][0].last == 1199
+    for i in spec.ids:
+        first, last = spec.window(i)
+        led.add(rows(spec, res, i, first, last + 1, seq=0))
+    assert led.complete
+    out = led.complete_rows()
+    assert out is not None and len(out.t) == spec.n_steps + 1
+    left = np.mean([y0_of(spec, 1), y0_of(spec, 2)])
+    k_end = spec.n_steps
+    targets = led.targets_at(k_end)
+    assert targets[1][0] == pytest.approx(left, rel=1e-15) and targets[4][0] == targets[6][0]
+    assert led.components_at(k_end) == [[1, 2], [4, 5, 6]] and led.components_at(1000) == [[1, 2, 3, 4, 5, 6]]
+    assert out.max_abs_error[-1] < 1e-6  # e_i against its own component's average
+    assert np.abs(out.drift[1201:]).max() < 1e-12
+
+
+def test_a_departure_reported_by_a_neighbour_ends_what_is_expected_of_the_departed():
+    from viewer.monitor import TelemetryLedger
+
+    spec = load_scenario(SCENARIOS / "membership-ring.toml", t_final=2.0)
+    res = network.simulate(spec, dynamics_of(spec))
+    led = TelemetryLedger(spec)
+    for i in spec.ids:
+        led.add(rows(spec, res, i, 0, 101 if i == 4 else 201, seq=0))  # agent 4's telemetry stops at step 100
+    assert not led.complete and led.complete_rows().t[-1] == pytest.approx(1.0)
+    led.departed(4, 130, "reported by agent 3")
+    assert led.complete and "agent 4 left" in led.membership_log[0]
+    assert led.complete_rows().t[-1] == pytest.approx(2.0)
+    led.add(rows(spec, res, 4, 150, 201, seq=0, inc=99))  # a restart: a new incarnation, a new life
+    assert len(led.lives[4]) == 2 and led.lives[4][1].first == 150

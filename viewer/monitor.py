@@ -43,7 +43,7 @@ QUIET_LINGER = 1.0  # s without news, once every unfinished agent is gone, befor
 class Sink(Protocol):
     def log_report(self, agent_id: int, report: str) -> None: ...
     def log_graph(self, t: float, nodes, edges, label: str) -> None: ...
-    def log_steps(self, agent_id: int, t, y, z, u, V, gamma_v) -> None: ...
+    def log_steps(self, agent_id: int, t, y, z, u, V, gamma_v, target=None) -> None: ...
     def log_network(self, t, max_abs_error, sum_drift) -> None: ...
     def log_switch(self, t: float, name: str) -> None: ...
     def log_event(self, t: float, level: str, text: str) -> None: ...
@@ -69,6 +69,26 @@ class MonitorConfig:
     role_entries: tuple[tuple[str, str], ...] = ()  # TLS entries of a secure bundle
 
 
+@dataclass
+class Life:
+    """One stretch of steps an agent computes: [first, last]; ``open_end``: it departed unannounced."""
+
+    first: int
+    last: int
+    incarnation: int | None = None
+    open_end: bool = False
+
+
+@dataclass
+class Rows:
+    """Steps that became complete: network figures, and per agent the rows and their targets."""
+
+    t: np.ndarray
+    max_abs_error: np.ndarray
+    drift: np.ndarray
+    agents: dict[int, tuple[np.ndarray, np.ndarray]]  # agent -> (step indices, targets (K, m))
+
+
 class TelemetryLedger:
     """Exactly one row per (agent, step); pure (no I/O).
 
@@ -77,8 +97,16 @@ class TelemetryLedger:
     ``OVERLAP`` and a named conflict when not), a batch from another
     incarnation or with a sequence number that does not increase, times that
     are not k h, or rows beyond the horizon.  ``complete_rows`` hands out the
-    steps that every agent has now reported, with max_i |e_i| and the drift
+    steps that every member has now reported, with max_i |e_i| and the drift
     of the invariant sum (``invariant.py``).
+
+    Open membership (docs/membership.md): each agent has lives, stretches of
+    steps it computes (its scheduled window at first); a planned leave ends
+    one at the step announced, a departure noticed by a neighbour ends it at
+    whatever arrived (``open_end``), and a batch of a new incarnation after a
+    departure opens a new one (a restart).  The target of member i at step k
+    is the weighted average of the entry values z_j(first) of the members of
+    its connected component at k; the drift is that of each component's sum.
     """
 
     def __init__(self, spec: ScenarioSpec) -> None:
@@ -90,18 +118,92 @@ class TelemetryLedger:
         self.y = np.full((n, len(self.ids), self.m), np.nan)
         self.z = np.full_like(self.y, np.nan)
         self.u = np.full_like(self.y, np.nan)
+        self.V = np.full((n, len(self.ids)), np.nan)
+        self.gv = np.full_like(self.V, np.nan)
         self.have = np.zeros((n, len(self.ids)), dtype=bool)
         self.q = spec.consensus_weights()
         self.target = spec.target()
-        self.z0 = spec.initial_outputs()  # z_i(0) = y_i(0) = C_i x_i(0)
-        self.done_upto = 0  # steps [0, done_upto) are complete and handed out
-        self.incarnation: dict[int, int] = {}
+        self.z0 = spec.initial_outputs()  # z_i(0) = y_i(0) = C_i x_i(0), also a joiner's entry value
+        self.open = spec.open_membership
+        self.lives: dict[int, list[Life]] = {i: [Life(*spec.window(i))] for i in self.ids}
+        union = spec.schedule.union()
+        self.neighbours = {i: {j for j, _ in union.in_neighbours(i)} for i in self.ids}
+        self.done_upto = min(life.first for lives in self.lives.values() for life in lives)
         self.last_seq: dict[int, int] = {}
         self.conflicts: list[str] = []
+        self.membership_log: list[str] = []
+
+    # --- who is expected when ---------------------------------------------------------------
+    @property
+    def incarnation(self) -> dict[int, int]:
+        """The incarnation pinned for each agent's current life."""
+        return {i: lives[-1].incarnation for i, lives in self.lives.items() if lives[-1].incarnation is not None}
 
     def pin(self, sender: int, incarnation: int) -> None:
-        self.incarnation.setdefault(sender, incarnation)
+        life = self.lives[sender][-1]
+        if life.incarnation is None:
+            life.incarnation = incarnation
 
+    def last_row(self, i: int) -> int:
+        rows = np.flatnonzero(self.have[:, self.index[i]])
+        return int(rows[-1]) if rows.size else -1
+
+    def left(self, i: int, leave_step: int) -> None:
+        """Agent i announced its departure: its last step is leave_step - 1."""
+        life = self.lives[i][-1]
+        if leave_step - 1 < life.last:
+            life.last = max(leave_step - 1, life.first - 1)
+            self.membership_log.append(f"agent {i} left at t = {leave_step * self.spec.h:g} (step {leave_step})")
+
+    def departed(self, i: int, step: int, why: str) -> None:
+        """A neighbour saw agent i go at ``step`` (a crash, a stop, a drop): what arrived is all there is."""
+        life = self.lives[i][-1]
+        if life.open_end or step > life.last:
+            return
+        life.last, life.open_end = step, True
+        self.membership_log.append(f"agent {i} left at t = {step * self.spec.h:g} (step {step}): {why}")
+
+    def _expected(self, i: int, k: int) -> bool:
+        for life in self.lives[i]:
+            if life.first <= k <= life.last:
+                return not life.open_end or k <= self.last_row(i)
+        return False
+
+    def members_at(self, k: int) -> list[int]:
+        return [i for i in self.ids if any(life.first <= k <= life.last for life in self.lives[i])]
+
+    def components_at(self, k: int) -> list[list[int]]:
+        """The connected components of the union graph among the members at step k."""
+        members = set(self.members_at(k))
+        out, seen = [], set()
+        for i in sorted(members):
+            if i in seen:
+                continue
+            comp, todo = [], [i]
+            seen.add(i)
+            while todo:
+                a = todo.pop()
+                comp.append(a)
+                for b in self.neighbours[a] & members:
+                    if b not in seen:
+                        seen.add(b)
+                        todo.append(b)
+            out.append(sorted(comp))
+        return out
+
+    def targets_at(self, k: int) -> dict[int, np.ndarray]:
+        """Each member's target at step k: its component's weighted average of entry values."""
+        if not self.open:
+            return {i: self.target for i in self.members_at(k)}
+        out = {}
+        for comp in self.components_at(k):
+            idx = [self.index[i] for i in comp]
+            value = invariant.target(self.q[idx], self.z0[idx])
+            for i in comp:
+                out[i] = value
+        return out
+
+    # --- rows ----------------------------------------------------------------------------------
     def _refuse(self, reason: Reject, text: str, conflict: bool = False) -> WireError:
         if conflict:
             self.conflicts.append(text)
@@ -109,10 +211,19 @@ class TelemetryLedger:
 
     def add(self, batch: TelemetryBatch) -> None:
         j, rows, k0 = batch.sender, batch.rows, batch.k0
-        pinned = self.incarnation.setdefault(j, batch.incarnation)
-        if pinned != batch.incarnation:
-            raise self._refuse(Reject.INCARNATION, f"telemetry from two incarnations of agent {j} ({pinned:x} and "
-                               f"{batch.incarnation:x}): two processes claim id {j}, or an injector", conflict=True)
+        life = self.lives[j][-1]
+        if life.incarnation is None:
+            life.incarnation = batch.incarnation
+        elif life.incarnation != batch.incarnation:
+            if self.open and (life.open_end or k0 > life.last) and k0 > self.last_row(j):
+                life = Life(k0, self.spec.n_steps, batch.incarnation)  # a restart: a new life
+                self.lives[j].append(life)
+                self.last_seq.pop(j, None)
+                self.membership_log.append(f"agent {j} joined at t = {k0 * self.spec.h:g} (step {k0})")
+            else:
+                raise self._refuse(Reject.INCARNATION, f"telemetry from two incarnations of agent {j} "
+                                   f"({life.incarnation:x} and {batch.incarnation:x}): two processes claim id {j}, "
+                                   "or an injector", conflict=True)
         if batch.seq <= self.last_seq.get(j, -1):
             raise self._refuse(Reject.SEQUENCE, f"agent {j} batch sequence number {batch.seq} after "
                                f"{self.last_seq[j]} (a replay or a second writer)")
@@ -140,34 +251,69 @@ class TelemetryLedger:
         self.y[k0:k0 + rows, a] = y
         self.z[k0:k0 + rows, a] = z
         self.u[k0:k0 + rows, a] = u
+        if batch.V is not None:
+            self.V[k0:k0 + rows, a] = batch.V
+        if batch.gv is not None:
+            self.gv[k0:k0 + rows, a] = batch.gv
         self.have[k0:k0 + rows, a] = True
-        if k0 == 0 and not np.allclose(y[0], self.z0[a], rtol=1e-12, atol=1e-300):
-            self.conflicts.append(f"agent {j} reports y(0) = {y[0].tolist()}, the scenario gives "
-                                  f"{self.z0[a].tolist()}: it does not run this scenario's initial state")
+        if k0 == life.first and not np.allclose(y[0], self.z0[a], rtol=1e-12, atol=1e-300):
+            self.conflicts.append(f"agent {j} reports y({k0 * h:g}) = {y[0].tolist()} at its entry, the scenario "
+                                  f"gives {self.z0[a].tolist()}: it does not run this scenario's initial state")
 
-    def complete_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(t, max_i |e_i|, drift) for the steps completed since the last call, or None."""
+    def complete_rows(self) -> Rows | None:
+        """The steps every expected member has reported since the last call, with their figures, or None."""
         upto = self.done_upto
         n = self.have.shape[0]
-        while upto < n and self.have[upto].all():
+        while upto < n and all(self.have[upto, self.index[i]] for i in self.ids if self._expected(i, upto)):
             upto += 1
         if upto == self.done_upto:
             return None
-        rows = slice(self.done_upto, upto)
+        steps = range(self.done_upto, upto)
         self.done_upto = upto
-        err = np.abs(self.y[rows] - self.target).max(axis=(1, 2))
-        drift = invariant.drift(self.q, self.z[rows], self.z0)
-        return np.arange(rows.start, rows.stop) * self.spec.h, err, drift
+        err = np.zeros(len(steps))
+        drift = np.zeros(len(steps))
+        per_agent: dict[int, tuple[list[int], list[np.ndarray]]] = {}
+        for r, k in enumerate(steps):
+            targets = self.targets_at(k)
+            present = [i for i in targets if self.have[k, self.index[i]]]
+            if present:
+                err[r] = max(float(np.abs(self.y[k, self.index[i]] - targets[i]).max()) for i in present)
+            for comp in (self.components_at(k) if self.open else [self.members_at(k)]):
+                idx = [self.index[i] for i in comp if self.have[k, self.index[i]]]
+                if len(idx) == len(comp) and idx:
+                    drift[r] = max(drift[r], float(invariant.drift(self.q[idx], self.z[k, idx], self.z0[idx])))
+            for i in present:
+                ks, ts = per_agent.setdefault(i, ([], []))
+                ks.append(k)
+                ts.append(targets[i])
+        return Rows(t=np.asarray(steps, dtype=float) * self.spec.h, max_abs_error=err, drift=drift,
+                    agents={i: (np.asarray(ks), np.asarray(ts)) for i, (ks, ts) in per_agent.items()})
+
+    def leftover_rows(self) -> dict[int, np.ndarray]:
+        """Rows held but never handed out (steps that never completed): logged at the end as they are."""
+        return {i: np.flatnonzero(self.have[self.done_upto:, n]) + self.done_upto for i, n in self.index.items()
+                if self.have[self.done_upto:, n].any()}
 
     def rows_per_agent(self) -> dict[int, int]:
         return {i: int(self.have[:, n].sum()) for i, n in self.index.items()}
 
+    def _life_complete(self, i: int, life: Life) -> bool:
+        col = self.have[:, self.index[i]]
+        last = min(life.last, self.last_row(i)) if life.open_end else life.last
+        return last < life.first or bool(col[life.first:last + 1].all())
+
     def agent_complete(self, i: int) -> bool:
-        return bool(self.have[:, self.index[i]].all())
+        """Every step of each of its lives is here (up to what arrived, for a departure unannounced)."""
+        lives = self.lives[i]
+        inside = np.zeros(self.have.shape[0], dtype=bool)
+        for life in lives:
+            inside[life.first:life.last + 1] = True
+        stray = self.have[:, self.index[i]] & ~inside
+        return all(self._life_complete(i, life) for life in lives) and not stray.any()
 
     @property
     def complete(self) -> bool:
-        return bool(self.have.all())
+        return all(self.agent_complete(i) for i in self.ids)
 
 
 class Monitor:
@@ -190,6 +336,7 @@ class Monitor:
         self._reported: set[int] = set()  # agents whose design report went to the sink
         self.counted: dict[str, int] = {}
         self._switches = list(spec.schedule.switch_steps(spec.h, spec.n_steps + 1))
+        self._members_shown: tuple[int, ...] = tuple(spec.ids)
         self._next_switch = 0  # index into _switches of the next graph to log
 
     # --- session ---------------------------------------------------------------------
@@ -250,6 +397,9 @@ class Monitor:
                 self.alive_seen.add(j)
             elif j in self.alive_seen:
                 self.over.add(j)
+                if self.ledger.open and j not in self.done:
+                    self.ledger.departed(j, self.ledger.last_row(j) + 1, "its process ended")
+                    self._log_network()
             return False
         if kind == "rejected":
             _, j, err = item
@@ -269,7 +419,6 @@ class Monitor:
         except WireError as err:
             self._count(err.reason, str(err))
             return
-        self._log_batch(batch)
         self._log_network()
 
     def _take_event(self, ev: Event) -> None:
@@ -286,8 +435,13 @@ class Monitor:
         self.event_seq[ev.sender] = ev.seq
         if ev.kind == EventKind.STARTED and ev.report is not None:
             self.reports[ev.sender] = ev.report
-        if ev.kind in (EventKind.FAULT, EventKind.STOPPED, EventKind.LEFT):
+        if ev.kind in (EventKind.FAULT, EventKind.STOPPED) or (ev.kind == EventKind.LEFT and ev.neighbour is None):
             self.over.add(ev.sender)
+        if ev.kind == EventKind.LEFT and ev.neighbour is None:
+            self.ledger.left(ev.sender, ev.step)
+        elif ev.kind == EventKind.LEFT and ev.neighbour in self.ledger.index:
+            self.ledger.departed(ev.neighbour, ev.step, f"reported by agent {ev.sender}")
+            self._log_network()
         if ev.kind == EventKind.DONE:
             self.done.add(ev.sender)
         self._event(ev.t, _LEVEL.get(ev.kind, "info"), ev.text, ev.kind)
@@ -299,11 +453,12 @@ class Monitor:
     # --- barrier ----------------------------------------------------------------------
     def _barrier(self) -> None:
         deadline = time.monotonic() + self.cfg.barrier_timeout
-        while self._heard != set(self.spec.ids):
+        need = {i for i in self.spec.ids if not self.ledger.open or self.spec.window(i)[0] == 0}
+        while not need <= self._heard:
             if time.monotonic() > deadline:
                 raise AgentFault(f"monitor: start barrier timed out after {self.cfg.barrier_timeout:g} s in run "
                                  f"{self.env.run!r}: no telemetry hello from agents "
-                                 f"{sorted(set(self.spec.ids) - self._heard)}", FaultKind.BARRIER)
+                                 f"{sorted(need - self._heard)}", FaultKind.BARRIER)
             try:
                 self._handle(self.inbox.get(0.05))
             except Empty:
@@ -328,25 +483,43 @@ class Monitor:
             self.sink.log_report(i, self.reports[i])
             self._reported.add(i)
 
-    def _log_batch(self, batch: TelemetryBatch) -> None:
-        m, rows = self.ledger.m, batch.rows
-        self.sink.log_steps(batch.sender, np.asarray(batch.t), np.asarray(batch.y).reshape(rows, m),
-                            np.asarray(batch.z).reshape(rows, m), np.asarray(batch.u).reshape(rows, m),
-                            None if batch.V is None else np.asarray(batch.V),
-                            None if batch.gv is None else np.asarray(batch.gv))
+    def _log_rows(self, i: int, steps: np.ndarray, targets: np.ndarray | None) -> None:
+        led, a = self.ledger, self.ledger.index[i]
+        V = led.V[steps, a]
+        gv = led.gv[steps, a]
+        self.sink.log_steps(i, steps * self.spec.h, led.y[steps, a], led.z[steps, a], led.u[steps, a],
+                            None if np.isnan(V).all() else V, None if np.isnan(gv).all() else gv, target=targets)
 
     def _log_network(self) -> None:
-        """Network rows and graph switches up to the last step every agent has reported."""
+        """Every step all expected members reported: their rows, the network figures, switches, membership."""
         rows = self.ledger.complete_rows()
         upto = self.ledger.done_upto
         while self._next_switch < len(self._switches) and self._switches[self._next_switch][0] < max(upto, 1):
             self._log_switch(*self._switches[self._next_switch])
             self._next_switch += 1
-        if rows is not None:
-            t, err, drift = rows
-            self.sink.log_network(t, err, drift)
-            self.summary.max_abs_error_final = float(err[-1])
-            self.summary.sum_drift_max = max(float(drift.max()), self.summary.sum_drift_max or 0.0)
+        if rows is None:
+            return
+        for i, (steps, targets) in sorted(rows.agents.items()):
+            self._log_rows(i, steps, targets)
+        if self.ledger.open:
+            self._log_membership(rows.t)
+        self.sink.log_network(rows.t, rows.max_abs_error, rows.drift)
+        self.summary.max_abs_error_final = float(rows.max_abs_error[-1])
+        self.summary.sum_drift_max = max(float(rows.drift.max()), self.summary.sum_drift_max or 0.0)
+
+    def _log_membership(self, t: np.ndarray) -> None:
+        """The graph view follows the members: logged again whenever they change."""
+        for tk in t:
+            k = int(round(tk / self.spec.h))
+            members = tuple(self.ledger.members_at(k))
+            if members == self._members_shown:
+                continue
+            self._members_shown = members
+            g = self.spec.schedule.union()
+            edges = [(e.src, e.dst, e.weight) for e in g.edges if e.src in members and e.dst in members]
+            comps = self.ledger.components_at(k)
+            label = " | ".join("{" + ", ".join(map(str, c)) + "}" for c in comps)
+            self.sink.log_graph(k * self.spec.h, list(members), edges, f"members {label}")
 
     def _log_switch(self, k: int, mode: int) -> None:
         """The graph becomes ``mode`` at step k: logged when the run gets there, not before."""
@@ -397,6 +570,14 @@ class Monitor:
             rejected[reason] = rejected.get(reason, 0) + n
         s.rejected = rejected
         s.complete = self.ledger.complete and not s.conflicts
+        s.membership = list(self.ledger.membership_log)
+        if self.ledger.open:
+            last = min(self.spec.n_steps, max(self.ledger.done_upto - 1, 0))
+            targets = self.ledger.targets_at(last)
+            s.components = [{"members": comp, "target": targets[comp[0]].tolist(),
+                             "max_abs_error": max(float(np.abs(self.ledger.y[last, self.ledger.index[i]]
+                                                               - targets[i]).max()) for i in comp)}
+                            for comp in self.ledger.components_at(last)]
         s.status = "complete" if s.complete else "incomplete"
         if self.sink is not None:
             t_end = self.spec.n_steps * self.spec.h
@@ -405,6 +586,8 @@ class Monitor:
             else:
                 why = f"conflicts: {s.conflicts}" if s.conflicts else f"rows per agent {rows}"
                 self.sink.log_event(t_end, "warning", f"recording incomplete: {why}")
+            for i, steps in sorted(self.ledger.leftover_rows().items()):
+                self._log_rows(i, steps, None)  # steps that never completed: logged as they are
             self._forward_reports()
             s.viewer_error = self.sink.close() or s.viewer_error
         s.write(self.cfg.summary_path)

@@ -547,8 +547,13 @@ class Recording:
         u: np.ndarray,
         V: np.ndarray | None,
         gamma_v: np.ndarray | None,
+        target: np.ndarray | None = None,
     ) -> None:
-        """Log a batch of K steps of one agent (columns, one ``send_columns`` per series)."""
+        """Log a batch of K steps of one agent (columns, one ``send_columns`` per series).
+
+        ``target`` (K x m): the value each row's error e = y - target is taken from; default the
+        run's average.  With open membership it is the average of the agent's component then.
+        """
         if agent_id not in self.agents:
             raise ShapeError(f"agent id {agent_id} is not among the declared agents {sorted(self.agents)}")
         a = self.agents[agent_id]
@@ -561,7 +566,7 @@ class Recording:
         U = self._matrix(u, k, a.m, "u")
         Vv = None if V is None else self._matrix(V, k, 1, "V")
         G = None if gamma_v is None else self._matrix(gamma_v, k, 1, "gamma_v")
-        E = Y - self.average[None, :]
+        E = Y - (self.average[None, :] if target is None else self._matrix(target, k, a.m, "target"))
         logE = _log10_abs(E)
         t_ns = _to_ns(tt)
         with self._op():

@@ -1,0 +1,199 @@
+"""Open membership with real agent processes over Zenoh: leaves, crashes and joins, and exact numbers.
+
+Oracles computed here from the scenario's matrices: each agent's entry value y_i(0) = C_i x_i(0)
+(a joiner enters with its own output, its plant starting at x0 then), and the averages of the
+survivors of each connected component. The in-process reference replays each run's membership,
+edge by edge, from the agents' result files (membership.plan_from_records), and must equal the
+processes' final states bit for bit.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent_runtime.designs import dynamics_of
+from agent_runtime.membership import plan_from_records
+from agent_runtime.network import simulate
+from agent_runtime.scenario import load_scenario
+from tests.procs import SCENARIOS, Procs, agent_cmd, consensus, free_port, result, router_cmd
+
+pytestmark = [pytest.mark.processes, pytest.mark.timeout(300)]
+
+RING = SCENARIOS / "membership-ring.toml"
+SPLIT = SCENARIOS / "membership.toml"
+
+
+def entry(spec, i) -> float:
+    a = spec.agent(i)
+    return float((np.asarray(a.plant.C) @ np.asarray(a.x0))[0])
+
+
+def wait_running(folder: Path, ids, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    for i in ids:
+        while True:
+            try:
+                if json.loads((folder / f"agent-{i}.json").read_text())["status"] in ("running", "done", "left"):
+                    break
+            except (OSError, ValueError, KeyError):
+                pass
+            assert time.monotonic() < deadline, f"agent {i} never started"
+            time.sleep(0.1)
+
+
+def launch(tmp_path: Path, scenario: Path, run_id: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(consensus("run", str(scenario), "--runs-dir", str(tmp_path), "--run-id", run_id, *extra),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            start_new_session=True)
+
+
+def finish(run: subprocess.Popen, timeout: float = 240.0) -> tuple[int, str]:
+    try:
+        out, err = run.communicate(timeout=timeout)
+    finally:
+        if run.poll() is None:
+            os.killpg(run.pid, signal.SIGKILL)
+    return run.returncode, out + err
+
+
+def replay_matches(spec, folder: Path, ids) -> None:
+    records = {}
+    for i in spec.ids:
+        try:
+            records[i] = json.loads((folder / f"agent-{i}.json").read_text()).get("membership")
+        except OSError:
+            records[i] = None
+    ref = simulate(spec, dynamics_of(spec), plan=plan_from_records(spec, records))
+    for i in ids:
+        np.testing.assert_array_equal(np.array(result(folder, i)["final_state"]), ref.final_states[i],
+                                      err_msg=f"agent {i}")
+
+
+def test_a_crash_leaves_five_that_reach_their_own_average(tmp_path):
+    spec = load_scenario(RING)
+    run = launch(tmp_path, RING, "crash", "--realtime-factor", "4")
+    folder = tmp_path / "crash"
+    wait_running(folder, spec.ids)
+    time.sleep(1.0)
+    pid = json.loads((folder / "agents.json").read_text())["4"]
+    os.kill(pid, signal.SIGKILL)
+    code, out = finish(run)
+    assert code == 0, out
+    survivors = [1, 2, 3, 5, 6]
+    average = np.mean([entry(spec, i) for i in survivors])
+    for i in survivors:
+        r = result(folder, i)
+        assert r["status"] == "done", r
+        assert abs(r["final_y"][0] - average) < 1e-6, (i, r["final_y"], average)
+    assert "(identical)" in out and "component [1, 2, 3, 5, 6]" in out, out
+    replay_matches(spec, folder, survivors)
+
+
+def test_a_scheduled_leave_splits_the_graph_and_each_part_reaches_its_own_average(tmp_path):
+    spec = load_scenario(SPLIT)
+    code, out = finish(launch(tmp_path, SPLIT, "split"))
+    assert code == 0, out
+    folder = tmp_path / "split"
+    left = np.mean([entry(spec, 1), entry(spec, 2)])
+    right = np.mean([entry(spec, i) for i in (4, 5, 6)])  # 6 joined at t = 4 with its own output
+    for i, target in ((1, left), (2, left), (4, right), (5, right), (6, right)):
+        assert abs(result(folder, i)["final_y"][0] - target) < 1e-6, (i, target)
+    assert result(folder, 3)["status"] == "left"
+    assert "component [1, 2]" in out and "component [4, 5, 6]" in out and "(identical)" in out, out
+    summary = json.loads((folder / "monitor.json").read_text())
+    assert summary["complete"], summary
+    assert sorted(c["members"] for c in summary["components"]) == [[1, 2], [4, 5, 6]]
+    assert any("agent 3 left" in e for e in summary["membership"]), summary["membership"]
+    replay_matches(spec, folder, [1, 2, 3, 4, 5, 6])
+
+
+def test_consensus_leave_announces_the_last_step(tmp_path):
+    spec = load_scenario(RING)
+    run = launch(tmp_path, RING, "leave", "--realtime-factor", "4")
+    folder = tmp_path / "leave"
+    wait_running(folder, spec.ids)
+    time.sleep(1.0)
+    proc = subprocess.run(consensus("leave", "leave", "--id", "2", "--runs-dir", str(tmp_path)), capture_output=True,
+                          text=True, timeout=30)
+    assert proc.returncode == 0, proc.stderr
+    code, out = finish(run)
+    assert code == 0, out
+    r2 = result(folder, 2)
+    assert r2["status"] == "left" and r2["membership"]["last"] < spec.n_steps, r2
+    survivors = [1, 3, 4, 5, 6]
+    average = np.mean([entry(spec, i) for i in survivors])
+    for i in survivors:
+        assert abs(result(folder, i)["final_y"][0] - average) < 1e-6
+    replay_matches(spec, folder, [1, 2, 3, 4, 5, 6])
+
+
+@pytest.fixture
+def net(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = Procs(tmp_path)
+    procs.start("router", router_cmd(endpoint))
+    time.sleep(0.8)
+    yield procs, endpoint
+    procs.kill_all()
+
+
+def test_a_late_joiner_enters_with_its_own_output_and_the_average_includes_it(tmp_path, net):
+    procs, endpoint = net
+    scen = tmp_path / "late.toml"
+    scen.write_text(RING.read_text().replace("x0 = [3.0]", "x0 = [3.0]\njoin_at = 5.0"))
+    spec = load_scenario(scen)
+    flags = ("--no-monitor", "--realtime-factor", "2")
+    for i in (1, 2, 3, 4, 5):  # the run starts without its scheduled joiner
+        procs.start(f"agent-{i}", agent_cmd(scen, i, "late", endpoint, *flags))
+    wait_running(tmp_path, (1, 2, 3, 4, 5))
+    time.sleep(1.0)
+    procs.start("agent-6", agent_cmd(scen, 6, "late", endpoint, *flags))  # started by hand, while they run
+    for i in spec.ids:
+        assert procs.wait(f"agent-{i}", 200) == 0, procs.log(f"agent-{i}")
+    assert result(tmp_path, 6)["membership"]["first"] == 500
+    average = np.mean([entry(spec, i) for i in spec.ids])
+    for i in spec.ids:
+        assert abs(result(tmp_path, i)["final_y"][0] - average) < 1e-5, (i, result(tmp_path, i)["final_y"], average)
+    replay_matches(spec, tmp_path, list(spec.ids))
+
+
+def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
+    procs, endpoint = net
+    spec = load_scenario(RING)
+    flags = ("--no-monitor", "--realtime-factor", "2")
+    for i in spec.ids:
+        procs.start(f"agent-{i}", agent_cmd(RING, i, "rejoin", endpoint, *flags))
+    wait_running(tmp_path, spec.ids)
+    time.sleep(1.0)
+    os.kill(procs.procs["agent-6"].pid, signal.SIGKILL)
+    time.sleep(2.0)
+    (tmp_path / "agent-6.json").unlink()
+    procs.start("agent-6-again", agent_cmd(RING, 6, "rejoin", endpoint, *flags))
+    for i in (1, 2, 3, 4, 5):
+        assert procs.wait(f"agent-{i}", 200) == 0, procs.log(f"agent-{i}")
+    assert procs.wait("agent-6-again", 60) == 0, procs.log("agent-6-again")
+    r6 = result(tmp_path, 6)
+    assert r6["membership"]["joined"] and r6["membership"]["first"] > 0, r6["membership"]
+    for i in (1, 5):  # its ring neighbours record two lives of their edge with 6
+        assert len(result(tmp_path, i)["membership"]["edges"]["6"]) == 2, result(tmp_path, i)["membership"]
+    average = np.mean([entry(spec, i) for i in spec.ids])  # it entered with its own output again
+    for i in spec.ids:
+        assert abs(result(tmp_path, i)["final_y"][0] - average) < 1e-5, (i, result(tmp_path, i)["final_y"], average)
+
+
+def test_continue_on_a_directed_graph_is_refused_before_anything_starts(tmp_path):
+    scen = tmp_path / "directed.toml"
+    scen.write_text(RING.read_text().replace('[topology.graphs.ring]\nundirected = [[1, 2], [2, 3], [3, 4], [4, 5], '
+                                             '[5, 6], [6, 1]]', '[topology.graphs.ring]\npreset = "directed_ring"'))
+    proc = subprocess.run(consensus("run", str(scen), "--runs-dir", str(tmp_path / "runs")), capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert '"continue" needs undirected graphs' in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "runs").exists()
