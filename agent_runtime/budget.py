@@ -11,7 +11,7 @@ check, ``--allow-large``.
 The bounds:
 
 * ``MAX_STEPS = 10**6`` RK4 steps.  The distributed runtime steps the paper's
-  scenario at about 262 steps/s on the benchmark machine (BENCHMARKS.md) and
+  scenario at about 275 steps/s on the benchmark machine (BENCHMARKS.md) and
   the in-process reference at about 2600 steps/s: 1e6 steps are about an hour
   of a run, minutes of ``consensus simulate``; more is almost always a wrong
   ``h`` or ``t_final``.
