@@ -325,6 +325,7 @@ class Agent:
         self._run_in_progress = False  # seen at the barrier: the others already step (this one joins)
         self._run_step = 0  # the latest step seen from a neighbour while at the barrier
         self.joined_late = False
+        self._held_up: dict[int, float] = {}  # in-neighbour -> when it last said it waits for its own
 
     def _t(self, step: int) -> float:
         return step * self.spec.h
@@ -468,7 +469,7 @@ class Agent:
         elif kind == "token":
             _, tok, appeared = item
             meaning = self.presence.update(tok, appeared)
-            if meaning == "gone" and (self.book is None or self.book.is_open(tok.agent)):
+            if meaning == "gone" and (self.book is None or self.book.is_open(tok.agent, self.step)):
                 self._gone_at.setdefault(tok.agent, time.monotonic())
             elif meaning == "foreign":
                 text = (f"agent {self.i}: agent {tok.agent} announces scenario digest {tok.digest} in run "
@@ -501,9 +502,9 @@ class Agent:
             if self.phase == "barrier" and msg.step > self.slots.window:
                 self._run_in_progress = True  # the others already step: this agent must join
                 return False
-            if self.phase == "waiting" and msg.step < self.window[0] - self.slots.window:
-                return False
-        return self.book.is_open(j) and msg.step >= self.step - self.slots.window
+            if self.phase == "waiting" and msg.step < self.window[0]:
+                return False  # before its first step: not this joiner's business
+        return self.book.is_open(j, self.step) and msg.step >= self.step - self.slots.window
 
     def _depart(self, j: int, step: int, stage: int, why: str) -> None:
         """In-neighbour j is gone from (step, stage) on: its flow leaves z_i at the end of that step."""
@@ -524,7 +525,8 @@ class Agent:
             if lives and lives[-1].start <= (msg.step, msg.stage):  # not a drop of an earlier life of ours
                 raise AgentFault(f"agent {self.i}: dropped by agent {j} at step {msg.step} stage {msg.stage} "
                                  "(it found this agent silent); leaving the run", FaultKind.DROPPED, j)
-        elif msg.kind == "join" and self.phase == "stepping" and j in self.union_in and not self.book.is_open(j):
+        elif (msg.kind == "join" and self.phase == "stepping" and j in self.union_in
+              and not self.book.is_open(j, self.step)):
             if j not in self._offers:
                 start = max(self.step, self.window[0]) + OFFER_AHEAD
                 if start <= self.window[1]:
@@ -533,7 +535,7 @@ class Agent:
                     log.info("agent %d: agent %d wants to join: offered an edge from step %d", self.i, j, start)
         elif msg.kind == "offer" and msg.target == self.i:
             started = self.phase == "stepping"
-            ok = (msg.step <= self.spec.n_steps and not self.book.is_open(j)
+            ok = (msg.step <= self.spec.n_steps and not self.book.is_open(j, self.step)
                   and (self.window[0] is None or msg.step >= self.window[0]) and (not started or self.step < msg.step))
             if ok:
                 if self.window[0] is None:
@@ -541,6 +543,8 @@ class Agent:
                 self.book.start(j, msg.step)
                 self.slots.renew(j, msg.incarnation)
             self.z_pub.put(self.z_writer.member("answer", msg.step, j, stage=1 if ok else 0))
+        elif msg.kind == "wait":
+            self._held_up[j] = time.monotonic()  # j is blocked on its own in-neighbour: not silent itself
         elif msg.kind == "answer" and msg.target == self.i:
             self._answers[(j, msg.step)] = msg.stage == 1
             self.slots.renew(j, msg.incarnation)
@@ -549,6 +553,7 @@ class Agent:
         """A scheduled joiner: start only when the neighbours are near its first step (its values must not be
         so far ahead that they would be refused); give up if the run makes no progress for a stage timeout."""
         self.phase = "waiting"
+        self.step = first  # the neighbours' values for its first steps are kept against it, not refused
         self._run_step = max(self._run_step, 0)
         progress_at, seen = time.monotonic(), self._run_step
         while self._run_step < first - self.slots.window // 2:
@@ -751,6 +756,7 @@ class Agent:
     def _await_slow(self, j: int, step: int, stage: int, started: float) -> tuple[float, ...]:
         """Wait for j's value with every check: a neighbour that stopped, died, went silent or is flooded."""
         rejected_before = self._rejected_on(j)
+        notices = 0  # times this agent told its out-neighbours that it waits for j (open membership)
         while True:
             value = self.slots.get(j, step, stage)
             if value is not None:
@@ -775,6 +781,15 @@ class Agent:
                                  f"before its step {step} stage {stage}) at step {step}, t = {self._t(step):g}; "
                                  "stopping", FaultKind.DIED, j)
             waited = now - started
+            if self.open_membership:
+                # j said it waits for its own in-neighbour: hold off (up to twice the stage timeout in all),
+                # so that only the silent agent at the head of a chain of waits is dropped
+                held = self._held_up.get(j, 0.0)
+                if held > started and now - started < 2 * self.opts.stage_timeout:
+                    waited = now - held
+                if now - started > (notices + 1) * self.opts.stage_timeout / 2:  # every half stage timeout
+                    notices += 1
+                    self.z_pub.put(self.z_writer.member("wait", step, j, stage=stage))
             if waited > self.opts.stage_timeout:
                 if not self._router_reachable():
                     raise AgentFault(f"agent {self.i}: cut off: no process of run {self.env.run!r} answers through "
@@ -797,6 +812,8 @@ class Agent:
                                  f"(t = {self._t(step):g}) within {self.opts.stage_timeout:g} s{flood}; stopping",
                                  FaultKind.FLOOD if junk else FaultKind.SILENT, j)
             deadline = self.opts.stage_timeout - waited
+            if self.open_membership:
+                deadline = min(deadline, started + (notices + 1) * self.opts.stage_timeout / 2 - now)
             if gone is not None:
                 deadline = min(deadline, DEATH_GRACE)
             self._wait_on(j, deadline)
@@ -887,7 +904,7 @@ class Agent:
     def finish_leave(self, leave: int) -> None:
         """After its last step: leave once each neighbour took its step ``leave`` without it (or is gone)."""
         deadline = time.monotonic() + self.opts.stage_timeout
-        waiting = {o for o in self.union_out if o in self.union_in and self.book.is_open(o)}
+        waiting = {o for o in self.union_out if o in self.union_in and self.book.live(self.i, o, leave - 1, 3)}
         while waiting and time.monotonic() < deadline:
             waiting = {o for o in waiting if self.slots.get(o, leave, 0) is None and o not in self.presence.gone}
             try:

@@ -44,18 +44,27 @@ class EdgeBook:
         return [j for j, lives in self.lives.items() if any(life.end is not None and life.end[0] == step
                                                              for life in lives)]
 
-    def is_open(self, j: int) -> bool:
-        """Is the edge from j live now or due to start (its last life has no end)?"""
+    def is_open(self, j: int, step: int) -> bool:
+        """Is the edge from j live at ``step`` or due to start later (its last life not ended by then)?
+
+        A scheduled end (a ``leave_at``) in the future keeps the edge open until it comes.
+        """
         lives = self.lives.get(j)
-        return bool(lives) and lives[-1].end is None
+        return bool(lives) and (lives[-1].end is None or lives[-1].end > (step, 0))
 
     def end(self, j: int, step: int, stage: int) -> bool:
-        """End j's open life at (step, stage), the first stage not used; False if none was open."""
+        """End j's last life at (step, stage), the first stage not used; False if it had ended by then.
+
+        A departure before a scheduled end moves the end earlier; one after it changes nothing.
+        """
         lives = self.lives.get(j)
-        if not lives or lives[-1].end is not None:
+        if not lives:
             return False
         life = lives[-1]
-        life.end = max((step, stage), life.start)
+        at = max((step, stage), life.start)
+        if life.end is not None and life.end <= at:
+            return False
+        life.end = at
         return True
 
     def start(self, j: int, step: int) -> None:

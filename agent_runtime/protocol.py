@@ -117,7 +117,7 @@ FAULT_OF_CODE: dict[int, FaultKind] = {n: kind for kind, n in FAULT_CODES.items(
 STAGE_MAGIC = b"CZ"
 STAGE_TYPE, ABORT_TYPE = 1, 2
 #: open membership (docs/membership.md): the same header, then the target agent (i64)
-MEMBER_TYPES = {3: "drop", 4: "join", 5: "offer", 6: "answer"}
+MEMBER_TYPES = {3: "drop", 4: "join", 5: "offer", 6: "answer", 7: "wait"}
 MEMBER_CODES = {kind: code for code, kind in MEMBER_TYPES.items()}
 #: magic, version, type, run hash, digest, sender, incarnation, sequence, step, stage (or fault code), m
 STAGE_HEADER = struct.Struct("<2sBB8s8sIQQqBB")
@@ -230,7 +230,8 @@ class AbortMessage:
 class MemberMessage:
     """Open membership on ``z/<i>``: ``drop`` (i dropped ``target`` at (step, stage)), ``join`` (i wants
     in), ``offer`` (i offers ``target`` an edge from ``step``), ``answer`` (i accepts, stage = 1, or
-    declines, stage = 0, ``target``'s offer of ``step``)."""
+    declines, stage = 0, ``target``'s offer of ``step``), ``wait`` (i still waits for ``target``'s
+    (step, stage): i's own out-neighbours hold off dropping i, so only the silent one is dropped)."""
 
     sender: int
     incarnation: int

@@ -7,7 +7,7 @@ import pytest
 from agent_runtime import lockstep, network
 from agent_runtime.designs import dynamics_of
 from agent_runtime.errors import ScenarioError
-from agent_runtime.membership import EdgeBook, plan_from_scenario
+from agent_runtime.membership import EdgeLife, EdgeBook, plan_from_scenario
 from agent_runtime.scenario import load_scenario, scenario_from_dict
 from tests.procs import SCENARIOS
 
@@ -75,6 +75,16 @@ def test_an_edge_book_lives_and_ends_by_stage():
     assert book.live(1, 2, 20, 0) and not book.live(1, 2, 19, 3)
     back = EdgeBook.from_records(1, book.records())
     assert back.records() == book.records()
+
+
+def test_a_scheduled_end_keeps_the_edge_open_until_it_comes_and_an_earlier_departure_moves_it():
+    book = EdgeBook(1)
+    book.lives[2] = [EdgeLife((0, 0), (1200, 0))]  # a leave_at of agent 2
+    assert book.is_open(2, 0) and book.is_open(2, 1199) and not book.is_open(2, 1200)
+    assert book.end(2, 500, 2)  # it crashed before its scheduled leave
+    assert book.lives[2][-1].end == (500, 2) and not book.is_open(2, 501)
+    assert not book.end(2, 900, 0)  # a later notice changes nothing
+    assert book.lives[2][-1].end == (500, 2)
 
 
 def test_continue_is_refused_on_directed_graphs_and_timed_changes_need_it():

@@ -151,9 +151,11 @@ class TelemetryLedger:
     def left(self, i: int, leave_step: int) -> None:
         """Agent i announced its departure: its last step is leave_step - 1."""
         life = self.lives[i][-1]
-        if leave_step - 1 < life.last:
+        if leave_step - 1 <= life.last and not life.open_end:
+            how = "as scheduled" if leave_step - 1 == life.last else "announced"
             life.last = max(leave_step - 1, life.first - 1)
-            self.membership_log.append(f"agent {i} left at t = {leave_step * self.spec.h:g} (step {leave_step})")
+            self.membership_log.append(f"agent {i} left at t = {leave_step * self.spec.h:g} (step {leave_step}, "
+                                       f"{how})")
 
     def departed(self, i: int, step: int, why: str) -> None:
         """A neighbour saw agent i go at ``step`` (a crash, a stop, a drop): what arrived is all there is."""
@@ -168,6 +170,11 @@ class TelemetryLedger:
             if life.first <= k <= life.last:
                 return not life.open_end or k <= self.last_row(i)
         return False
+
+    def _settled(self, k: int) -> bool:
+        """Were the members the same at k - 2, k - 1 and k (so every departure's flow is out of z at k)?"""
+        now = self.members_at(k)
+        return all(self.members_at(b) == now for b in (k - 1, k - 2) if b >= 0)
 
     def members_at(self, k: int) -> list[int]:
         return [i for i in self.ids if any(life.first <= k <= life.last for life in self.lives[i])]
@@ -214,6 +221,8 @@ class TelemetryLedger:
         life = self.lives[j][-1]
         if life.incarnation is None:
             life.incarnation = batch.incarnation
+            if life.first > 0 and k0 == life.first:
+                self.membership_log.append(f"agent {j} joined at t = {k0 * self.spec.h:g} (step {k0}, as scheduled)")
         elif life.incarnation != batch.incarnation:
             if self.open and (life.open_end or k0 > life.last) and k0 > self.last_row(j):
                 life = Life(k0, self.spec.n_steps, batch.incarnation)  # a restart: a new life
@@ -278,6 +287,8 @@ class TelemetryLedger:
             present = [i for i in targets if self.have[k, self.index[i]]]
             if present:
                 err[r] = max(float(np.abs(self.y[k, self.index[i]] - targets[i]).max()) for i in present)
+            if self.open and not self._settled(k):
+                continue  # a departure's flows leave z at the end of its step: no invariant sum in between
             for comp in (self.components_at(k) if self.open else [self.members_at(k)]):
                 idx = [self.index[i] for i in comp if self.have[k, self.index[i]]]
                 if len(idx) == len(comp) and idx:
