@@ -83,6 +83,7 @@ ABORT_GRACE = 0.5  # s for a silent in-neighbour's abort to arrive: it may be st
 OFFER_AHEAD = 25  # steps ahead of its own at which a member offers a joiner an edge
 LEAVE_AHEAD = 2  # steps ahead at which an agent told to leave announces its last one
 JOIN_PERIOD = 0.1  # s between a joiner's requests
+RESEND_PERIOD = 0.5  # s between repeats of this agent's last stage value while it waits (open membership)
 CLOSE_WAIT = 2.0  # s to let the session close; over a dead link zenoh's own close times out after 10 s
 
 
@@ -161,8 +162,9 @@ class StageSlots:
     remembered to recognise a later duplicate or conflict.
     """
 
-    def __init__(self, senders: Iterable[int], window: int) -> None:
+    def __init__(self, senders: Iterable[int], window: int, *, repeats: bool = False) -> None:
         self.window = window
+        self.repeats = repeats  # open membership: senders repeat their value while they wait (a joiner missed it)
         self.values: dict[int, dict[tuple[int, int], tuple[float, ...]]] = {j: {} for j in senders}
         self.incarnation: dict[int, int] = {}
         self.last_seq: dict[int, int] = {}
@@ -186,7 +188,10 @@ class StageSlots:
         held = self.values[j].get(slot)
         if held is not None:
             if held == msg.z:
-                return Offer.DUPLICATE
+                if newer and self.repeats:  # its sender repeating itself while it waits: harmless
+                    self.last_seq[j] = msg.seq
+                    return Offer.ACCEPTED
+                return Offer.DUPLICATE  # the same message again, or a replay
             self.conflict = (f"conflicting values for agent {j} at step {msg.step} stage {msg.stage}: "
                              f"two processes claim id {j}, or an injector")
             return Offer.CONFLICT
@@ -306,7 +311,7 @@ class Agent:
         self._waiting_on: int | None = None  # the in-neighbour whose ring the stepping thread blocks on
         self._wait_deadline = 0.0
         self._stopped = threading.Event()
-        self.slots = StageSlots(self.union_in, window=len(spec.agents) + 2)
+        self.slots = StageSlots(self.union_in, window=len(spec.agents) + 2, repeats=spec.open_membership)
         self.presence = Presence(spec.ids, spec.digest)
         self.step = 0
         self._gone_at: dict[int, float] = {}  # in-neighbour -> when its token disappeared
@@ -325,15 +330,18 @@ class Agent:
         self._run_in_progress = False  # seen at the barrier: the others already step (this one joins)
         self._run_step = 0  # the latest step seen from a neighbour while at the barrier
         self.joined_late = False
+        self._sent: list[tuple[int, int, list[float]]] = []  # the stage values published in the current step
         self._held_up: dict[int, float] = {}  # in-neighbour -> when it last said it waits for its own
 
     def _t(self, step: int) -> float:
         return step * self.spec.h
 
     # --- output --------------------------------------------------------------------
-    def _event(self, kind: EventKind, text: str, **fields) -> None:
+    def _event(self, kind: EventKind, text: str, step: int | None = None, **fields) -> None:
+        """An event at ``step`` (default: the current one) to the monitor."""
+        k = self.step if step is None else step
         try:
-            self.event_pub.put(self.event_writer.event(kind, self.step, self._t(self.step), text, **fields))
+            self.event_pub.put(self.event_writer.event(kind, k, self._t(k), text, **fields))
         except Exception:  # the event is a courtesy to the monitor; never let it mask the cause
             pass
 
@@ -504,6 +512,8 @@ class Agent:
                 return False
             if self.phase == "waiting" and msg.step < self.window[0]:
                 return False  # before its first step: not this joiner's business
+        if j in self._offers and msg.step >= self._offers[j]:
+            return True  # a joiner's first values, ahead of the step its edge starts at
         return self.book.is_open(j, self.step) and msg.step >= self.step - self.slots.window
 
     def _depart(self, j: int, step: int, stage: int, why: str) -> None:
@@ -514,7 +524,7 @@ class Agent:
         text = (f"agent {self.i}: in-neighbour agent {j} left at step {step} stage {stage} (t = {self._t(step):g}): "
                 f"{why}; its flow is subtracted at the end of step {step} and the run goes on")
         log.info("%s", text)
-        self._event(EventKind.LEFT, text, neighbour=j)
+        self._event(EventKind.LEFT, text, step=step, neighbour=j)  # the step it left at, not this agent's
 
     def _membership_message(self, j: int, msg: MemberMessage) -> None:
         if not self.open_membership:
@@ -556,6 +566,7 @@ class Agent:
         self.step = first  # the neighbours' values for its first steps are kept against it, not refused
         self._run_step = max(self._run_step, 0)
         progress_at, seen = time.monotonic(), self._run_step
+        log.info("agent %d: scheduled to join at step %d: waiting for the run to come near it", self.i, first)
         while self._run_step < first - self.slots.window // 2:
             self._wait_any(0.05)
             if self._run_step > seen:
@@ -564,6 +575,7 @@ class Agent:
                 raise AgentFault(f"agent {self.i}: waiting to join at step {first}, the run made no progress "
                                  f"for {self.opts.stage_timeout + self.opts.barrier_timeout:g} s (last step seen "
                                  f"{self._run_step})", FaultKind.SILENT)
+        log.info("agent %d: the run is at step %d: joining at step %d", self.i, self._run_step, first)
         self.step = first
 
     def _settle_offers(self, k: int) -> None:
@@ -581,6 +593,15 @@ class Agent:
                 log.info("%s", text)
                 self._event(EventKind.JOINED, text, neighbour=joiner)
 
+    def _read_idle_rings(self, k: int) -> None:
+        """The keys of in-neighbours that are not live now (departed, not yet joined): nobody blocks on them,
+        so their join requests and early values are taken here, once per step."""
+        for j in self.union_in:
+            if not self.book.live(self.i, j, k, 0):
+                ring = self.rings[j]
+                while (sample := ring.try_recv()) is not None:
+                    self._take(j, sample)
+
     def _leave_now(self, k: int) -> None:
         """SIGTERM or `consensus leave` with open membership: announce the last step, leave after it."""
         self._leave_requested = False
@@ -593,12 +614,12 @@ class Agent:
 
     def join(self) -> None:
         """Join a run in progress: ask the neighbours, take the first offered step, start there."""
-        self.joined_late = True
         scheduled = self.window[0]
         if scheduled > self._run_step + OFFER_AHEAD:  # a scheduled joiner in time: it enters as planned
-            self.step = scheduled
-            log.info("agent %d: joining at its scheduled step %d", self.i, scheduled)
-            return
+            log.info("agent %d: the run is at step %d: joining at its scheduled step %d", self.i, self._run_step,
+                     scheduled)
+            return  # run_steps waits for the run to come near that step
+        self.joined_late = True
         self.window[0] = None
         self.book.lives.clear()  # its scheduled edges are gone by now: each one starts where it is offered
         deadline = time.monotonic() + self.opts.barrier_timeout
@@ -747,7 +768,8 @@ class Agent:
             return value
         started = time.monotonic()
         if not self._aborted and not self._gone_at:  # the common case: j's next message is the one
-            self._wait_on(j, self.opts.stage_timeout)
+            # (with open membership not longer than a repeat period: a joiner may be waiting for a repeat)
+            self._wait_on(j, RESEND_PERIOD if self.open_membership else self.opts.stage_timeout)
             value = self.slots.values[j].get((step, stage))
             if value is not None:
                 return value
@@ -757,6 +779,7 @@ class Agent:
         """Wait for j's value with every check: a neighbour that stopped, died, went silent or is flooded."""
         rejected_before = self._rejected_on(j)
         notices = 0  # times this agent told its out-neighbours that it waits for j (open membership)
+        repeated_at = started
         while True:
             value = self.slots.get(j, step, stage)
             if value is not None:
@@ -787,6 +810,12 @@ class Agent:
                 held = self._held_up.get(j, 0.0)
                 if held > started and now - started < 2 * self.opts.stage_timeout:
                     waited = now - held
+                if now - repeated_at > RESEND_PERIOD:
+                    # a neighbour that subscribed after these values went out (a joiner) gets them again; for
+                    # those that hold them already they are identical repeats with newer sequence numbers
+                    repeated_at = now
+                    for sent in self._sent:
+                        self.z_pub.put(self.z_writer.stage(*sent))
                 if now - started > (notices + 1) * self.opts.stage_timeout / 2:  # every half stage timeout
                     notices += 1
                     self.z_pub.put(self.z_writer.member("wait", step, j, stage=stage))
@@ -813,7 +842,8 @@ class Agent:
                                  FaultKind.FLOOD if junk else FaultKind.SILENT, j)
             deadline = self.opts.stage_timeout - waited
             if self.open_membership:
-                deadline = min(deadline, started + (notices + 1) * self.opts.stage_timeout / 2 - now)
+                deadline = min(deadline, started + (notices + 1) * self.opts.stage_timeout / 2 - now,
+                               repeated_at + RESEND_PERIOD - now)
             if gone is not None:
                 deadline = min(deadline, DEATH_GRACE)
             self._wait_on(j, deadline)
@@ -846,6 +876,7 @@ class Agent:
             if k % 64 == 0:
                 self.slots.forget_before(k)
             if self.open_membership:
+                self._read_idle_rings(k)
                 if self._leave_requested:
                     self._leave_now(k)
                 if self._offers:
@@ -866,7 +897,7 @@ class Agent:
         extra = {}
         if self.open_membership:
             extra = {"links": self.book, "flows": self.flows, "windows": {self.i: self.window}}
-            if first > 0 and not self.joined_late:
+            if first > 0:  # a joiner: its neighbours' values for its first step must not be too far ahead
                 self._wait_for_the_run(first)
         self.phase = "stepping"
         final = run_lockstep([self.member], {self.i: initial_state(spec, self.i, dyn)}, h=spec.h,
@@ -1001,11 +1032,15 @@ class ZenohExchange:
         self.rounds = 0
 
     def exchange(self, step: int, stage: int, own: Mapping[int, np.ndarray]) -> Mapping[int, np.ndarray]:
-        self.pub.put(self.writer.stage(step, stage, own[self.i].tolist()))
+        value = own[self.i].tolist()
+        self.pub.put(self.writer.stage(step, stage, value))
         self.rounds += 1
         book = self.agent.book
         if book is None:
             return {j: self.agent.await_stage(j, step, stage) for j in self.union_in}
+        if stage == 0:
+            self.agent._sent.clear()
+        self.agent._sent.append((step, stage, value))  # repeated while it waits (see Agent._await_slow)
         heard = {}
         for j in self.union_in:  # open membership: only live edges, and a departure is no value
             if book.live(self.i, j, step, stage):

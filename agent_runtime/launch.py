@@ -306,8 +306,10 @@ def _wait(opts: LaunchOptions, spec: ScenarioSpec, procs: dict[str, subprocess.P
         failed = [n for n, c in codes.items() if c not in (None, 0)]
         if failed and first_failure is None:
             first_failure = time.monotonic()
-        # Agents stop by themselves when a neighbour fails; past a grace period, stop the rest.
-        if first_failure is not None and time.monotonic() - first_failure > opts.run.stage_timeout + 3.0:
+        # Agents stop by themselves when a neighbour fails; past a grace period, stop the rest. With open
+        # membership a failed agent is a departure: the others go on (each of their waits is bounded).
+        if (first_failure is not None and not spec.open_membership
+                and time.monotonic() - first_failure > opts.run.stage_timeout + 3.0):
             stop_all(agents)
             break
         now = time.monotonic()
@@ -327,6 +329,8 @@ def _wait(opts: LaunchOptions, spec: ScenarioSpec, procs: dict[str, subprocess.P
             procs["monitor"].wait(timeout=MONITOR_GRACE)
         except subprocess.TimeoutExpired:
             procs["monitor"].terminate()
+    if spec.open_membership:
+        return 0  # departures are part of the run: the verdict judges each final component
     return 0 if all(p.returncode == 0 for p in agents.values()) else 1
 
 

@@ -39,6 +39,14 @@ def test_a_slot_is_taken_once_and_an_identical_duplicate_is_ignored():
     assert slots.conflict is None
 
 
+def test_with_open_membership_a_sender_may_repeat_its_value_but_not_replay_it():
+    slots = StageSlots([2], window=3, repeats=True)
+    assert slots.offer(msg(seq=0), 0) == Offer.ACCEPTED
+    assert slots.offer(msg(seq=5), 0) == Offer.ACCEPTED  # its repeat while it waits: same value, newer number
+    assert slots.offer(msg(seq=5), 0) == Offer.DUPLICATE  # that message again: a replay
+    assert slots.offer(msg(seq=6, z=(0.75,)), 0) == Offer.CONFLICT  # a different value is still a conflict
+
+
 def test_a_different_value_for_a_filled_slot_is_a_conflict_naming_the_sender():
     slots = StageSlots([2], window=6)
     slots.offer(msg(seq=0, z=(0.5,)), 0)
@@ -130,8 +138,8 @@ def test_the_ledger_keeps_every_step_exactly_once():
     for j in spec.ids:
         led.add(batch(spec, j, 3, 3, seq=7))
     assert led.complete and led.rows_per_agent() == {i: 6 for i in spec.ids}
-    t, err, drift = led.complete_rows()
-    assert len(t) == 6 and drift.max() == 0.0
+    rows = led.complete_rows()
+    assert len(rows.t) == 6 and rows.drift.max() == 0.0
 
 
 def test_the_ledger_refuses_times_that_are_not_k_h_and_rows_beyond_the_horizon():
