@@ -174,15 +174,45 @@ def cmd_simulate(args) -> int:
     mode = " (fast mode: equal to the lockstep kernel up to round-off, not bit for bit)" if fast else ""
     print(f"in-process reference{mode}: {spec.name}, {len(spec.ids)} agents, {spec.n_steps} RK4 steps of h = {spec.h:g}")
     print(f"  target {spec.target_label} = {np.array2string(res.target, precision=6)}")
-    for n, i in enumerate(spec.ids):
-        print(f"  agent {i:>3}: y(T) = {np.array2string(res.y[-1, n], precision=6):<14} |e(T)| = {err[-1, n].max():.2e}")
-    print(f"  largest |e_i(T)| = {err[-1].max():.3e}; drift of sum q_i z_i = {drift:.3e}")
+    if any(spec.window(i) != (0, spec.n_steps) for i in spec.ids):
+        _print_membership(spec, res)
+    else:
+        for n, i in enumerate(spec.ids):
+            print(f"  agent {i:>3}: y(T) = {np.array2string(res.y[-1, n], precision=6):<14} "
+                  f"|e(T)| = {err[-1, n].max():.2e}")
+        print(f"  largest |e_i(T)| = {err[-1].max():.3e}; drift of sum q_i z_i = {drift:.3e}")
     if args.csv:
         from viewer.table import reference_table, write_csv
 
         write_csv(reference_table(res, dyn), args.csv)
         print(f"  wrote {args.csv}")
     return 0
+
+
+def _print_membership(spec, res) -> None:
+    """Scheduled joins and leaves: who was a member when, and each final component against its own average."""
+    import numpy as np
+
+    from agent_runtime import invariant
+    from agent_runtime.membership import final_components, plan_from_scenario
+
+    plan = plan_from_scenario(spec)
+    for i in spec.ids:
+        first, last = plan.windows[i]
+        joined = f"joins at t = {first * spec.h:g}" if first > 0 else ""
+        left = f"leaves at t = {(last + 1) * spec.h:g}" if last < spec.n_steps else ""
+        n = spec.ids.index(i)
+        state = (f"y(T) = {np.array2string(res.y[-1, n], precision=6)}" if last == spec.n_steps
+                 else f"y at its last step = {np.array2string(res.y[last, n], precision=6)}")
+        print(f"  agent {i:>3}: {state}" + "".join(f"; {w}" for w in (joined, left) if w))
+    q, y0 = spec.consensus_weights(), spec.initial_outputs()
+    for comp in final_components(spec, plan):
+        idx = [spec.ids.index(i) for i in comp]
+        value = invariant.target(q[idx], y0[idx])
+        worst = float(np.abs(res.y[-1, idx] - value).max())
+        drift = float(invariant.drift(q[idx], res.z[-1, idx], y0[idx]))
+        print(f"  component {comp}: the average of its own entry values {np.round(value, 6).tolist()}, "
+              f"largest |e_i(T)| = {worst:.3e}, drift of its sum {drift:.3e}")
 
 
 def cmd_agent(args) -> int:

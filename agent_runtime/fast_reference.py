@@ -100,6 +100,11 @@ def simulate_fast(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics],
     ``v`` at step k in the graph of step k, the last point recorded, not stepped.
     """
     n_steps = spec.n_steps if n_steps is None else n_steps
+    changes = [i for i in spec.ids if spec.window(i) != (0, spec.n_steps)]
+    if changes:  # its matrices are those of a fixed membership
+        raise ConsensusError(f"the fast mode simulates a fixed membership; agents {changes} of scenario "
+                             f"{spec.name!r} join or leave (join_at / leave_at): use the exact mode "
+                             "(network.simulate, `consensus simulate` without --fast)")
     dyn = _checked(spec, dynamics)
     ids, m, n_agents = spec.ids, dyn[0].m, len(spec.ids)
     modes = np.empty(n_steps + 1, dtype=int)

@@ -347,14 +347,14 @@ def summary(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> tuple[str, 
     results = {a.id: _read_result(opts.out_dir / f"agent-{a.id}.json") for a in spec.agents}
     target = spec.target()
     q = spec.consensus_weights()
-    targets = _component_targets(spec, results) if spec.open_membership else {}
+    comps = _final_components(spec, results) if spec.open_membership else []
+    targets = _component_targets(spec, comps)
     lines = [f"run {run.run_id} ({spec.name}, {len(spec.agents)} agents, "
              f"{run.controller or 'scenario'} controllers) finished in {wall:.1f} s"]
     lines.append(f"  target {spec.target_label} = {np.array2string(target, precision=6)}")
     failures: list[str] = []
     worst = 0.0
     done: dict[int, AgentResult] = {}
-    departed: dict[int, AgentResult] = {}
     for a in spec.agents:
         r = results[a.id]
         agent_log = opts.out_dir / f"agent-{a.id}.log"
@@ -365,9 +365,13 @@ def summary(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> tuple[str, 
             failures.append(f"agent {a.id}: {r} (see {agent_log})")
             continue
         if spec.open_membership and r.status != AgentStatus.DONE:
-            departed[a.id] = r  # open membership: a departure is the run going on without it, not a failure
+            # open membership: a departure is the run going on without it, not a failure
             if r.status == AgentStatus.LEFT:
                 done[a.id] = r
+            if r.status == AgentStatus.RUNNING:  # its last word was "running": the process was killed
+                lines.append(f"  agent {a.id:>3}: ended without a final result (killed?); its neighbours "
+                             "dropped it")
+                continue
             lines.append(f"  agent {a.id:>3}: {r.status} at step {r.step} (t = {r.t:g})"
                          + (f": {r.error}" if r.error else ""))
             continue
@@ -389,7 +393,7 @@ def summary(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> tuple[str, 
             failures.append(f"agent {a.id} rejected {rej} messages ({_reasons(r.rejected)}): a spoofing attempt, "
                             "a second process with a run's id, or a misconfigured process on this run id")
     if spec.open_membership:
-        _membership_lines(spec, results, targets, lines, failures)
+        _membership_lines(spec, results, comps, targets, lines, failures)
     elif len(done) == len(spec.agents):
         z_final = np.array([done[i].final_z for i in spec.ids])
         drift = float(invariant.drift(q, z_final, spec.initial_outputs()))
@@ -440,38 +444,29 @@ def _records(results: dict[int, AgentResult | str]) -> dict[int, dict | None]:
     return {i: (r.membership if isinstance(r, AgentResult) else None) for i, r in results.items()}
 
 
-def _component_targets(spec: ScenarioSpec, results: dict[int, AgentResult | str]) -> dict[int, np.ndarray]:
-    """Open membership: each survivor's target, the weighted average of its final component's entry values."""
-    from agent_runtime.membership import plan_from_records
+def _final_components(spec: ScenarioSpec, results: dict[int, AgentResult | str]) -> list[list[int]]:
+    """Open membership: the components of the members at the end, from what the agents recorded."""
+    from agent_runtime.membership import final_components, plan_from_records
 
-    plan = plan_from_records(spec, _records(results))
-    members = set(plan.members_at(spec.n_steps))
-    union = spec.schedule.union()
+    return final_components(spec, plan_from_records(spec, _records(results)))
+
+
+def _component_targets(spec: ScenarioSpec, comps: list[list[int]]) -> dict[int, np.ndarray]:
+    """Each survivor's target: the weighted average of its component's entry values."""
     out: dict[int, np.ndarray] = {}
-    for i in sorted(members):
-        if i in out:
-            continue
-        comp, todo = {i}, [i]
-        while todo:
-            a = todo.pop()
-            for b, _ in union.in_neighbours(a):
-                if b in members and b not in comp:
-                    comp.add(b)
-                    todo.append(b)
-        idx = [spec.ids.index(j) for j in sorted(comp)]
+    for comp in comps:
+        idx = [spec.ids.index(j) for j in comp]
         value = invariant.target(spec.consensus_weights()[idx], spec.initial_outputs()[idx])
         out.update({j: value for j in comp})
     return out
 
 
-def _membership_lines(spec: ScenarioSpec, results, targets: dict[int, np.ndarray], lines: list[str],
-                      failures: list[str]) -> None:
+def _membership_lines(spec: ScenarioSpec, results, comps: list[list[int]], targets: dict[int, np.ndarray],
+                      lines: list[str], failures: list[str]) -> None:
     """Open membership: each final component, the average it reached, the drift of its sum."""
     q = spec.consensus_weights()
-    comps: dict[tuple, list[int]] = {}
-    for i, value in targets.items():
-        comps.setdefault(tuple(value.tolist()), []).append(i)
-    for value, comp in sorted(comps.items(), key=lambda kv: min(kv[1])):
+    for comp in comps:
+        value = targets[comp[0]]
         finished = [i for i in comp if isinstance(results[i], AgentResult) and results[i].status == AgentStatus.DONE]
         if len(finished) != len(comp):
             failures.append(f"component {sorted(comp)}: agents {sorted(set(comp) - set(finished))} did not finish")

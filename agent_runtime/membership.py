@@ -166,3 +166,29 @@ def plan_from_records(spec, records: Mapping[int, Mapping[str, Any] | None]) -> 
         if i not in books:
             books[i] = scheduled_lives(windows, {i: hears[i]}, spec.n_steps)[i]
     return Plan(windows, books)
+
+
+def components(spec, members: Iterable[int]) -> list[list[int]]:
+    """The connected components of the scenario's union graph among ``members`` (sorted, by smallest id)."""
+    union = spec.schedule.union()
+    left = set(members)
+    out: list[list[int]] = []
+    for i in sorted(left):
+        if i not in left:
+            continue
+        comp, todo = {i}, [i]
+        left.discard(i)
+        while todo:
+            a = todo.pop()
+            for b in [j for j, _ in union.in_neighbours(a)] + [e.dst for e in union.edges if e.src == a]:
+                if b in left:
+                    left.discard(b)
+                    comp.add(b)
+                    todo.append(b)
+        out.append(sorted(comp))
+    return out
+
+
+def final_components(spec, plan: Plan) -> list[list[int]]:
+    """The components of the members at the last step: each converges to its own average."""
+    return components(spec, plan.members_at(spec.n_steps))

@@ -37,7 +37,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
-from lockstep_zenoh import make_graph, out_neighbours  # noqa: E402  (pure python graphs)
+from lockstep_zenoh import make_graph  # noqa: E402  (pure python graphs)
 
 NAME = "lockstep_helics"
 CODE = 1_000_000.0  # value = sender * CODE + round: exact in a double for our sizes

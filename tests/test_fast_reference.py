@@ -43,7 +43,8 @@ from agent_runtime.scenario import ScenarioSpec, load_scenario
 from tests.test_network import agent_blocks, graph_edges, oracle_laplacian, oracle_modes
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
-BUNDLED = sorted(p for p in SCENARIOS.glob("*.toml") if p.name != "paper-as-printed.toml")
+BUNDLED = sorted(p for p in SCENARIOS.glob("*.toml") if p.name not in ("paper-as-printed.toml", "membership.toml"))
+# membership.toml schedules a join and a leave: the fast mode refuses it (test below)
 FIELDS = ("y", "z", "u", "v")
 REL_TOL = 1e-12
 # t = 12 covers the switches at 5 and 10 (G1 -> G2 -> G1) of the periodic scenarios.
@@ -229,3 +230,10 @@ def test_api_and_cli_fast_mode(capsys: pytest.CaptureFixture[str]) -> None:
     args.fast = False
     assert cli.cmd_simulate(args) == 0
     assert "fast mode" not in capsys.readouterr().out
+
+
+def test_the_fast_mode_refuses_scheduled_joins_and_leaves() -> None:
+    spec = load_scenario(SCENARIOS / "membership.toml")
+    with pytest.raises(ConsensusError) as info:
+        simulate_fast(spec, {})
+    assert "agents [3, 6]" in str(info.value) and "exact mode" in str(info.value)

@@ -157,3 +157,16 @@ def test_a_departure_reported_by_a_neighbour_ends_what_is_expected_of_the_depart
     assert led.complete_rows().t[-1] == pytest.approx(2.0)
     led.add(rows(spec, res, 4, 150, 201, seq=0, inc=99))  # a restart: a new incarnation, a new life
     assert len(led.lives[4]) == 2 and led.lives[4][1].first == 150
+
+
+def test_simulate_prints_each_final_component_against_its_own_average(capsys):
+    import argparse
+
+    from agent_runtime import cli
+
+    args = argparse.Namespace(scenario=str(MEMBERSHIP), controller=None, t_final=None, csv=None)
+    assert cli.cmd_simulate(args) == 0
+    out = capsys.readouterr().out
+    assert "agent   6: y(T)" in out and "joins at t = 4" in out and "leaves at t = 12" in out, out
+    assert "component [1, 2]: the average of its own entry values [0.5]" in out, out
+    assert "component [4, 5, 6]" in out and "nan" not in out, out

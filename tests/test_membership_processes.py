@@ -25,9 +25,10 @@ from agent_runtime.network import simulate
 from agent_runtime.scenario import load_scenario
 from tests.procs import SCENARIOS, Procs, agent_cmd, consensus, free_port, result, router_cmd
 
-#: |y_i(T) - target| after the run: the consensus part decays at >= 1.5 /s on these graphs, but agent 5's
-#: plant (an undamped oscillator under its tracking loop) takes the longest; the exact check is the sum
-CONVERGED = 1e-4
+#: |y_i(T) - target| at the end (the issue's bound); membership-ring runs 30 s so that agent 5 (an undamped
+#: oscillator under its tracking loop, the slowest to settle) gets there after a change at t of about 4.
+#: The exact check is the sum (sum_is_kept); a rejoin at t of about 11 gets ten times this bound.
+CONVERGED = 1e-6
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(300)]
 

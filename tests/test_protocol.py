@@ -45,7 +45,7 @@ def test_a_valid_stage_message_round_trips_exactly():
     (stage(run="run-2"), Reject.RUN),
     (stage(dig="ffffffffffffffff"), Reject.DIGEST),
     (stage(sender=4), Reject.SENDER_KEY),
-    (stage(typ=7), Reject.TYPE),
+    (stage(typ=max(protocol.MEMBER_TYPES) + 1), Reject.TYPE),
     (stage(z=(math.nan,)), Reject.NON_FINITE),
     (stage(z=(-math.inf,)), Reject.NON_FINITE),
     (stage(z=(1.0, 2.0)), Reject.FIELD),

@@ -414,11 +414,11 @@ UNKNOWN_KEYS = [
      "defaults: unknown key 'controler'; 'controller' is a key of the top level (the keys of [defaults] are k, l)"),
     ("seed = 2", "seed = 2\nweigths = [1.0, 2.0, 3.0]",
      "(top level): unknown key 'weigths'; did you mean 'weights'? (the keys of the top level are name, "
-     "description, h, t_final, seed, controller, telemetry_every, allow_unbalanced, weights, defaults, agents, "
-     "topology)"),
+     "description, h, t_final, seed, controller, telemetry_every, allow_unbalanced, on_departure, weights, defaults, "
+     "agents, topology)"),
     ("x0 = [0.25]", "x0 = [0.25]\nX0 = [0.5]",
      "agents[2] (agent 3): unknown key 'X0'; did you mean 'x0'? (the keys of an [[agents]] table are id, name, "
-     "A, B, C, x0, xi0, controller, k, l, R, static_lambda)"),
+     "A, B, C, x0, xi0, controller, k, l, R, static_lambda, leave_at, join_at)"),
     ("x0 = [0.25]", "x0 = [0.25]\nk = { method = \"lqr\", qq = 2.0 }",
      "agents[2] (agent 3).k: unknown key 'qq'; did you mean 'q'? (the keys of a gain table are method, q, r, "
      "poles, value)"),

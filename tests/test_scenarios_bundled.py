@@ -44,7 +44,12 @@ def _args(path: Path) -> argparse.Namespace:
     return argparse.Namespace(scenario=str(path), controller=None, t_final=None, csv=None)
 
 
-@pytest.mark.parametrize("path", BUNDLED, ids=[p.stem for p in BUNDLED])
+# membership.toml has a scheduled join and leave: each component's own average is checked in
+# tests/test_membership.py (test_survivors_reach_the_average_of_their_own_entry_values_per_component)
+FIXED_MEMBERS = [p for p in BUNDLED if p.name != "membership.toml"]
+
+
+@pytest.mark.parametrize("path", FIXED_MEMBERS, ids=[p.stem for p in FIXED_MEMBERS])
 def test_bundled_scenario_converges(path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     spec = load_scenario(path)
     assert cli.cmd_design(_args(path)) == 0

@@ -38,6 +38,7 @@ from agent_runtime.zenoh_session import ZenohOptions, open_session
 log = logging.getLogger("consensus.monitor")
 
 QUIET_LINGER = 1.0  # s without news, once every unfinished agent is gone, before the monitor gives up
+LAST_WORDS = 1.0  # s after an agent's token vanished for its last event to arrive (another route)
 
 
 class Sink(Protocol):
@@ -339,6 +340,8 @@ class Monitor:
         self.inbox = Inbox()
         self.reports: dict[int, str] = {}
         self.over: set[int] = set()  # agents that will send nothing more (fault, stop, left)
+        self.vanished: dict[int, float] = {}  # agent -> when its liveliness token vanished
+        self.finished_token: set[int] = set()  # agents whose done token appeared
         self.done: set[int] = set()  # agents that said they are done
         self._heard: set[int] = set()  # agents whose telemetry reached the monitor
         self.alive_seen: set[int] = set()
@@ -382,6 +385,9 @@ class Monitor:
             tok = keys.parse_token(str(sample.key_expr), run)
             if tok is not None and tok.kind == keys.TokenKind.ALIVE and tok.agent in ids and tok.digest == env.digest:
                 inbox.put("token", tok.agent, sample.kind == zenoh.SampleKind.PUT)
+            elif tok is not None and tok.kind == keys.TokenKind.DONE and tok.agent in ids:
+                if sample.kind == zenoh.SampleKind.PUT:  # it finished every step: its end is no departure
+                    inbox.put("done token", tok.agent)
 
         self.tel_sub = s.declare_subscriber(keys.telemetry_all(run), on_telemetry)
         self.ev_sub = s.declare_subscriber(keys.event_all(run), on_event)
@@ -408,9 +414,13 @@ class Monitor:
                 self.alive_seen.add(j)
             elif j in self.alive_seen:
                 self.over.add(j)
-                if self.ledger.open and j not in self.done:
+                self.vanished.setdefault(j, time.monotonic())
+                if self.ledger.open and j not in self.done and j not in self.finished_token:
                     self.ledger.departed(j, self.ledger.last_row(j) + 1, "its process ended")
                     self._log_network()
+            return False
+        if kind == "done token":
+            self.finished_token.add(item[1])
             return False
         if kind == "rejected":
             _, j, err = item
@@ -547,7 +557,10 @@ class Monitor:
     def _finished(self, quiet_since: float) -> bool:
         quiet = time.monotonic() - quiet_since
         if self.ledger.complete:  # every step is in: wait for the agents' last words (sent right after)
-            return self.over | self.done >= set(self.spec.ids) or quiet > self.cfg.stage_timeout
+            now = time.monotonic()
+            silent = {j for j, at in self.vanished.items() if now - at > LAST_WORDS}
+            return (self.over - set(self.vanished)) | silent | self.done >= set(self.spec.ids) or \
+                quiet > self.cfg.stage_timeout
         unfinished = {i for i in self.spec.ids if not self.ledger.agent_complete(i)}
         if unfinished <= self.over and quiet > QUIET_LINGER:
             return True
