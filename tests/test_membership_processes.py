@@ -125,6 +125,7 @@ def test_a_scheduled_leave_splits_the_graph_and_each_part_reaches_its_own_averag
     assert summary["complete"], summary
     assert sorted(c["members"] for c in summary["components"]) == [[1, 2], [4, 5, 6]]
     assert any("agent 3 left" in e for e in summary["membership"]), summary["membership"]
+    assert any("agent 6 joined at t = 4" in e for e in summary["membership"]), summary["membership"]
     replay_matches(spec, folder, [1, 2, 3, 4, 5, 6])
 
 
@@ -201,7 +202,7 @@ def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
         assert len(result(tmp_path, i)["membership"]["edges"]["6"]) == 2, result(tmp_path, i)["membership"]
     average = np.mean([entry(spec, i) for i in spec.ids])  # it entered with its own output again
     sum_is_kept(spec, tmp_path, spec.ids)  # exact: its first life's flows left every neighbour's z
-    for i in spec.ids:  # it came back at t of about 11: 9 s to agree again
+    for i in spec.ids:  # it came back at t of about 11: 19 s to agree again
         assert abs(result(tmp_path, i)["final_y"][0] - average) < 10 * CONVERGED, (i, result(tmp_path, i)["final_y"])
 
 

@@ -13,6 +13,7 @@ paths put the quantity first, then the agent, so that one view can take
 ``/reports/agent_<i>``                      static: design report, controller kind, m
 ``/outputs/agent_<i>``                      y_i           (Scalars, m values per row)
 ``/outputs/average``                        the target average (constant reference)
+``/outputs/target/agent_<i>``               open membership: the average of agent i's component then
 ``/abstraction/agent_<i>``                  z_i
 ``/error/agent_<i>``                        e_i = y_i - average (signed)
 ``/log10_abs_error/agent_<i>``              log10 |e_i|   (see "log scale" below)
@@ -52,6 +53,7 @@ RUN = "/run"
 REPORTS = "/reports"
 OUTPUTS = "/outputs"
 AVERAGE = "/outputs/average"
+TARGET = "/outputs/target"  # open membership: agent_<i> is the average of its component then
 ABSTRACTION = "/abstraction"
 ERROR = "/error"
 LOG10_ERROR = "/log10_abs_error"

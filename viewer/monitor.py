@@ -220,10 +220,9 @@ class TelemetryLedger:
     def add(self, batch: TelemetryBatch) -> None:
         j, rows, k0 = batch.sender, batch.rows, batch.k0
         life = self.lives[j][-1]
+        scheduled_entry = life.first > 0 and k0 == life.first and len(self.lives[j]) == 1
         if life.incarnation is None:
             life.incarnation = batch.incarnation
-            if life.first > 0 and k0 == life.first:
-                self.membership_log.append(f"agent {j} joined at t = {k0 * self.spec.h:g} (step {k0}, as scheduled)")
         elif life.incarnation != batch.incarnation:
             if self.open and (life.open_end or k0 > life.last) and k0 > self.last_row(j):
                 life = Life(k0, self.spec.n_steps, batch.incarnation)  # a restart: a new life
@@ -266,6 +265,8 @@ class TelemetryLedger:
         if batch.gv is not None:
             self.gv[k0:k0 + rows, a] = batch.gv
         self.have[k0:k0 + rows, a] = True
+        if scheduled_entry:  # its first rows, checked and kept
+            self.membership_log.append(f"agent {j} joined at t = {k0 * h:g} (step {k0}, as scheduled)")
         if k0 == life.first and not np.allclose(y[0], self.z0[a], rtol=1e-12, atol=1e-300):
             self.conflicts.append(f"agent {j} reports y({k0 * h:g}) = {y[0].tolist()} at its entry, the scenario "
                                   f"gives {self.z0[a].tolist()}: it does not run this scenario's initial state")

@@ -53,6 +53,7 @@ from viewer.entities import (  # noqa: F401  (re-exported)
     SWITCH_ON_ERROR,
     SWITCH_ON_LOG10_ERROR,
     SWITCH_ON_OUTPUTS,
+    TARGET,
     TIMELINE,
     TRACKING,
     AgentInfo,
@@ -217,6 +218,7 @@ class Recording:
         self._pending_rows: dict[str, int] = {}
         self._last_flush = time.monotonic()
         self._t_first: float | None = None
+        self._target_styled: set[int] = set()  # agents whose target line has its style
         self._t_last: float | None = None
         self._order = sorted(self.agents)  # circle order of graph nodes, fixed for the run
         # What each plot with switch marks shows so far, [low, high]: a mark spans it.
@@ -566,7 +568,8 @@ class Recording:
         U = self._matrix(u, k, a.m, "u")
         Vv = None if V is None else self._matrix(V, k, 1, "V")
         G = None if gamma_v is None else self._matrix(gamma_v, k, 1, "gamma_v")
-        E = Y - (self.average[None, :] if target is None else self._matrix(target, k, a.m, "target"))
+        T = None if target is None else self._matrix(target, k, a.m, "target")
+        E = Y - (self.average[None, :] if T is None else T)
         logE = _log10_abs(E)
         t_ns = _to_ns(tt)
         with self._op():
@@ -576,6 +579,13 @@ class Recording:
             self._send(agent_entity(LOG10_ERROR, agent_id), t_ns, logE)
             self._send(agent_entity(TRACKING, agent_id), t_ns, np.abs(Y - Z))
             self._send(agent_entity(INPUT, agent_id), t_ns, U)
+            if T is not None:  # the grey line each agent's output goes to: its component's average
+                if agent_id not in self._target_styled:
+                    self._target_styled.add(agent_id)
+                    self._rec.log(agent_entity(TARGET, agent_id), rr.SeriesLines(
+                        colors=[AVERAGE_COLOR] * a.m, widths=1.5, names=channel_names(f"target of {a.name}", "y", a.m)),
+                        static=True)
+                self._send(agent_entity(TARGET, agent_id), t_ns, T)
             if Vv is not None:
                 self._send(f"{agent_entity(SIMULATION, agent_id)}/V", t_ns, Vv)
                 self._send(f"{agent_entity(LOG10_SIMULATION, agent_id)}/V", t_ns, _log10_abs(Vv))
