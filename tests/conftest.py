@@ -36,3 +36,18 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
         pytest.fail(f"the viewer probe failed: {verdict[1]}", pytrace=False)
     if verdict is not None:
         pytest.skip(str(verdict))
+
+
+@pytest.fixture
+def net(tmp_path):
+    """A router on a free loopback port, and a Procs that kills whatever is left."""
+    import time
+
+    from tests.procs import Procs, free_port, router_cmd
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = Procs(tmp_path)
+    procs.start("router", router_cmd(endpoint))
+    time.sleep(0.8)
+    yield procs, endpoint
+    procs.kill_all()

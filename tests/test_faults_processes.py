@@ -18,8 +18,7 @@ from agent_runtime.protocol import Reject
 from agent_runtime.network import simulate
 from agent_runtime.scenario import load_scenario
 from agent_runtime.zenoh_session import ZenohOptions, open_session
-from tests.procs import (Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, pids_with, result,
-                         router_cmd, wait_for_log)
+from tests.procs import agent_cmd, consensus, monitor_cmd, paper_variant, pids_with, result, wait_for_log
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(180)]
 
@@ -30,17 +29,6 @@ def wait_until_started(launcher: subprocess.Popen, agent_log: Path, timeout: flo
     while not (agent_log.exists() and "every agent is ready" in agent_log.read_text()):
         assert time.monotonic() < deadline and launcher.poll() is None, "agents never started"
         time.sleep(0.1)
-
-
-@pytest.fixture
-def net(tmp_path):
-    """A router on a free loopback port, and a Procs that kills whatever is left."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs = Procs(tmp_path)
-    procs.start("router", router_cmd(endpoint))
-    time.sleep(0.8)
-    yield procs, endpoint
-    procs.kill_all()
 
 
 def start_agents(procs, endpoint, scen, run_id, *extra, ids=(1, 2, 3, 4)):

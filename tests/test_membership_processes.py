@@ -23,7 +23,7 @@ from agent_runtime.designs import dynamics_of
 from agent_runtime.membership import plan_from_records
 from agent_runtime.network import simulate
 from agent_runtime.scenario import load_scenario
-from tests.procs import SCENARIOS, Procs, agent_cmd, consensus, free_port, result, router_cmd
+from tests.procs import SCENARIOS, agent_cmd, consensus, result
 
 #: |y_i(T) - target| at the end (the issue's bound); membership-ring runs 30 s so that agent 5 (an undamped
 #: oscillator under its tracking loop, the slowest to settle) gets there after a change at t of about 4.
@@ -60,6 +60,16 @@ def launch(tmp_path: Path, scenario: Path, run_id: str, *extra: str) -> subproce
                             start_new_session=True)
 
 
+def launch_ring_running(tmp_path: Path, run_id: str):
+    """`consensus run` of the ring at 4x real time, returned once every agent steps (and 1 s more)."""
+    spec = load_scenario(RING)
+    run = launch(tmp_path, RING, run_id, "--realtime-factor", "4")
+    folder = tmp_path / run_id
+    wait_running(folder, spec.ids)
+    time.sleep(1.0)
+    return spec, run, folder
+
+
 def finish(run: subprocess.Popen, timeout: float = 240.0) -> tuple[int, str]:
     try:
         out, err = run.communicate(timeout=timeout)
@@ -90,11 +100,7 @@ def replay_matches(spec, folder: Path, ids) -> None:
 
 
 def test_a_crash_leaves_five_that_reach_their_own_average(tmp_path):
-    spec = load_scenario(RING)
-    run = launch(tmp_path, RING, "crash", "--realtime-factor", "4")
-    folder = tmp_path / "crash"
-    wait_running(folder, spec.ids)
-    time.sleep(1.0)
+    spec, run, folder = launch_ring_running(tmp_path, "crash")
     pid = json.loads((folder / "agents.json").read_text())["4"]
     os.kill(pid, signal.SIGKILL)
     code, out = finish(run)
@@ -130,11 +136,7 @@ def test_a_scheduled_leave_splits_the_graph_and_each_part_reaches_its_own_averag
 
 
 def test_consensus_leave_announces_the_last_step(tmp_path):
-    spec = load_scenario(RING)
-    run = launch(tmp_path, RING, "leave", "--realtime-factor", "4")
-    folder = tmp_path / "leave"
-    wait_running(folder, spec.ids)
-    time.sleep(1.0)
+    spec, run, folder = launch_ring_running(tmp_path, "leave")
     proc = subprocess.run(consensus("leave", "leave", "--id", "2", "--runs-dir", str(tmp_path)), capture_output=True,
                           text=True, timeout=30)
     assert proc.returncode == 0, proc.stderr
@@ -148,16 +150,6 @@ def test_consensus_leave_announces_the_last_step(tmp_path):
         assert abs(result(folder, i)["final_y"][0] - average) < CONVERGED
     sum_is_kept(spec, folder, survivors)
     replay_matches(spec, folder, [1, 2, 3, 4, 5, 6])
-
-
-@pytest.fixture
-def net(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs = Procs(tmp_path)
-    procs.start("router", router_cmd(endpoint))
-    time.sleep(0.8)
-    yield procs, endpoint
-    procs.kill_all()
 
 
 def test_a_late_joiner_enters_with_its_own_output_and_the_average_includes_it(tmp_path, net):
