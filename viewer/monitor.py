@@ -563,7 +563,13 @@ class Monitor:
             return (self.over - set(self.vanished)) | silent | self.done >= set(self.spec.ids) or \
                 quiet > self.cfg.stage_timeout
         unfinished = {i for i in self.spec.ids if not self.ledger.agent_complete(i)}
-        if unfinished <= self.over and quiet > QUIET_LINGER:
+        # An agent that finished every step sent every batch before it said so: its last one may still be on
+        # its way (another publisher, another route), so wait for it up to the stage timeout, not a moment.
+        sent_all = unfinished & (self.done | self.finished_token)
+        if unfinished <= self.over and quiet > (self.cfg.stage_timeout if sent_all else QUIET_LINGER):
+            if sent_all:
+                log.warning("monitor: agents %s finished every step but their last rows did not arrive within "
+                            "%g s: the recording is incomplete", sorted(sent_all), self.cfg.stage_timeout)
             return True
         # an agent frozen or cut off while the others left: its neighbours stop within the stage timeout
         return bool(self.over) and quiet > 2 * self.cfg.stage_timeout + QUIET_LINGER
