@@ -342,6 +342,7 @@ class Monitor:
         self.reports: dict[int, str] = {}
         self.over: set[int] = set()  # agents that will send nothing more (fault, stop, left)
         self.vanished: dict[int, float] = {}  # agent -> when its liveliness token vanished
+        self.said_over: set[int] = set()  # agents that said why they stopped (fault, stop, left)
         self.finished_token: set[int] = set()  # agents whose done token appeared
         self.done: set[int] = set()  # agents that said they are done
         self._heard: set[int] = set()  # agents whose telemetry reached the monitor
@@ -459,6 +460,7 @@ class Monitor:
             self.reports[ev.sender] = ev.report
         if ev.kind in (EventKind.FAULT, EventKind.STOPPED) or (ev.kind == EventKind.LEFT and ev.neighbour is None):
             self.over.add(ev.sender)
+            self.said_over.add(ev.sender)
         if ev.kind == EventKind.LEFT and ev.neighbour is None:
             self.ledger.left(ev.sender, ev.step)
         elif ev.kind == EventKind.LEFT and ev.neighbour in self.ledger.index:
@@ -563,13 +565,14 @@ class Monitor:
             return (self.over - set(self.vanished)) | silent | self.done >= set(self.spec.ids) or \
                 quiet > self.cfg.stage_timeout
         unfinished = {i for i in self.spec.ids if not self.ledger.agent_complete(i)}
-        # An agent that finished every step sent every batch before it said so: its last one may still be on
-        # its way (another publisher, another route), so wait for it up to the stage timeout, not a moment.
-        sent_all = unfinished & (self.done | self.finished_token)
-        if unfinished <= self.over and quiet > (self.cfg.stage_timeout if sent_all else QUIET_LINGER):
-            if sent_all:
-                log.warning("monitor: agents %s finished every step but their last rows did not arrive within "
-                            "%g s: the recording is incomplete", sorted(sent_all), self.cfg.stage_timeout)
+        # An agent that did not say why it is over (its token vanished, or it said it is done) may have sent
+        # its last rows and words before its token went: they travel on other keys and may come later (seen
+        # at N = 64 under load), so it gets the stage timeout of quiet, not a moment.
+        unexplained = unfinished - self.said_over
+        if unfinished <= self.over and quiet > (self.cfg.stage_timeout if unexplained else QUIET_LINGER):
+            if unexplained:
+                log.warning("monitor: agents %s ended without their last rows within %g s: the recording is "
+                            "incomplete", sorted(unexplained), self.cfg.stage_timeout)
             return True
         # an agent frozen or cut off while the others left: its neighbours stop within the stage timeout
         return bool(self.over) and quiet > 2 * self.cfg.stage_timeout + QUIET_LINGER
