@@ -538,11 +538,7 @@ class Agent:
         elif (msg.kind == "join" and self.phase == "stepping" and j in self.union_in
               and not self.book.is_open(j, self.step)):
             if j not in self._offers:
-                start = max(self.step, self.window[0]) + OFFER_AHEAD
-                if start <= self.window[1]:
-                    self._offers[j] = start
-                    self.z_pub.put(self.z_writer.member("offer", start, j))
-                    log.info("agent %d: agent %d wants to join: offered an edge from step %d", self.i, j, start)
+                self._offer(j)
         elif msg.kind == "offer" and msg.target == self.i:
             started = self.phase == "stepping"
             ok = (msg.step <= self.spec.n_steps and not self.book.is_open(j, self.step)
@@ -578,6 +574,14 @@ class Agent:
         log.info("agent %d: the run is at step %d: joining at step %d", self.i, self._run_step, first)
         self.step = first
 
+    def _offer(self, j: int) -> None:
+        """Offer joiner j an edge from a step far enough ahead of this agent's own (if the run lasts that long)."""
+        start = max(self.step, self.window[0]) + OFFER_AHEAD
+        if start <= self.window[1]:
+            self._offers[j] = start
+            self.z_pub.put(self.z_writer.member("offer", start, j))
+            log.info("agent %d: agent %d wants to join: offered an edge from step %d", self.i, j, start)
+
     def _settle_offers(self, k: int) -> None:
         """At the step this agent offered a joiner, wait for its answer: the edge starts on both ends, or not."""
         for joiner, start in list(self._offers.items()):
@@ -587,11 +591,14 @@ class Agent:
             while (joiner, start) not in self._answers and time.monotonic() < deadline:
                 self._wait_on(joiner, deadline - time.monotonic())  # its answer comes on its key
             del self._offers[joiner]
-            if self._answers.pop((joiner, start), False):
+            answer = self._answers.pop((joiner, start), None)
+            if answer:
                 self.book.start(joiner, start)
                 text = f"agent {self.i}: agent {joiner} joined: their edge starts at step {start} (t = {self._t(start):g})"
                 log.info("%s", text)
                 self._event(EventKind.JOINED, text, neighbour=joiner)
+            elif answer is False:  # declined: it entered later than this step (another neighbour's offer came first)
+                self._offer(joiner)
 
     def _read_idle_rings(self, k: int) -> None:
         """The keys of in-neighbours that are not live now (departed, not yet joined): nobody blocks on them,

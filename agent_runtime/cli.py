@@ -194,7 +194,7 @@ def _print_membership(spec, res) -> None:
     import numpy as np
 
     from agent_runtime import invariant
-    from agent_runtime.membership import final_components, plan_from_scenario
+    from agent_runtime.membership import component_targets, final_components, plan_from_scenario
 
     plan = plan_from_scenario(spec)
     for i in spec.ids:
@@ -206,9 +206,11 @@ def _print_membership(spec, res) -> None:
                  else f"y at its last step = {np.array2string(res.y[last, n], precision=6)}")
         print(f"  agent {i:>3}: {state}" + "".join(f"; {w}" for w in (joined, left) if w))
     q, y0 = spec.consensus_weights(), spec.initial_outputs()
-    for comp in final_components(spec, plan):
+    comps = final_components(spec, plan)
+    targets = component_targets(spec, comps)
+    for comp in comps:
         idx = [spec.ids.index(i) for i in comp]
-        value = invariant.target(q[idx], y0[idx])
+        value = targets[comp[0]]
         worst = float(np.abs(res.y[-1, idx] - value).max())
         drift = float(invariant.drift(q[idx], res.z[-1, idx], y0[idx]))
         print(f"  component {comp}: the average of its own entry values {np.round(value, 6).tolist()}, "

@@ -34,6 +34,7 @@ import numpy as np
 
 from agent_runtime import invariant, keys, protocol
 from agent_runtime.errors import ConsensusError
+from agent_runtime.membership import Plan, component_targets, final_components, plan_from_records
 from agent_runtime.ports import die_with_parent, free_port
 from agent_runtime.protocol import AgentResult, AgentStatus, MonitorSummary
 from agent_runtime.run_options import RunOptions, agent_argv, monitor_argv
@@ -347,8 +348,10 @@ def summary(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> tuple[str, 
     results = {a.id: _read_result(opts.out_dir / f"agent-{a.id}.json") for a in spec.agents}
     target = spec.target()
     q = spec.consensus_weights()
-    comps = _final_components(spec, results) if spec.open_membership else []
-    targets = _component_targets(spec, comps)
+    # open membership: who computed what, edge by edge, from what the agents recorded (once for every check)
+    plan = plan_from_records(spec, _records(results)) if spec.open_membership else None
+    comps = final_components(spec, plan) if plan is not None else []
+    targets = component_targets(spec, comps)
     lines = [f"run {run.run_id} ({spec.name}, {len(spec.agents)} agents, "
              f"{run.controller or 'scenario'} controllers) finished in {wall:.1f} s"]
     lines.append(f"  target {spec.target_label} = {np.array2string(target, precision=6)}")
@@ -405,7 +408,7 @@ def summary(opts: LaunchOptions, spec: ScenarioSpec, wall: float) -> tuple[str, 
     if run.monitor and run.telemetry:
         lines.append("  " + _recording_line(opts, failures))
     if opts.check_reference and (len(done) == len(spec.agents) or (spec.open_membership and done)):
-        line, same = _reference_check(spec, done, results)
+        line, same = _reference_check(spec, done, plan)
         lines.append("  " + line)
         if not same:
             failures.append("the final states differ from the in-process reference (same RK4, same arithmetic)")
@@ -444,23 +447,6 @@ def _records(results: dict[int, AgentResult | str]) -> dict[int, dict | None]:
     return {i: (r.membership if isinstance(r, AgentResult) else None) for i, r in results.items()}
 
 
-def _final_components(spec: ScenarioSpec, results: dict[int, AgentResult | str]) -> list[list[int]]:
-    """Open membership: the components of the members at the end, from what the agents recorded."""
-    from agent_runtime.membership import final_components, plan_from_records
-
-    return final_components(spec, plan_from_records(spec, _records(results)))
-
-
-def _component_targets(spec: ScenarioSpec, comps: list[list[int]]) -> dict[int, np.ndarray]:
-    """Each survivor's target: the weighted average of its component's entry values."""
-    out: dict[int, np.ndarray] = {}
-    for comp in comps:
-        idx = [spec.ids.index(j) for j in comp]
-        value = invariant.target(spec.consensus_weights()[idx], spec.initial_outputs()[idx])
-        out.update({j: value for j in comp})
-    return out
-
-
 def _membership_lines(spec: ScenarioSpec, results, comps: list[list[int]], targets: dict[int, np.ndarray],
                       lines: list[str], failures: list[str]) -> None:
     """Open membership: each final component, the average it reached, the drift of its sum."""
@@ -482,21 +468,15 @@ def _membership_lines(spec: ScenarioSpec, results, comps: list[list[int]], targe
             failures.append(f"component {sorted(comp)}: its sum drifted by {drift:.3e}, beyond {tol:.1e}")
 
 
-def _reference_check(spec: ScenarioSpec, results: dict[int, AgentResult],
-                     all_results: dict[int, AgentResult | str] | None = None) -> tuple[str, bool]:
+def _reference_check(spec: ScenarioSpec, results: dict[int, AgentResult], plan: Plan | None) -> tuple[str, bool]:
     """Compare the final states with the in-process reference (same kernel, in one process).
 
     With open membership the reference replays the run's membership, edge by edge, from what
-    the agents recorded (``membership.plan_from_records``).
+    the agents recorded (``plan``, from ``membership.plan_from_records``).
     """
     from agent_runtime.designs import dynamics_of
     from agent_runtime.network import simulate
 
-    plan = None
-    if spec.open_membership:
-        from agent_runtime.membership import plan_from_records
-
-        plan = plan_from_records(spec, _records(all_results or results))
     ref = simulate(spec, dynamics_of(spec), plan=plan)
     dev = max(float(np.abs(np.array(results[i].final_state) - ref.final_states[i]).max()) for i in results)
     verdict = "identical" if dev == 0 else ("agrees" if dev <= 1e-12 else "DIFFERS")

@@ -16,6 +16,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from agent_runtime import invariant
+
 Stage = tuple[int, int]  # (step, stage)
 
 
@@ -168,9 +170,18 @@ def plan_from_records(spec, records: Mapping[int, Mapping[str, Any] | None]) -> 
     return Plan(windows, books)
 
 
-def components(spec, members: Iterable[int]) -> list[list[int]]:
-    """The connected components of the scenario's union graph among ``members`` (sorted, by smallest id)."""
-    union = spec.schedule.union()
+
+def neighbour_map(spec) -> dict[int, set[int]]:
+    """Each agent's neighbours in the scenario's union graph, either way (the graphs are undirected here)."""
+    out: dict[int, set[int]] = {i: set() for i in spec.ids}
+    for e in spec.schedule.union().edges:
+        out[e.src].add(e.dst)
+        out[e.dst].add(e.src)
+    return out
+
+
+def components(neighbours: Mapping[int, set[int]], members: Iterable[int]) -> list[list[int]]:
+    """The connected components among ``members`` (each sorted; ordered by smallest id)."""
     left = set(members)
     out: list[list[int]] = []
     for i in sorted(left):
@@ -179,16 +190,25 @@ def components(spec, members: Iterable[int]) -> list[list[int]]:
         comp, todo = {i}, [i]
         left.discard(i)
         while todo:
-            a = todo.pop()
-            for b in [j for j, _ in union.in_neighbours(a)] + [e.dst for e in union.edges if e.src == a]:
-                if b in left:
-                    left.discard(b)
-                    comp.add(b)
-                    todo.append(b)
+            for b in neighbours[todo.pop()] & left:
+                left.discard(b)
+                comp.add(b)
+                todo.append(b)
         out.append(sorted(comp))
     return out
 
 
 def final_components(spec, plan: Plan) -> list[list[int]]:
     """The components of the members at the last step: each converges to its own average."""
-    return components(spec, plan.members_at(spec.n_steps))
+    return components(neighbour_map(spec), plan.members_at(spec.n_steps))
+
+
+def component_targets(spec, comps: Iterable[Sequence[int]]) -> dict[int, Any]:
+    """Each member's target: the weighted average of its component's entry values z_j(entry) = y_j(0)."""
+    q, y0 = spec.consensus_weights(), spec.initial_outputs()
+    out: dict[int, Any] = {}
+    for comp in comps:
+        idx = [spec.ids.index(j) for j in comp]
+        value = invariant.target(q[idx], y0[idx])
+        out.update({j: value for j in comp})
+    return out

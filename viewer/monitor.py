@@ -31,6 +31,7 @@ import numpy as np
 from agent_runtime import invariant, keys, protocol
 from agent_runtime.errors import AgentFault, ConsensusError, WireError
 from agent_runtime.inbox import Empty, Inbox
+from agent_runtime.membership import component_targets, components, neighbour_map
 from agent_runtime.protocol import Event, EventKind, FaultKind, MonitorSummary, Reject, TelemetryBatch
 from agent_runtime.scenario import ScenarioSpec
 from agent_runtime.zenoh_session import ZenohOptions, open_session
@@ -127,8 +128,7 @@ class TelemetryLedger:
         self.z0 = spec.initial_outputs()  # z_i(0) = y_i(0) = C_i x_i(0), also a joiner's entry value
         self.open = spec.open_membership
         self.lives: dict[int, list[Life]] = {i: [Life(*spec.window(i))] for i in self.ids}
-        union = spec.schedule.union()
-        self.neighbours = {i: {j for j, _ in union.in_neighbours(i)} for i in self.ids}
+        self.neighbours = neighbour_map(spec)
         self.done_upto = min(life.first for lives in self.lives.values() for life in lives)
         self.last_seq: dict[int, int] = {}
         self.conflicts: list[str] = []
@@ -182,34 +182,13 @@ class TelemetryLedger:
 
     def components_at(self, k: int) -> list[list[int]]:
         """The connected components of the union graph among the members at step k."""
-        members = set(self.members_at(k))
-        out, seen = [], set()
-        for i in sorted(members):
-            if i in seen:
-                continue
-            comp, todo = [], [i]
-            seen.add(i)
-            while todo:
-                a = todo.pop()
-                comp.append(a)
-                for b in self.neighbours[a] & members:
-                    if b not in seen:
-                        seen.add(b)
-                        todo.append(b)
-            out.append(sorted(comp))
-        return out
+        return components(self.neighbours, self.members_at(k))
 
     def targets_at(self, k: int) -> dict[int, np.ndarray]:
         """Each member's target at step k: its component's weighted average of entry values."""
         if not self.open:
             return {i: self.target for i in self.members_at(k)}
-        out = {}
-        for comp in self.components_at(k):
-            idx = [self.index[i] for i in comp]
-            value = invariant.target(self.q[idx], self.z0[idx])
-            for i in comp:
-                out[i] = value
-        return out
+        return component_targets(self.spec, self.components_at(k))
 
     # --- rows ----------------------------------------------------------------------------------
     def _refuse(self, reason: Reject, text: str, conflict: bool = False) -> WireError:
@@ -340,7 +319,6 @@ class Monitor:
         self.ledger = TelemetryLedger(spec)
         self.inbox = Inbox()
         self.reports: dict[int, str] = {}
-        self.over: set[int] = set()  # agents that will send nothing more (fault, stop, left)
         self.vanished: dict[int, float] = {}  # agent -> when its liveliness token vanished
         self.said_over: set[int] = set()  # agents that said why they stopped (fault, stop, left)
         self.finished_token: set[int] = set()  # agents whose done token appeared
@@ -415,7 +393,6 @@ class Monitor:
             if appeared:
                 self.alive_seen.add(j)
             elif j in self.alive_seen:
-                self.over.add(j)
                 self.vanished.setdefault(j, time.monotonic())
                 if self.ledger.open and j not in self.done and j not in self.finished_token:
                     self.ledger.departed(j, self.ledger.last_row(j) + 1, "its process ended")
@@ -459,7 +436,6 @@ class Monitor:
         if ev.kind == EventKind.STARTED and ev.report is not None:
             self.reports[ev.sender] = ev.report
         if ev.kind in (EventKind.FAULT, EventKind.STOPPED) or (ev.kind == EventKind.LEFT and ev.neighbour is None):
-            self.over.add(ev.sender)
             self.said_over.add(ev.sender)
         if ev.kind == EventKind.LEFT and ev.neighbour is None:
             self.ledger.left(ev.sender, ev.step)
@@ -556,13 +532,18 @@ class Monitor:
             self.sink.log_switch(t, name)
             self._event(t, "info", f"switch at step {k}: {previous.name or 'previous'} -> {name}", EventKind.SWITCH)
 
+    @property
+    def over(self) -> set[int]:
+        """Agents that will send nothing more: they said why (fault, stop, left) or their token vanished."""
+        return self.said_over | set(self.vanished)
+
     # --- the loop -------------------------------------------------------------------------
     def _finished(self, quiet_since: float) -> bool:
         quiet = time.monotonic() - quiet_since
         if self.ledger.complete:  # every step is in: wait for the agents' last words (sent right after)
             now = time.monotonic()
             silent = {j for j, at in self.vanished.items() if now - at > LAST_WORDS}
-            return (self.over - set(self.vanished)) | silent | self.done >= set(self.spec.ids) or \
+            return (self.said_over - set(self.vanished)) | silent | self.done >= set(self.spec.ids) or \
                 quiet > self.cfg.stage_timeout
         unfinished = {i for i in self.spec.ids if not self.ledger.agent_complete(i)}
         # An agent that did not say why it is over (its token vanished, or it said it is done) may have sent
