@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from agent_runtime import keys
-from agent_runtime.errors import ConsensusError
-from agent_runtime.protocol import AgentResult, MonitorSummary
-from agent_runtime.run_options import RunOptions
-from agent_runtime.scenario import ScenarioSpec, load_scenario, save_scenario, scenario_from_dict
+from agent_runtime.contract import keys
+from agent_runtime.contract.protocol import AgentResult, MonitorSummary
+from agent_runtime.contract.run_options import RunOptions
+from agent_runtime.core.errors import ConsensusError
+from agent_runtime.core.scenario import ScenarioSpec, load_scenario, save_scenario, scenario_from_dict
 
 __all__ = ["RunReport", "design", "read_recording", "run", "scenario", "simulate"]
 
@@ -55,7 +55,7 @@ def scenario(source: ScenarioSpec | Mapping[str, Any] | str | Path, *, controlle
 
 def design(spec: ScenarioSpec):
     """Every agent's design: ``{id: (LocalDynamics, report text)}`` (what ``consensus design`` prints)."""
-    from agent_runtime.designs import design_network
+    from agent_runtime.core.agent_designs import design_network
 
     return design_network(spec)
 
@@ -67,12 +67,12 @@ def simulate(spec: ScenarioSpec, fast: bool = False):
     whole network, equal to the exact mode up to round-off, not bit for bit (the
     runtime is checked against the exact mode).
     """
-    from agent_runtime.designs import dynamics_of
+    from agent_runtime.core.agent_designs import dynamics_of
 
     if fast:
-        from agent_runtime.fast_reference import simulate_fast as reference
+        from agent_runtime.core.fast_reference import simulate_fast as reference
     else:
-        from agent_runtime.network import simulate as reference
+        from agent_runtime.core.network import simulate as reference
     return reference(spec, dynamics_of(spec))
 
 
@@ -108,8 +108,8 @@ def run(spec: ScenarioSpec | Mapping[str, Any] | str | Path, *, runs_dir: str | 
     ``telemetry``, ...).  The scenario the processes read is written to the
     run's folder as ``scenario.json``.
     """
-    from agent_runtime.budget import check_run_budget
-    from agent_runtime.launch import LaunchOptions, SUMMARY_FILE, launch, new_run_id
+    from agent_runtime.core.budget import check_run_budget
+    from agent_runtime.launch.launcher import SUMMARY_FILE, LaunchOptions, launch, new_run_id
 
     spec = scenario(spec, controller=controller, t_final=t_final)
     check_run_budget(spec, allow_large=bool(options.get("allow_large", False)))

@@ -1,7 +1,7 @@
 """Lockstep rounds over Zenoh, one OS process per agent, no math.
 
 The communication pattern of the runtime without the dynamics, on the
-runtime's key layout (``agent_runtime.keys``; agents are numbered 1..N as in a
+runtime's key layout (``agent_runtime.contract.keys``; agents are numbered 1..N as in a
 scenario): every round, agent i puts one msgpack message {step, stage, value}
 (padded to ``--payload`` bytes, e.g. the runtime's stage message size) on its
 own key ``consensus/<run>/z/<i>`` and blocks (``recv()`` on a ``FifoChannel``)
@@ -23,7 +23,7 @@ for the ``done`` token of each out-neighbour before closing (so its last
 message is not cut off).
 
 ``--secure`` (connectivity ``router`` only): the runtime's secure mode, made
-by ``agent_runtime.security.create_bundle`` for this run and graph -- mutual
+by ``agent_runtime.transport.security.create_bundle`` for this run and graph -- mutual
 TLS on every link (``tls/`` endpoints, a fresh CA, one certificate per
 process) and the router's default-deny access-control policy, exactly what
 ``consensus run`` sets up by default.
@@ -68,7 +68,7 @@ import common  # noqa: E402
 NAME = "lockstep_zenoh"
 CONNECTIVITIES = ("mesh", "neighbors", "router", "gossip")
 CPU_TICK = 0.1  # s between /proc samples of the workers' CPU (run_case(sample_cpu=True)), N <= 16; 0.25 above
-PREFIX = "consensus"  # agent_runtime.keys.PREFIX: the runtime's layout, consensus/<run>/<kind>/<id>
+PREFIX = "consensus"  # agent_runtime.contract.keys.PREFIX: the runtime's layout, consensus/<run>/<kind>/<id>
 
 
 def agent_id(i: int) -> int:
@@ -306,7 +306,7 @@ def run_case(n: int, topology: str, connectivity: str, rounds: int, express: boo
     mark_dir.mkdir()
     conf_files: dict = {}
     if secure:  # the bundle consensus run makes: a CA, one certificate + zenoh config per role, the router's ACL
-        from agent_runtime.security import ROUTER, agent_role, create_bundle
+        from agent_runtime.transport.security import ROUTER, agent_role, create_bundle
 
         bundle = create_bundle(tmp / "secure", run, {agent_id(i): [agent_id(j) for j in js]
                                                      for i, js in enumerate(in_nbrs)},

@@ -1,7 +1,7 @@
 """RK4 steps per second of the in-process reference: the exact mode against the fast mode.
 
-    exact  agent_runtime.network.simulate         (the lockstep kernel; the runtime matches it bit for bit)
-    fast   agent_runtime.fast_reference.simulate_fast   (one matrix per RK4 step, equal up to round-off)
+    exact  agent_runtime.core.network.simulate         (the lockstep kernel; the runtime matches it bit for bit)
+    fast   agent_runtime.core.fast_reference.simulate_fast   (one matrix per RK4 step, equal up to round-off)
 
 Scenarios: scenarios/paper.toml (4 agents, G1/G2 switching), scenarios/random16.toml
 (16 agents, random balanced digraph) and ring-16 (runtime_steps.scenario_toml("ring", 16):
@@ -52,9 +52,9 @@ def timed(fn, spec, dyn):
 def main() -> int:
     import numpy as np
 
-    from agent_runtime.designs import dynamics_of
-    from agent_runtime.fast_reference import simulate_fast
-    from agent_runtime.network import simulate
+    from agent_runtime.core.agent_designs import dynamics_of
+    from agent_runtime.core.fast_reference import simulate_fast
+    from agent_runtime.core.network import simulate
 
     p = common.make_parser(__doc__.splitlines()[0])
     p.add_argument("--trials", type=int, default=None, help="trials per scenario and mode (quick 3, full 5)")

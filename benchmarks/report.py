@@ -21,7 +21,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
-
 # --------------------------------------------------------------------------
 # the old figures
 # --------------------------------------------------------------------------
@@ -206,7 +205,7 @@ def render(doc: dict, old: dict | None = None) -> str:
     for v in f["in_process_reference"]:
         fast = v["fast"]
         rows.append([f"in-process reference, steps/s, {v['scenario']}",
-                     "`agent_runtime.network.simulate` (designs not timed)"
+                     "`agent_runtime.core.network.simulate` (designs not timed)"
                      + ("; `fast_reference.simulate_fast`" if fast.get("median") else ""),
                      f"{fs(v['reference'])}"
                      + (f"; fast {fs(fast)} = {fs(v['fast_over_reference'])} x" if fast.get("median") else

@@ -7,8 +7,8 @@
 
 Cases (every trial of every case is a fresh set of processes on 127.0.0.1):
 
-  reference          agent_runtime.network.simulate on the paper and on ring-16 (designs not
-                     timed), and agent_runtime.fast_reference.simulate_fast when that module exists
+  reference          agent_runtime.core.network.simulate on the paper and on ring-16 (designs not
+                     timed), and agent_runtime.core.fast_reference.simulate_fast when that module exists
   paper              consensus run scenarios/paper.toml: the defaults (mutual TLS + access control,
                      clients of the launcher's router, telemetry on: monitor + .rrd)
   paper-tel-off      ... --no-telemetry

@@ -25,7 +25,7 @@ to show the choice.
 
 In the same command, so that ratios are taken within one run on a noisy
 machine:
-  * the in-process reference ``agent_runtime.network.simulate`` on the same
+  * the in-process reference ``agent_runtime.core.network.simulate`` on the same
     scenario (designs not timed), in a worker process -> reference steps/s;
   * the Zenoh round trip (``zenoh_latency.run_variant``, the runtime's stage
     message size, express off, blocking recv) at the start and at the end;
@@ -87,7 +87,7 @@ def runtime_modes() -> dict:
                 if "--agent-mode" in b.option_strings:
                     info["choices"], info["default"] = list(b.choices or []), b.default
     try:
-        from agent_runtime.launch import AUTO_PEER_MAX
+        from agent_runtime.launch.launcher import AUTO_PEER_MAX
         info["auto_peer_max"] = AUTO_PEER_MAX
     except ImportError:
         pass
@@ -179,10 +179,10 @@ def reference_worker(cfg: dict) -> None:
     """Design (untimed) and simulate each scenario in process; one result for all of them."""
     common.worker_setup(cfg["deadline_s"])
     sys.path.insert(0, str(ROOT))
-    from agent_runtime import protocol
-    from agent_runtime.designs import design_network
-    from agent_runtime.network import simulate
-    from agent_runtime.scenario import load_scenario
+    from agent_runtime.contract import protocol
+    from agent_runtime.core.agent_designs import design_network
+    from agent_runtime.core.network import simulate
+    from agent_runtime.core.scenario import load_scenario
 
     out = {}
     for key, path in cfg["scenarios"].items():
@@ -215,14 +215,14 @@ def reference_worker(cfg: dict) -> None:
 
 
 def _time_fast_reference(spec, dyn, ref, repeat: int) -> dict:
-    """``agent_runtime.fast_reference.simulate_fast(spec, dynamics)`` timed like ``simulate``, if the module
+    """``agent_runtime.core.fast_reference.simulate_fast(spec, dynamics)`` timed like ``simulate``, if the module
     exists (it may not, in this revision), with its largest final-state deviation from ``simulate``."""
     import importlib.util
 
-    if importlib.util.find_spec("agent_runtime.fast_reference") is None:
+    if importlib.util.find_spec("agent_runtime.core.fast_reference") is None:
         return {"fast_available": False}
     try:
-        from agent_runtime.fast_reference import simulate_fast
+        from agent_runtime.core.fast_reference import simulate_fast
 
         best = math.inf
         for _ in range(repeat):
@@ -599,7 +599,7 @@ def profile_breakdown(prof_path: Path, n_steps: int) -> dict:
 def run_by_hand(scenario: Path, profile_id: int | None, profiler: str, workdir: Path, mode: str = "peer") -> dict:
     """Router + every agent by hand (--no-monitor); agent ``profile_id`` under ``profiler``."""
     sys.path.insert(0, str(ROOT))
-    from agent_runtime.scenario import load_scenario
+    from agent_runtime.core.scenario import load_scenario
 
     spec = load_scenario(str(scenario))
     (port,) = common.free_ports(1)
@@ -709,8 +709,8 @@ def profile_main(agent_id: int, out: Path | None, mode: str = "peer") -> None:
         print(f"  cProfile:     {min(prof['steps_per_s'].values()):.1f} steps/s", flush=True)
         bd = profile_breakdown(Path(prof["profile_file"]), prof["n_steps"])
         doc["cprofile_breakdown"] = bd
-        import pstats
         import io
+        import pstats
         buf = io.StringIO()
         pstats.Stats(prof["profile_file"], stream=buf).sort_stats("tottime").print_stats(30)
         doc["cprofile_top30_tottime"] = buf.getvalue()

@@ -39,9 +39,9 @@ import runtime_steps  # noqa: E402
 NAME = "soak"
 ROOT = common.BENCH_DIR.parent
 sys.path.insert(0, str(ROOT))
-from agent_runtime.errors import ConsensusError  # noqa: E402
-from agent_runtime.protocol import AgentResult, AgentStatus  # noqa: E402
-from agent_runtime.scenario import load_scenario  # noqa: E402
+from agent_runtime.contract.protocol import AgentResult, AgentStatus  # noqa: E402
+from agent_runtime.core.errors import ConsensusError  # noqa: E402
+from agent_runtime.core.scenario import load_scenario  # noqa: E402
 
 SIZES = (16, 64)
 FULL_RUNS = {16: 50, 64: 10}    # per telemetry setting
@@ -53,7 +53,7 @@ LEFTOVER_GRACE_S = 3.0          # a child killed by PDEATHSIG may take a moment 
 def run_timeout(n: int, n_steps: int) -> tuple[float, float]:
     """(--barrier-timeout, the driver's timeout): runtime_steps' bounds plus what ``--no-check`` saves
     there (the launcher's in-process reference, designs included) and the monitor's grace."""
-    from agent_runtime.launch import MONITOR_GRACE
+    from agent_runtime.launch.launcher import MONITOR_GRACE
 
     barrier, timeout = runtime_steps.run_bounds(n, n_steps)
     return barrier, timeout + MONITOR_GRACE + 20.0 + 0.5 * n

@@ -16,7 +16,7 @@ _VIEWER = pytest.StashKey[object]()
 
 def _viewer_verdict(config: pytest.Config) -> object:
     if _VIEWER not in config.stash:
-        from agent_runtime.errors import ViewerError
+        from agent_runtime.core.errors import ViewerError
         from viewer.screenshot import probe_viewer
 
         try:

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import pytest
 
-from agent_runtime import design
-from agent_runtime.errors import AssumptionError
-from agent_runtime.plant import AssumptionKind, AssumptionProblem, assumption_problems, check_assumptions, make_plant
+from agent_runtime.core import design
+from agent_runtime.core.errors import AssumptionError
+from agent_runtime.core.plant import (AssumptionKind, AssumptionProblem, assumption_problems, check_assumptions,
+                                      make_plant)
 
 K = AssumptionKind
 

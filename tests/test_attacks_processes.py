@@ -17,22 +17,14 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent_runtime import keys, protocol
-from agent_runtime.designs import dynamics_of
-from agent_runtime.network import simulate
-from agent_runtime.protocol import EventKind, MonitorSummary, Reject
-from agent_runtime.scenario import load_scenario
-from agent_runtime.zenoh_session import ZenohOptions, open_session
-from tests.procs import (
-    Procs,
-    agent_cmd,
-    consensus,
-    free_port,
-    monitor_cmd,
-    paper_variant,
-    result,
-    router_cmd,
-)
+from agent_runtime.contract import keys, protocol
+from agent_runtime.contract.protocol import EventKind, MonitorSummary, Reject
+from agent_runtime.contract.zenoh_options import ZenohOptions
+from agent_runtime.core.agent_designs import dynamics_of
+from agent_runtime.core.network import simulate
+from agent_runtime.core.scenario import load_scenario
+from agent_runtime.transport.zenoh_session import open_session
+from tests.procs import Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, result, router_cmd
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 
@@ -101,7 +93,7 @@ class Run:
     def attacker(self, cert_role: str | None = None):
         role_entries = ()
         if cert_role is not None:
-            from agent_runtime.security import load_bundle
+            from agent_runtime.transport.security import load_bundle
 
             role_entries = load_bundle(self.secure).config_entries(cert_role, connect=[self.endpoint])
         deadline = time.monotonic() + 30

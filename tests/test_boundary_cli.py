@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from agent_runtime.launch import LaunchOptions, summary
-from agent_runtime.protocol import AgentResult, AgentStatus, MonitorSummary
-from agent_runtime.run_options import RunOptions
-from agent_runtime.scenario import load_scenario
+from agent_runtime.contract.protocol import AgentResult, AgentStatus, MonitorSummary
+from agent_runtime.contract.run_options import RunOptions
+from agent_runtime.core.scenario import load_scenario
+from agent_runtime.launch.launcher import LaunchOptions, summary
 from tests.procs import SCENARIOS, consensus, paper_variant
 
 PAPER = SCENARIOS / "paper.toml"
@@ -69,8 +69,8 @@ def test_a_run_too_large_is_refused_with_its_figures_before_allocating(tmp_path)
 
 def fake_run(tmp_path: Path, *, perturb: float = 0.0, drift: float = 0.0, rejected=None, monitor=None):
     """Result files as agents and a monitor would leave them, from the real reference."""
-    from agent_runtime.designs import dynamics_of
-    from agent_runtime.network import simulate
+    from agent_runtime.core.agent_designs import dynamics_of
+    from agent_runtime.core.network import simulate
 
     scen = paper_variant(tmp_path / "v.toml", t_final="0.5")
     spec = load_scenario(scen)

@@ -1,4 +1,4 @@
-"""The run's size is checked before anything is allocated (agent_runtime.budget).
+"""The run's size is checked before anything is allocated (agent_runtime.core.budget).
 
 h = 1e-8 over the paper's t_final = 30 used to end ``consensus simulate`` in a
 bare MemoryError; now it is a ScenarioError with the figures and the flag
@@ -12,19 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from agent_runtime.budget import (
-    ALLOW_FLAG,
-    MAX_STEPS,
-    RAM_FRACTION,
-    check_run_budget,
-    physical_memory,
-    run_budget,
-)
-from agent_runtime.designs import design_network
-from agent_runtime.errors import ScenarioError
-from agent_runtime.network import simulate
-from agent_runtime.scenario import ScenarioSpec, load_scenario, scenario_from_dict
-from viewer.monitor import TelemetryLedger
+from agent_runtime.core.agent_designs import design_network
+from agent_runtime.core.budget import ALLOW_FLAG, MAX_STEPS, RAM_FRACTION, check_run_budget, physical_memory, run_budget
+from agent_runtime.core.errors import ScenarioError
+from agent_runtime.core.network import simulate
+from agent_runtime.core.scenario import ScenarioSpec, load_scenario, scenario_from_dict
+from agent_runtime.monitor.ledger import TelemetryLedger
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 GIB = 2**30

@@ -1,4 +1,4 @@
-"""Tests of agent_runtime.design (lem:ab:integrator, ctr:state, ctr:output, thm:static-output)."""
+"""Tests of agent_runtime.core.design (lem:ab:integrator, ctr:state, ctr:output, thm:static-output)."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,20 +7,10 @@ import scipy.linalg as sla
 from scipy import signal
 from scipy.integrate import solve_ivp
 
-from agent_runtime.design import (
-    Design,
-    DesignOptions,
-    GainSpec,
-    design_agent,
-    design_report,
-    observer_gain,
-    optimal_R,
-    regulator_equations,
-    state_gain,
-    static_output_certificate,
-)
-from agent_runtime.errors import AssumptionError, DesignError, ShapeError
-from agent_runtime.plant import Plant, make_plant
+from agent_runtime.core.design import (Design, DesignOptions, GainSpec, design_agent, design_report, observer_gain,
+                                       optimal_R, regulator_equations, state_gain, static_output_certificate)
+from agent_runtime.core.errors import AssumptionError, DesignError, ShapeError
+from agent_runtime.core.plant import Plant, make_plant
 
 A3 = [[0, 1, 0], [-1, 0, 1], [2, 0, 1]]
 PAPER = {

@@ -17,12 +17,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent_runtime import design_cache as dc
-from agent_runtime.designs import design_one
-from agent_runtime.errors import ConsensusError
-from agent_runtime.options import DesignOptions, GainSpec
-from agent_runtime.plant import make_plant
-from agent_runtime.scenario import load_scenario
+from agent_runtime.agent import design_cache as dc
+from agent_runtime.core.agent_designs import design_one
+from agent_runtime.core.design_options import DesignOptions, GainSpec
+from agent_runtime.core.errors import ConsensusError
+from agent_runtime.core.plant import make_plant
+from agent_runtime.core.scenario import load_scenario
 from tests.procs import ROOT, consensus
 
 OSCILLATOR = {"A": [[0.0, 1.0], [-1.0, 0.0]], "B": [[0.0], [1.0]], "C": [[1.0, 0.0]]}
@@ -61,8 +61,8 @@ def plant(name="1", **change):
 def test_the_key_is_the_same_in_another_process_and_ignores_the_agent_name():
     opts = DesignOptions(k=GainSpec(q=1.0, r=1.0))
     here = dc.design_key(plant("1"), opts)
-    code = ("import sys, numpy as np; from agent_runtime import design_cache as dc; "
-            "from agent_runtime.options import DesignOptions, GainSpec; from agent_runtime.plant import make_plant; "
+    code = ("import sys, numpy as np; from agent_runtime.agent import design_cache as dc; "
+            "from agent_runtime.core.design_options import DesignOptions, GainSpec; from agent_runtime.core.plant import make_plant; "
             "p = make_plant('7', [[0.0, 1.0], [-1.0, 0.0]], [[0.0], [1.0]], [[1.0, 0.0]]); "
             "print(dc.design_key(p, DesignOptions(k=GainSpec(q=1, r=1))))")  # ints: the same numbers
     there = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env())
@@ -197,9 +197,9 @@ def test_an_unusable_cache_directory_is_one_error_naming_it(tmp_path):
 RACER = """
 import json, sys, time
 from pathlib import Path
-from agent_runtime.design_cache import cached_design
-from agent_runtime.designs import design_one
-from agent_runtime.scenario import load_scenario
+from agent_runtime.agent.design_cache import cached_design
+from agent_runtime.core.agent_designs import design_one
+from agent_runtime.core.scenario import load_scenario
 
 scenario, agent_id, cache, counter, go = sys.argv[1:]
 agent = load_scenario(scenario).agent(int(agent_id))
@@ -244,7 +244,7 @@ def test_racing_agents_with_the_same_key_compute_it_once(tmp_path, ring):
 HOLDER = """
 import fcntl, os, sys, time
 from pathlib import Path
-from agent_runtime.design_cache import design_slot
+from agent_runtime.agent.design_cache import design_slot
 
 cache, slots, tally, go = sys.argv[1:]
 while not Path(go).exists():
@@ -297,9 +297,9 @@ def test_a_full_semaphore_admits_no_one_until_a_slot_is_free(tmp_path):
 def test_the_cache_directory_reaches_the_agent_and_not_the_design_process():
     import argparse
 
-    from agent_runtime.run_options import (AGENT_OPTIONS, RunOptions, add_run_arguments, agent_argv, design_argv,
-                                           from_args)
-    from agent_runtime.zenoh_session import ZenohOptions, add_zenoh_arguments, options_from_args
+    from agent_runtime.contract.run_options import (AGENT_OPTIONS, RunOptions, add_run_arguments, agent_argv,
+                                                    design_argv, from_args)
+    from agent_runtime.contract.zenoh_options import ZenohOptions, add_zenoh_arguments, options_from_args
 
     opts = RunOptions(scenario="s.toml", run_id="r1", design_cache="/tmp/run/designs", zenoh=ZenohOptions())
     ap = argparse.ArgumentParser()
@@ -321,7 +321,7 @@ def test_the_cache_directory_reaches_the_agent_and_not_the_design_process():
 @pytest.mark.processes
 @pytest.mark.timeout(240)
 def test_a_run_of_16_identical_agents_designs_once_and_is_identical_to_the_reference(tmp_path):
-    from agent_runtime.designs import design_network
+    from agent_runtime.core.agent_designs import design_network
     from viewer.readback import read_agents
 
     scen = identical_ring(tmp_path / "ring16.toml", 16)

@@ -14,8 +14,8 @@ import control
 import numpy as np
 import pytest
 
-from agent_runtime.design import lqr_gain
-from agent_runtime.scenario import load_scenario
+from agent_runtime.core.design import lqr_gain
+from agent_runtime.core.scenario import load_scenario
 from tests.procs import ROOT, SCENARIOS
 
 HEAVY = ("control", "cvxpy", "matplotlib", "scipy.signal", "scipy.linalg")
@@ -23,7 +23,7 @@ HEAVY = ("control", "cvxpy", "matplotlib", "scipy.signal", "scipy.linalg")
 
 def loaded_by_design(scenario: str, agent_id: int, controller: str | None) -> set[str]:
     """The heavy modules in a fresh process after it designed one agent (as the design worker does)."""
-    code = ("import sys; from agent_runtime.designs import design_one; from agent_runtime.scenario import "
+    code = ("import sys; from agent_runtime.core.agent_designs import design_one; from agent_runtime.core.scenario import "
             "load_scenario; a = load_scenario(sys.argv[1], controller=sys.argv[3] or None).agent(int(sys.argv[2])); "
             "design_one(a); print(' '.join(m for m in sys.argv[4:] if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code, scenario, str(agent_id), controller or "", *HEAVY],

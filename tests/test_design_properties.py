@@ -1,4 +1,4 @@
-"""Property tests (hypothesis) of agent_runtime.design on random plants.
+"""Property tests (hypothesis) of agent_runtime.core.design on random plants.
 
 Random minimal plants with no zero at the origin (n in 1..4, m in 1..2,
 m <= n) always get a state and an output design with ``A + B K`` and
@@ -14,9 +14,9 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy import signal
 
-from agent_runtime.design import DesignOptions, design_agent
-from agent_runtime.errors import DesignError
-from agent_runtime.plant import Plant, check_assumptions, make_plant
+from agent_runtime.core.design import DesignOptions, design_agent
+from agent_runtime.core.errors import DesignError
+from agent_runtime.core.plant import Plant, check_assumptions, make_plant
 
 # Entries on a 0.1 grid in [-3, 3]: exact zeros are common (sparse structure), and
 # hypothesis cannot produce absurdly scaled plants (B = 1e-28) whose LQR poles sit

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from agent_runtime import api
-from agent_runtime.errors import ScenarioError
+from agent_runtime.core.errors import ScenarioError
 from tests.procs import ROOT
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(300)]

@@ -1,4 +1,4 @@
-"""The fast reference (agent_runtime.fast_reference.simulate_fast) against the exact one and an oracle.
+"""The fast reference (agent_runtime.core.fast_reference.simulate_fast) against the exact one and an oracle.
 
 * **Against the exact mode** (``network.simulate``, the lockstep kernel the
   runtime reproduces bit for bit) on every bundled scenario, switching (G1/G2),
@@ -20,7 +20,7 @@
   ``sum_(i<j) |Phi^(j-1-i)| |(Phi - E) x_i|`` (the one-step truncation along
   the exact solution, carried forward), plus round-off; and
   ``|Phi - E| <= |hA|^5/120 e^|hA|``, the Taylor remainder.
-* **The invariant** sum_i q_i z_i (agent_runtime/invariant.py) is kept to
+* **The invariant** sum_i q_i z_i (agent_runtime/core/invariant.py) is kept to
   round-off over the whole horizon, and the outputs reach the target.
 """
 from __future__ import annotations
@@ -34,12 +34,13 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from agent_runtime import api, cli, invariant, network
-from agent_runtime.control_law import LocalDynamics
-from agent_runtime.design import design_agent
-from agent_runtime.errors import ConsensusError
-from agent_runtime.fast_reference import simulate_fast
-from agent_runtime.scenario import ScenarioSpec, load_scenario
+from agent_runtime import api, cli
+from agent_runtime.core import invariant, network
+from agent_runtime.core.control_law import LocalDynamics
+from agent_runtime.core.design import design_agent
+from agent_runtime.core.errors import ConsensusError
+from agent_runtime.core.fast_reference import simulate_fast
+from agent_runtime.core.scenario import ScenarioSpec, load_scenario
 from tests.test_network import agent_blocks, graph_edges, oracle_laplacian, oracle_modes
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -224,11 +225,11 @@ def test_api_and_cli_fast_mode(capsys: pytest.CaptureFixture[str]) -> None:
     assert np.abs(fast.y - exact.y).max() < REL_TOL * np.abs(exact.y).max()
     args = argparse.Namespace(scenario=str(SCENARIOS / "paper.toml"), controller=None, t_final=SHORT_T,
                               csv=None, fast=True, allow_large=False)
-    assert cli.cmd_simulate(args) == 0
+    assert cli.simulate.cmd_simulate(args) == 0
     out = capsys.readouterr().out
     assert "fast mode" in out and f"{spec.n_steps} RK4 steps" in out
     args.fast = False
-    assert cli.cmd_simulate(args) == 0
+    assert cli.simulate.cmd_simulate(args) == 0
     assert "fast mode" not in capsys.readouterr().out
 
 

@@ -12,12 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime import keys, protocol
-from agent_runtime.designs import dynamics_of
-from agent_runtime.protocol import Reject
-from agent_runtime.network import simulate
-from agent_runtime.scenario import load_scenario
-from agent_runtime.zenoh_session import ZenohOptions, open_session
+from agent_runtime.contract import keys, protocol
+from agent_runtime.contract.protocol import Reject
+from agent_runtime.contract.zenoh_options import ZenohOptions
+from agent_runtime.core.agent_designs import dynamics_of
+from agent_runtime.core.network import simulate
+from agent_runtime.core.scenario import load_scenario
+from agent_runtime.transport.zenoh_session import open_session
 from tests.procs import agent_cmd, consensus, monitor_cmd, paper_variant, pids_with, result, wait_for_log
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(180)]

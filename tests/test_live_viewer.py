@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.errors import ConsensusError
+from agent_runtime.core.errors import ConsensusError
 from tests.procs import SCENARIOS, consensus, free_port
 from viewer.sinks import (DEFAULT_CONNECT_URL, ViewerSinks, add_viewer_arguments, check_sinks, parse_grpc_url,
                           sinks_from_args, tcp_problem, viewer_argv, web_viewer_url)

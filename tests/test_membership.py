@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent_runtime import lockstep, network
-from agent_runtime.designs import dynamics_of
-from agent_runtime.errors import ScenarioError
-from agent_runtime.membership import EdgeLife, EdgeBook, plan_from_scenario
-from agent_runtime.scenario import load_scenario, scenario_from_dict
+from agent_runtime.core import lockstep, network
+from agent_runtime.core.agent_designs import dynamics_of
+from agent_runtime.core.errors import ScenarioError
+from agent_runtime.core.membership import EdgeBook, EdgeLife, plan_from_scenario
+from agent_runtime.core.scenario import load_scenario, scenario_from_dict
 from tests.procs import SCENARIOS
 
 MEMBERSHIP = SCENARIOS / "membership.toml"
@@ -113,7 +113,7 @@ def test_continue_is_refused_on_directed_graphs_and_timed_changes_need_it():
 
 
 def rows(spec, res, i, k0, k1, seq, inc=1):
-    from agent_runtime.protocol import TelemetryBatch
+    from agent_runtime.contract.protocol import TelemetryBatch
 
     n = spec.ids.index(i)
     ks = range(k0, k1)
@@ -122,7 +122,7 @@ def rows(spec, res, i, k0, k1, seq, inc=1):
 
 
 def test_the_ledger_expects_each_agent_only_while_it_is_a_member_and_targets_its_component():
-    from viewer.monitor import TelemetryLedger
+    from agent_runtime.monitor.ledger import TelemetryLedger
 
     spec = load_scenario(MEMBERSHIP)
     res = network.simulate(spec, dynamics_of(spec))
@@ -144,7 +144,7 @@ def test_the_ledger_expects_each_agent_only_while_it_is_a_member_and_targets_its
 
 
 def test_a_departure_reported_by_a_neighbour_ends_what_is_expected_of_the_departed():
-    from viewer.monitor import TelemetryLedger
+    from agent_runtime.monitor.ledger import TelemetryLedger
 
     spec = load_scenario(SCENARIOS / "membership-ring.toml", t_final=2.0)
     res = network.simulate(spec, dynamics_of(spec))
@@ -165,7 +165,7 @@ def test_simulate_prints_each_final_component_against_its_own_average(capsys):
     from agent_runtime import cli
 
     args = argparse.Namespace(scenario=str(MEMBERSHIP), controller=None, t_final=None, csv=None)
-    assert cli.cmd_simulate(args) == 0
+    assert cli.simulate.cmd_simulate(args) == 0
     out = capsys.readouterr().out
     assert "agent   6: y(T)" in out and "joins at t = 4" in out and "leaves at t = 12" in out, out
     assert "component [1, 2]: the average of its own entry values [0.5]" in out, out

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.designs import dynamics_of
-from agent_runtime.membership import plan_from_records
-from agent_runtime.network import simulate
-from agent_runtime.scenario import load_scenario
+from agent_runtime.core.agent_designs import dynamics_of
+from agent_runtime.core.membership import plan_from_records
+from agent_runtime.core.network import simulate
+from agent_runtime.core.scenario import load_scenario
 from tests.procs import SCENARIOS, agent_cmd, consensus, result
 
 #: |y_i(T) - target| at the end (the issue's bound); membership-ring runs 30 s so that agent 5 (an undamped

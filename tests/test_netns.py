@@ -50,9 +50,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.designs import dynamics_of
-from agent_runtime.network import simulate
-from agent_runtime.scenario import load_scenario
+from agent_runtime.core.agent_designs import dynamics_of
+from agent_runtime.core.network import simulate
+from agent_runtime.core.scenario import load_scenario
 from tests.procs import ROOT, Procs, consensus, paper_variant, result, wait_for_log
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(150)]

@@ -1,4 +1,4 @@
-"""The in-process reference (agent_runtime.network.simulate) against independent oracles.
+"""The in-process reference (agent_runtime.core.network.simulate) against independent oracles.
 
 Nothing here compares the code under test with itself:
 
@@ -7,7 +7,7 @@ Nothing here compares the code under test with itself:
   ``d/dt col(x_i, xi_i, z_i) = A_net(mode) col(...)`` -- plant ``sys:agent``
   (A_i, B_i, C_i read from the TOML), the interface of ctr:state / ctr:output /
   thm:static-output with the design's X, U, K, L, R (from
-  ``agent_runtime.design.design_agent``, *not* from ``LocalDynamics.M/N``),
+  ``agent_runtime.core.design.design_agent``, *not* from ``LocalDynamics.M/N``),
   and ``v = -W^{-1} L_mode z`` (ctr:abs, rem:weighted) with the Laplacian
   built here from the edge list (not ``Digraph.laplacian()``) -- and
   integrates it exactly with ``scipy.linalg.expm`` on each dwell interval of
@@ -27,12 +27,12 @@ import scipy.linalg as sla
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from agent_runtime import network
-from agent_runtime.control_law import LocalDynamics
-from agent_runtime.design import design_agent
-from agent_runtime.errors import ScenarioError
-from agent_runtime.plant import check_assumptions, make_plant
-from agent_runtime.scenario import ScenarioSpec, scenario_from_dict
+from agent_runtime.core import network
+from agent_runtime.core.control_law import LocalDynamics
+from agent_runtime.core.design import design_agent
+from agent_runtime.core.errors import ScenarioError
+from agent_runtime.core.plant import check_assumptions, make_plant
+from agent_runtime.core.scenario import ScenarioSpec, scenario_from_dict
 from topology.graph import predicted_limit
 
 ROOT = Path(__file__).resolve().parents[1]

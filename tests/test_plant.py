@@ -1,21 +1,13 @@
-"""Tests of agent_runtime.plant (sys:agent and the paper's assumptions)."""
+"""Tests of agent_runtime.core.plant (sys:agent and the paper's assumptions)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from scipy import signal
 
-from agent_runtime.errors import AssumptionError, ConsensusError, ShapeError
-from agent_runtime.plant import (
-    Plant,
-    agent_label,
-    check_assumptions,
-    make_plant,
-    regulator_matrix,
-    require_assumptions,
-    shape_problem,
-    transfer_zeros,
-)
+from agent_runtime.core.errors import AssumptionError, ConsensusError, ShapeError
+from agent_runtime.core.plant import (Plant, agent_label, check_assumptions, make_plant, regulator_matrix,
+                                      require_assumptions, shape_problem, transfer_zeros)
 
 A3 = [[0, 1, 0], [-1, 0, 1], [2, 0, 1]]
 PAPER = {

@@ -9,10 +9,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent_runtime import keys, protocol
-from agent_runtime.control_law import LocalDynamics, consensus_input
-from agent_runtime.errors import ConsensusError, WireError
-from agent_runtime.protocol import AgentResult, AgentStatus, EventKind, FaultKind, Reject
+from agent_runtime.contract import keys, protocol
+from agent_runtime.contract.protocol import AgentResult, AgentStatus, EventKind, FaultKind, Reject
+from agent_runtime.core.control_law import LocalDynamics, consensus_input
+from agent_runtime.core.errors import ConsensusError, WireError
 
 ENV = protocol.Envelope("run-1", "0123456789abcdef")
 
@@ -177,8 +177,8 @@ def test_consensus_input_is_the_laplacian_row():
 
 
 def test_local_dynamics_survive_the_trip_from_the_design_process():
-    from agent_runtime.design import DesignOptions, design_agent
-    from agent_runtime.plant import make_plant
+    from agent_runtime.core.design import DesignOptions, design_agent
+    from agent_runtime.core.plant import make_plant
 
     plant = make_plant("3", [[0, 1, 0], [-1, 0, 1], [2, 0, 1]], [0, 1, 1], [0, 0, 1])
     for controller in ("state", "output"):

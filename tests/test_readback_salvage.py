@@ -19,12 +19,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from viewer import recording
-from agent_runtime.designs import design_network
-from agent_runtime.network import simulate
-from agent_runtime.scenario import load_scenario
+from agent_runtime.core.agent_designs import design_network
+from agent_runtime.core.network import simulate
+from agent_runtime.core.scenario import load_scenario
 from tests.test_recording import write_run
-from viewer import readback, table
+from viewer import readback, recording, table
 from viewer.recording import AgentInfo, Recording, ViewerSinks
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -11,8 +11,8 @@ import argparse
 import csv
 import math
 import os
-import signal
 import shutil
+import signal
 import struct
 import subprocess
 import sys
@@ -22,25 +22,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.errors import ConsensusError, GraphError, ShapeError
-from agent_runtime.ports import free_port
+from agent_runtime.core.errors import ConsensusError, GraphError, ShapeError
+from agent_runtime.system.processes import free_port
 from viewer import readback
+from viewer.recording import (GRAPH, GRAPH_CAPTION_NODE, LOG10_ERROR, LOG10_FLOOR, SWITCH_ON_ERROR,
+                              SWITCH_ON_LOG10_ERROR, SWITCH_ON_OUTPUTS, AgentInfo, Recording, ViewerSinks,
+                              add_viewer_arguments, agent_color, sinks_from_args)
 from viewer.screenshot import NO_ADAPTER, HeadlessViewer, graphics_failure_in_log
-from viewer.recording import (
-    GRAPH,
-    GRAPH_CAPTION_NODE,
-    LOG10_ERROR,
-    LOG10_FLOOR,
-    SWITCH_ON_ERROR,
-    SWITCH_ON_LOG10_ERROR,
-    SWITCH_ON_OUTPUTS,
-    AgentInfo,
-    Recording,
-    ViewerSinks,
-    add_viewer_arguments,
-    agent_color,
-    sinks_from_args,
-)
 
 G1 = [(1, 2, 1.0), (2, 1, 1.0), (2, 3, 1.0), (3, 2, 1.0), (3, 4, 1.0), (4, 3, 1.0)]
 G2 = [(1, 4, 1.0), (4, 3, 1.0), (3, 2, 1.0), (2, 1, 1.0)]

@@ -10,17 +10,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent_runtime import keys, lockstep, network, protocol
-from agent_runtime.agent import Offer, Presence, StageSlots
-from agent_runtime.designs import dynamics_of
-from agent_runtime.errors import WireError
-from agent_runtime.protocol import Reject, StageMessage, TelemetryBatch
-from agent_runtime.run_options import (AGENT_OPTIONS, MONITOR_OPTIONS, RunOptions, add_run_arguments, agent_argv,
-                                       from_args, monitor_argv)
-from agent_runtime.scenario import load_scenario
-from agent_runtime.zenoh_session import ZenohOptions, add_zenoh_arguments, options_from_args
+from agent_runtime.agent.presence import Change, Presence
+from agent_runtime.agent.slots import Offer, StageSlots
+from agent_runtime.contract import keys, protocol
+from agent_runtime.contract.protocol import Reject, StageMessage, TelemetryBatch
+from agent_runtime.contract.run_options import (AGENT_OPTIONS, MONITOR_OPTIONS, RunOptions, add_run_arguments,
+                                                agent_argv, from_args, monitor_argv)
+from agent_runtime.contract.zenoh_options import ZenohOptions, add_zenoh_arguments, options_from_args
+from agent_runtime.core import lockstep, network
+from agent_runtime.core.agent_designs import dynamics_of
+from agent_runtime.core.errors import WireError
+from agent_runtime.core.scenario import load_scenario
+from agent_runtime.monitor.ledger import TelemetryLedger
 from tests.procs import SCENARIOS
-from viewer.monitor import TelemetryLedger
 
 
 def msg(j=2, inc=1, seq=0, k=0, s=0, z=(0.5,)):
@@ -89,7 +91,7 @@ def tok(kind, agent, digest=None):
 def test_ids_outside_the_scenario_and_other_digests_do_not_count():
     p = Presence([1, 2, 3], "d")
     assert p.update(tok(keys.TokenKind.ALIVE, 9, "d"), True) is None
-    assert p.update(tok(keys.TokenKind.ALIVE, 2, "other"), True) == "foreign"
+    assert p.update(tok(keys.TokenKind.ALIVE, 2, "other"), True) is Change.FOREIGN
     assert p.alive == set() and p.foreign == {2: "other"}
     assert p.update(tok(keys.TokenKind.MONITOR, 0, "other"), True) is None and not p.monitor
     p.update(tok(keys.TokenKind.MONITOR, 0, "d"), True)
@@ -101,11 +103,11 @@ def test_a_disappearance_counts_only_for_a_token_seen_appearing():
     assert p.update(tok(keys.TokenKind.ALIVE, 1, "d"), False) is None  # never seen: ignored
     assert p.gone == set()
     p.update(tok(keys.TokenKind.ALIVE, 1, "d"), True)
-    assert p.update(tok(keys.TokenKind.ALIVE, 1, "d"), False) == "gone"
+    assert p.update(tok(keys.TokenKind.ALIVE, 1, "d"), False) is Change.GONE
     assert p.gone == {1}
     assert p.update(tok(keys.TokenKind.MONITOR, 0, "d"), False) is None  # never seen
     p.update(tok(keys.TokenKind.MONITOR, 0, "d"), True)
-    assert p.update(tok(keys.TokenKind.MONITOR, 0, "d"), False) == "monitor lost"
+    assert p.update(tok(keys.TokenKind.MONITOR, 0, "d"), False) is Change.MONITOR_LOST
 
 
 # --------------------------------------------------------------------------- the monitor's ledger
@@ -260,7 +262,7 @@ def test_single_member_kernels_exchanging_values_reproduce_the_reference_bit_for
 
 def test_the_reference_and_the_agent_step_with_the_same_kernel(monkeypatch):
     """One home for the stage loop: both callers reach lockstep.step_once, nothing else steps."""
-    import agent_runtime.agent as agent_module
+    import agent_runtime.agent.agent as agent_module
 
     assert agent_module.run_lockstep is lockstep.run_lockstep
     assert network.run_lockstep is lockstep.run_lockstep

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.designs import design_network
-from agent_runtime.network import simulate
-from agent_runtime.scenario import load_scenario
+from agent_runtime.core.agent_designs import design_network
+from agent_runtime.core.network import simulate
+from agent_runtime.core.scenario import load_scenario
 from tests.procs import SCENARIOS, Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, result
 from viewer.readback import entity_row_counts, has_blueprint, read_events, read_graph_log, read_trajectories
 

@@ -1,4 +1,4 @@
-"""Scenario-file errors (agent_runtime.scenario): every bad file gets one ScenarioError.
+"""Scenario-file errors (agent_runtime.core.scenario): every bad file gets one ScenarioError.
 
 The error names the file, the key and what was expected, and lists every
 problem found (``err.problems``), so that a user fixes a file in one pass.
@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.errors import ScenarioError
-from agent_runtime.scenario import load_scenario
+from agent_runtime.core.errors import ScenarioError
+from agent_runtime.core.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper.toml"

@@ -1,8 +1,8 @@
 """The JSON Schema of scenario files: up to date, generated from the loader's own specification.
 
 ``scenarios/scenario.schema.json`` is written by
-``python -m agent_runtime.scenario_schema``; editors use it (scenarios/README.md).
-Both it and the loader read the tables of ``agent_runtime/scenario_schema.py``,
+``python -m agent_runtime.core.scenario_schema``; editors use it (scenarios/README.md).
+Both it and the loader read the tables of ``agent_runtime/core/scenario_schema.py``,
 so they must agree: every bundled scenario passes both, and a typo key or an
 absurd value fails both.
 """
@@ -19,9 +19,9 @@ from typing import Any
 import jsonschema
 import pytest
 
-from agent_runtime.errors import ScenarioError
-from agent_runtime.scenario import scenario_from_dict
-from agent_runtime.scenario_schema import TABLES, json_schema, schema_text
+from agent_runtime.core.errors import ScenarioError
+from agent_runtime.core.scenario import scenario_from_dict
+from agent_runtime.core.scenario_schema import TABLES, json_schema, schema_text
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA_FILE = ROOT / "scenarios" / "scenario.schema.json"
@@ -39,11 +39,11 @@ def validator() -> jsonschema.Draft202012Validator:
 def test_the_committed_schema_is_up_to_date() -> None:
     assert SCHEMA_FILE.read_text() == schema_text(), (
         "scenarios/scenario.schema.json is stale: run "
-        "`python -m agent_runtime.scenario_schema > scenarios/scenario.schema.json`")
+        "`python -m agent_runtime.core.scenario_schema > scenarios/scenario.schema.json`")
 
 
 def test_the_command_prints_the_schema() -> None:
-    out = subprocess.run([sys.executable, "-m", "agent_runtime.scenario_schema"], cwd=ROOT, check=True,
+    out = subprocess.run([sys.executable, "-m", "agent_runtime.core.scenario_schema"], cwd=ROOT, check=True,
                          capture_output=True, text=True).stdout
     assert json.loads(out) == json_schema()
     assert json.loads(out)["$schema"] == "https://json-schema.org/draft/2020-12/schema"

@@ -3,7 +3,7 @@
 Each scenarios/*.toml (except paper-as-printed.toml) goes through what
 ``consensus design FILE`` and ``consensus simulate FILE`` do -- the command
 functions themselves are called -- and through the in-process reference
-(agent_runtime.network.simulate): at t_final every output y_i is within
+(agent_runtime.core.network.simulate): at t_final every output y_i is within
 TOL of spec.target() (Ave(y(0)), or the weighted average of rem:weighted),
 and sum_i q_i z_i is kept (q = w on balanced graphs, W p on unbalanced.toml).
 
@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 
 from agent_runtime import cli
-from agent_runtime.designs import design_network
-from agent_runtime.errors import ScenarioError
-from agent_runtime.network import simulate
-from agent_runtime.scenario import load_scenario
+from agent_runtime.core.agent_designs import design_network
+from agent_runtime.core.errors import ScenarioError
+from agent_runtime.core.network import simulate
+from agent_runtime.core.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 AS_PRINTED = SCENARIOS / "paper-as-printed.toml"
@@ -52,7 +52,7 @@ FIXED_MEMBERS = [p for p in BUNDLED if p.name != "membership.toml"]
 @pytest.mark.parametrize("path", FIXED_MEMBERS, ids=[p.stem for p in FIXED_MEMBERS])
 def test_bundled_scenario_converges(path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     spec = load_scenario(path)
-    assert cli.cmd_design(_args(path)) == 0
+    assert cli.design.cmd_design(_args(path)) == 0
     report = capsys.readouterr().out
     assert f"scenario {spec.name}" in report and report.count(": ") > len(spec.agents)
 
@@ -73,7 +73,7 @@ def test_bundled_scenario_converges(path: Path, capsys: pytest.CaptureFixture[st
 
 
 def test_simulate_command_on_a_bundled_scenario(capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.cmd_simulate(_args(SCENARIOS / "mimo.toml")) == 0
+    assert cli.simulate.cmd_simulate(_args(SCENARIOS / "mimo.toml")) == 0
     out = capsys.readouterr().out
     assert "in-process reference: mimo, 4 agents" in out
     largest = float(out.split("largest |e_i(T)| = ")[1].split(";")[0])
@@ -112,7 +112,7 @@ def test_paper_as_printed_is_refused(capsys: pytest.CaptureFixture[str]) -> None
     with pytest.raises(ScenarioError, match=r"agent 3: the plant has a transmission zero at s = 0"):
         load_scenario(AS_PRINTED)
     with pytest.raises(ScenarioError):
-        cli.cmd_design(_args(AS_PRINTED))
+        cli.design.cmd_design(_args(AS_PRINTED))
 
 
 def test_unbalanced_scenario_reaches_the_predicted_limit_not_the_average() -> None:

@@ -23,19 +23,10 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from agent_runtime import security as sec
-from agent_runtime.errors import ConsensusError
-from agent_runtime.security import (
-    LAUNCHER,
-    MONITOR,
-    ROUTER,
-    SecurityError,
-    access_control_policy,
-    agent_role,
-    create_bundle,
-    load_bundle,
-    secure_init,
-)
+from agent_runtime.core.errors import ConsensusError
+from agent_runtime.transport import security as sec
+from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, access_control_policy,
+                                              agent_role, create_bundle, load_bundle, secure_init)
 
 # The paper's path graph G1: agent i hears these agents.
 IN = {1: [2], 2: [1, 3], 3: [2, 4], 4: [3]}
@@ -239,7 +230,7 @@ def test_zenoh_debug_log_holds_no_key_material(bundle, tmp_path):
     script = tmp_path / "open.py"
     script.write_text(
         "import sys, socket, zenoh\n"
-        "from agent_runtime.security import load_bundle\n"
+        "from agent_runtime.transport.security import load_bundle\n"
         "zenoh.init_log_from_env_or('debug')\n"
         "b = load_bundle(sys.argv[1])\n"
         "s = socket.socket(); s.bind(('127.0.0.1', 0)); ep = f'tls/127.0.0.1:{s.getsockname()[1]}'; s.close()\n"
@@ -343,7 +334,7 @@ def test_moved_bundle_configs_follow_it(bundle, tmp_path):
 def test_secure_init_takes_in_neighbours_from_the_scenario(tmp_path):
     scen = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
     b = secure_init(scen, tmp_path / "b", run_id="paper")
-    from agent_runtime.scenario import load_scenario
+    from agent_runtime.core.scenario import load_scenario
 
     union = load_scenario(scen).schedule.union()
     pol = json.loads(b.manifest.read_text())["access_control"]

@@ -9,29 +9,10 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from agent_runtime.errors import GraphError, ShapeError
-from topology import (
-    Edge,
-    at_times,
-    check_graph,
-    check_schedule,
-    complete,
-    digraph,
-    fixed,
-    left_null_vector,
-    paper_g1,
-    paper_g2,
-    paper_schedule,
-    path,
-    periodic,
-    predicted_limit,
-    random_balanced,
-    require_consensus_graph,
-    require_schedule,
-    ring,
-    star,
-    undirected,
-)
+from agent_runtime.core.errors import GraphError, ShapeError
+from topology import (Edge, at_times, check_graph, check_schedule, complete, digraph, fixed, left_null_vector, paper_g1,
+                      paper_g2, paper_schedule, path, periodic, predicted_limit, random_balanced,
+                      require_consensus_graph, require_schedule, ring, star, undirected)
 
 
 # -- graph basics ------------------------------------------------------------------

@@ -10,16 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import expm
 
-from agent_runtime.errors import GraphError
-from topology import (
-    Edge,
-    check_graph,
-    digraph,
-    periodic,
-    predicted_limit,
-    random_balanced,
-    ring,
-)
+from agent_runtime.core.errors import GraphError
+from topology import Edge, check_graph, digraph, periodic, predicted_limit, random_balanced, ring
 
 FAST = settings(max_examples=50, deadline=None)
 

@@ -7,9 +7,9 @@ import time
 
 import pytest
 
-from agent_runtime.ports import free_port
-from agent_runtime.zenoh_session import (DEFAULT_ROUTER, add_zenoh_arguments, open_session, options_from_args,
-                                         resolved_layers)
+from agent_runtime.contract.zenoh_options import DEFAULT_ROUTER, add_zenoh_arguments, options_from_args
+from agent_runtime.system.processes import free_port
+from agent_runtime.transport.zenoh_session import open_session, resolved_layers
 
 
 def parse(*argv: str, default_mode: str = "client"):

@@ -4,7 +4,7 @@ Every error is a ``ValueError`` subclass carrying the full list of problems
 found, so that a user fixes an input in one pass instead of one error at a
 time.  It lives here, in the package that imports nothing of ours, so that
 ``topology`` can raise it and every other package can extend it
-(``agent_runtime.errors`` re-exports these and adds the rest of the family).
+(``agent_runtime.core.errors`` re-exports these and adds the rest of the family).
 """
 from __future__ import annotations
 

@@ -35,16 +35,7 @@ from numbers import Integral, Real
 
 from topology.errors import GraphError, raise_if
 
-from .graph import (
-    Digraph,
-    Edge,
-    GraphReport,
-    _fmt,
-    _fmt_set,
-    balance_problems,
-    check_graph,
-    connectivity_problems,
-)
+from .graph import Digraph, Edge, GraphReport, _fmt, _fmt_set, balance_problems, check_graph, connectivity_problems
 
 __all__ = [
     "Schedule",

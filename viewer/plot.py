@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agent_runtime.errors import ConsensusError
+from agent_runtime.core.errors import ConsensusError
 
 from . import readback
 

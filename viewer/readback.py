@@ -58,24 +58,10 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-from agent_runtime.errors import ConsensusError
+from agent_runtime.core.errors import ConsensusError
 
-from .entities import (
-    ABSTRACTION,
-    ERROR,
-    EVENTS,
-    GRAPH,
-    INPUT,
-    NET_MAX_ERROR,
-    NET_SUM_DRIFT,
-    OUTPUTS,
-    REPORTS,
-    RUN,
-    SIMULATION,
-    SWITCHES,
-    TIMELINE,
-    TRACKING,
-)
+from .entities import (ABSTRACTION, ERROR, EVENTS, GRAPH, INPUT, NET_MAX_ERROR, NET_SUM_DRIFT, OUTPUTS, REPORTS, RUN,
+                       SIMULATION, SWITCHES, TIMELINE, TRACKING)
 from .table import COLUMNS, Table, check_output_path, empty_table, logs_simulation_function, write_csv, write_parquet
 
 TRAJECTORY_COLUMNS = COLUMNS  # the one schema, see viewer.table

@@ -1,7 +1,7 @@
 """Write side of the viewer: one run of the consensus network as a Rerun recording.
 
 This is the only module on the write side that imports ``rerun``.  The monitor
-process (``viewer/monitor.py``) feeds it telemetry; it writes everything on a
+process (``agent_runtime/monitor/process.py``) feeds it telemetry; it writes everything on a
 single ``sim_time`` timeline (a *duration*, seconds) so the Rerun viewer can
 scrub the simulation.
 
@@ -16,64 +16,26 @@ import math
 import threading
 import time
 import warnings
-from dataclasses import replace
 from collections.abc import Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import rerun as rr
 
-from agent_runtime.errors import ConsensusError, GraphError, ShapeError, ViewerError, raise_if
-
-# The schema lives in viewer.entities; its names stay importable from here.
-from viewer.entities import (  # noqa: F401  (re-exported)
-    ABSTRACTION,
-    AVERAGE,
-    CONTROLLERS,
-    ERROR,
-    EVENTS,
-    GRAPH,
-    GRAPH_CAPTION_NODE,
-    GRAPH_INFO,
-    INPUT,
-    LOG10_ERROR,
-    LOG10_FLOOR,
-    LOG10_SIMULATION,
-    NET_LOG10_MAX_ERROR,
-    NET_LOG10_SUM_DRIFT,
-    NET_MAX_ERROR,
-    NET_SUM_DRIFT,
-    NETWORK,
-    OUTPUTS,
-    REPORTS,
-    RUN,
-    SIMULATION,
-    SWITCHES,
-    SWITCH_ON_ERROR,
-    SWITCH_ON_LOG10_ERROR,
-    SWITCH_ON_OUTPUTS,
-    TARGET,
-    TIMELINE,
-    TRACKING,
-    AgentInfo,
-    agent_entity,
-    caption_position,
-    circle_positions,
-    graph_radius,
-)
+from agent_runtime.core.errors import ConsensusError, GraphError, ShapeError, ViewerError, raise_if
 from viewer.blueprint import build_blueprint
+# The schema lives in viewer.entities; its names stay importable from here.
+from viewer.entities import (ABSTRACTION, AVERAGE, CONTROLLERS, ERROR, EVENTS, GRAPH,  # noqa: F401  (re-exported)
+                             GRAPH_CAPTION_NODE, GRAPH_INFO, INPUT, LOG10_ERROR, LOG10_FLOOR, LOG10_SIMULATION,
+                             NET_LOG10_MAX_ERROR, NET_LOG10_SUM_DRIFT, NET_MAX_ERROR, NET_SUM_DRIFT, NETWORK, OUTPUTS,
+                             REPORTS, RUN, SIMULATION, SWITCH_ON_ERROR, SWITCH_ON_LOG10_ERROR, SWITCH_ON_OUTPUTS,
+                             SWITCHES, TARGET, TIMELINE, TRACKING, AgentInfo, agent_entity, caption_position,
+                             circle_positions, graph_radius)
 from viewer.server import spawn_native_viewer
-from viewer.sinks import (  # noqa: F401  (re-exported)
-    DEFAULT_CONNECT_URL,
-    NATIVE_VIEWER_PORT,
-    VIEWER_MODES,
-    WEB_VIEWER_PORT,
-    ViewerSinks,
-    add_viewer_arguments,
-    check_sinks,
-    sinks_from_args,
-)
+from viewer.sinks import (DEFAULT_CONNECT_URL, NATIVE_VIEWER_PORT, VIEWER_MODES,  # noqa: F401  (re-exported)
+                          WEB_VIEWER_PORT, ViewerSinks, add_viewer_arguments, check_sinks, sinks_from_args)
 
 #: Scalar rows are coalesced per entity and sent as one chunk once this many
 #: rows are pending or this much wall time has passed: the monitor's ~50-step

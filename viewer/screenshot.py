@@ -24,8 +24,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from agent_runtime.errors import ConsensusError, ViewerError, ViewerUnavailable
-from agent_runtime.ports import free_port
+from agent_runtime.core.errors import ConsensusError, ViewerError, ViewerUnavailable
+from agent_runtime.system.processes import free_port
 
 #: Seconds for the viewer to start and answer its first request (llvmpipe on 2 busy cores is slow).
 START_TIMEOUT = 60.0

@@ -35,7 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from agent_runtime.errors import ViewerError
+from agent_runtime.core.errors import ViewerError
 from viewer.sinks import (NATIVE_VIEWER_PORT, SERVE_GRPC_PORT, WEB_VIEWER_PORT, ViewerSinks, bind_problem, grpc_url,
                           rerun_executable, tcp_problem, url_host, web_viewer_url)
 

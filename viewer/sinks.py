@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote, urlsplit
 
-from agent_runtime.errors import ConsensusError, ViewerError, raise_if
+from agent_runtime.core.errors import ConsensusError, ViewerError, raise_if
 
 NATIVE_VIEWER_PORT = 9876  # rr.spawn / `rerun` / the default of --viewer connect
 SERVE_GRPC_PORT = 9877

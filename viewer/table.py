@@ -37,11 +37,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from agent_runtime.errors import ConsensusError
+from agent_runtime.core.errors import ConsensusError
 
 if TYPE_CHECKING:  # only attributes are used: no scipy import for the CLI
-    from agent_runtime.control_law import LocalDynamics
-    from agent_runtime.network import NetworkResult
+    from agent_runtime.core.control_law import LocalDynamics
+    from agent_runtime.core.network import NetworkResult
 
 
 @dataclass(frozen=True)

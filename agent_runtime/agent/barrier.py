@@ -1,0 +1,88 @@
+"""The start barrier: no message of step 0 is lost, whatever order the processes start in.
+
+  1. subscribe to every in-neighbour, then declare ``alive/<i>/<digest>`` (the link does both);
+  2. publish hellos (step -1) on ``z/<i>`` and ``telemetry/<i>``;
+  3. once a hello came from every in-neighbour, declare ``ready/<i>``;
+  4. start when every agent is ready (and the monitor's token is there).
+
+With open membership the run starts without its scheduled joiners (they
+enter at their step), and an agent that finds the others already stepping
+leaves the barrier to join the run in progress (``joining.py``).
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Collection, Sequence
+
+from agent_runtime.agent.link import Link
+from agent_runtime.agent.receive import Receiver
+from agent_runtime.contract import keys
+from agent_runtime.contract.protocol import FaultKind
+from agent_runtime.core.errors import AgentFault
+
+HELLO_PERIOD = 0.02  # s between barrier hellos
+REFRESH_PERIOD = 0.5  # s between liveliness queries at the barrier (a pushed token can be missed under load)
+
+
+def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], in_neighbours: Sequence[int],
+                  link: Link, receiver: Receiver, timeout: float, want_monitor: bool,
+                  run_in_progress=lambda: False) -> None:
+    """Return when every agent of ``need`` is ready and the monitor is there (or the run is already going).
+
+    Raises an ``AgentFault`` (``BARRIER``) naming what is missing after ``timeout`` seconds, or
+    (``ABORTED``) as soon as an in-neighbour gave up.
+    """
+    ready_declared = False
+    deadline = time.monotonic() + timeout
+    next_refresh = time.monotonic() + REFRESH_PERIOD
+    need = set(need)
+    in_set = {j for j in in_neighbours if j in need}
+    run = link.env.run
+    p = receiver.presence
+    while True:
+        link.put_z(link.z_writer.hello())
+        if want_monitor:
+            link.put_telemetry(link.tel_writer.telemetry_hello())
+        receiver.wait_any(HELLO_PERIOD)
+        if not ready_declared and receiver.slots.hello >= in_set:
+            link.declare_token(keys.ready_key(run, agent_id))
+            ready_declared = True
+        for j, a in receiver.aborted.items():  # an in-neighbour gave up before the start: so must we
+            raise AgentFault(f"agent {agent_id}: in-neighbour agent {j} gave up at the start barrier ({a.fault}"
+                             + (f" because of agent {a.culprit}" if a.culprit is not None else "")
+                             + f") in run {run!r}: " + missing(agent_id, ids, in_neighbours, receiver, want_monitor)
+                             + "; stopping", FaultKind.ABORTED, j)
+        if run_in_progress():
+            return  # the others already step: this agent joins (joining.Membership.join)
+        if p.ready >= need and (p.monitor or not want_monitor):
+            return
+        now = time.monotonic()
+        if now > next_refresh:
+            link.refresh_tokens()
+            next_refresh = now + REFRESH_PERIOD
+        if now > deadline:
+            raise AgentFault(f"agent {agent_id}: start barrier timed out after {timeout:g} s in run {run!r}: "
+                             + missing(agent_id, ids, in_neighbours, receiver, want_monitor), FaultKind.BARRIER)
+
+
+def missing(agent_id: int, ids: Sequence[int], in_neighbours: Sequence[int], receiver: Receiver,
+            want_monitor: bool) -> str:
+    """What the barrier still waits for, in words."""
+    p = receiver.presence
+    digest = receiver.env.digest
+    parts = []
+    absent = sorted(set(ids) - p.alive)
+    if absent:
+        parts.append(f"agents {absent} are not present")
+    not_ready = sorted(set(ids) - p.ready - set(absent))
+    if not_ready:
+        parts.append(f"agents {not_ready} are not ready (no hello from all their in-neighbours)")
+    unheard = sorted(set(in_neighbours) - receiver.slots.hello)
+    if unheard:
+        parts.append(f"no hello reached this agent from its in-neighbours {unheard}")
+    for j, other in sorted(p.foreign.items()):
+        parts.append(f"agent {j} runs scenario digest {other}, this agent has {digest}: start every "
+                     "agent with the same scenario file and the same options")
+    if want_monitor and not p.monitor:
+        parts.append("the monitor is not present (start `consensus monitor`, or pass --no-monitor)")
+    return "; ".join(parts) or "unknown (every token was seen)"

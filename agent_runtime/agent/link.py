@@ -1,0 +1,187 @@
+"""The agent's Zenoh link: its session, its publishers, one ring per in-neighbour, its tokens, its watchdog.
+
+Waiting (why nothing can hang the agent): each in-neighbour's stage
+messages land in a bounded ``RingChannel`` (Zenoh's delivery thread never
+blocks on it: when full it drops the oldest), and the stepping thread takes
+them itself with a blocking ``recv()`` (:meth:`Link.block_on`), as the bare
+lockstep does: no Python callback, no extra thread hop on the hot path.
+Token changes and stop requests go into the agent's ``Inbox``; whoever puts
+there, and the watchdog at every wait's deadline, wakes the blocked
+``recv()`` with a session-local message into that ring (:meth:`Link.poke`),
+which cannot fill.  So a flood may slow a run or, if it pushes real messages
+out of the ring, stop it with an error naming the flooded key; it never
+blocks it, and every wait has a deadline.
+
+The only module of the agent that imports zenoh.
+"""
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from agent_runtime.contract import keys, protocol
+from agent_runtime.contract.run_options import RunOptions
+from agent_runtime.transport.inbox import Inbox, InboxKind
+from agent_runtime.transport.zenoh_session import open_session
+
+log = logging.getLogger("consensus.agent")
+
+WATCH_PERIOD = 0.05  # s between the watchdog's looks at the deadline of the stepping thread's wait
+ROUTER_QUERY_TIMEOUT = 2.0  # s for the router to answer the liveliness query of a waiting agent
+CLOSE_WAIT = 2.0  # s to let the session close; over a dead link zenoh's own close times out after 10 s
+
+
+class Link:
+    """One agent's session and everything it declared on it."""
+
+    def __init__(self, opts: RunOptions, env: protocol.Envelope, origin: protocol.Origin, agent_id: int,
+                 in_neighbours: Sequence[int], ring_depth: int, inbox: Inbox) -> None:
+        self.opts = opts
+        self.env = env
+        self.i = agent_id
+        self.in_neighbours = tuple(in_neighbours)
+        self.ring_depth = ring_depth
+        self.inbox = inbox
+        self.session = None
+        self.z_writer = protocol.Writer(env, origin)
+        self.tel_writer = protocol.Writer(env, origin)
+        self.event_writer = protocol.Writer(env, origin)
+        self.wake = b"WAKE" + secrets.token_bytes(12)  # never a stage message (no "CZ" magic)
+        self._waiting_on: int | None = None  # the in-neighbour whose ring the stepping thread blocks on
+        self._wait_deadline = 0.0
+        self._stopped = threading.Event()
+        self._tokens: list = []
+        self.rings: dict = {}  # in-neighbour -> its ring (filled in place by open(): readers may hold this dict)
+
+    # --- opening ---------------------------------------------------------------------
+    def open(self) -> None:
+        """Open the session (the role's certificate in secure mode), declare publishers, rings and tokens."""
+        import zenoh
+
+        role_entries = ()
+        if self.opts.secure:
+            from agent_runtime.transport.security import agent_role, load_bundle
+
+            role_entries = load_bundle(Path(self.opts.secure)).config_entries(agent_role(self.i))
+        self.session = s = open_session(self.opts.zenoh, role_entries)
+        block = zenoh.CongestionControl.BLOCK
+        run = self.env.run
+        self.z_pub = s.declare_publisher(keys.z_key(run, self.i), congestion_control=block, express=self.opts.express)
+        self.tel_pub = s.declare_publisher(keys.telemetry_key(run, self.i), congestion_control=block)
+        self.event_pub = s.declare_publisher(keys.event_key(run, self.i), congestion_control=block)
+        self.rings.update({j: s.declare_subscriber(keys.z_key(run, j), zenoh.handlers.RingChannel(self.ring_depth))
+                           for j in self.in_neighbours})
+        self._local = zenoh.Locality.SESSION_LOCAL
+        self._put_kind = zenoh.SampleKind.PUT
+        self._tok_sub = s.liveliness().declare_subscriber(keys.tokens_all(run), self._on_token, history=True)
+        self.declare_token(keys.alive_key(run, self.i, self.env.digest))
+        threading.Thread(target=self._watchdog, name="watchdog", daemon=True).start()
+
+    def declare_token(self, key: str) -> None:
+        self._tokens.append(self.session.liveliness().declare_token(key))
+
+    # --- publishing ------------------------------------------------------------------
+    def put_z(self, payload: bytes) -> None:
+        self.z_pub.put(payload)
+
+    def put_telemetry(self, payload: bytes) -> None:
+        self.tel_pub.put(payload)
+
+    def put_event(self, payload: bytes) -> None:
+        self.event_pub.put(payload)
+
+    # --- waiting ---------------------------------------------------------------------
+    def block_on(self, j: int, timeout: float):
+        """Block on j's ring until a sample, a poke or ``timeout`` s (the watchdog pokes at the deadline).
+
+        Returns the sample (a poke is a sample too: the receive path drops it).
+        An event put into the inbox before the flag is set gets no poke: the
+        caller checks the inbox, and so does this method before it blocks.
+        """
+        self._wait_deadline = time.monotonic() + timeout
+        self._waiting_on = j  # from here on a poke lands in this ring
+        try:
+            if self.inbox.empty():
+                return self.rings[j].recv()
+            return None
+        finally:
+            self._waiting_on = None
+
+    def poke(self) -> None:
+        """Wake the stepping thread if it blocks on a ring (from any thread): a message only it can see."""
+        j = self._waiting_on
+        if j is not None:
+            try:
+                self.session.put(keys.z_key(self.env.run, j), self.wake, allowed_destination=self._local)
+            except Exception:  # a closing session: the stepping thread is leaving anyway
+                pass
+
+    def _watchdog(self) -> None:
+        """Wake the stepping thread when the deadline of its wait has passed."""
+        while not self._stopped.wait(WATCH_PERIOD):
+            if self._waiting_on is not None and time.monotonic() >= self._wait_deadline:
+                self.poke()
+
+    # --- tokens ----------------------------------------------------------------------
+    def _on_token(self, sample) -> None:
+        tok = keys.parse_token(str(sample.key_expr), self.env.run)
+        if tok is not None:
+            self.inbox.put(InboxKind.TOKEN, tok, sample.kind == self._put_kind)
+            self.poke()
+
+    def refresh_tokens(self) -> None:
+        """Ask for the tokens again: a token pushed before a link was up can be missed under load."""
+        try:
+            for reply in self.session.liveliness().get(keys.tokens_all(self.env.run), timeout=0.2):
+                if reply.ok is not None:
+                    self._on_token(reply.ok)
+        except Exception as exc:  # best effort: the pushed tokens still count
+            log.debug("agent %d: liveliness query failed: %s", self.i, exc)
+
+    def tokens_now(self, key: str, timeout: float) -> list[keys.Token] | None:
+        """The tokens on ``key`` that answer a liveliness query now (None if the query failed)."""
+        try:
+            replies = self.session.liveliness().get(key, timeout=timeout)
+            return [t for r in replies if r.ok is not None
+                    and (t := keys.parse_token(str(r.ok.key_expr), self.env.run)) is not None]
+        except Exception as exc:
+            log.debug("agent %d: liveliness query failed: %s", self.i, exc)
+            return None
+
+    def is_alive(self, j: int) -> bool:
+        """Does j's alive token answer a query now?  Asked before blaming j: a forged token that came and went
+        must not kill a live neighbour."""
+        return bool(self.tokens_now(keys.alive_key(self.env.run, j, self.env.digest), timeout=0.5))
+
+    def router_reachable(self) -> bool:
+        """Does any other process of the run answer through the router?
+
+        A session sees its own tokens; and a client cut off from its router still answers a liveliness
+        query from its liveliness subscriber's copy of the others' tokens until its lease expires (seen
+        with zenoh 1.10), the query then ending only at its timeout.  The router's final reply ends it
+        before: so only a query that ended early counts as an answer.
+        """
+        started = time.monotonic()
+        found = self.tokens_now(keys.tokens_all(self.env.run), timeout=ROUTER_QUERY_TIMEOUT)
+        answered = time.monotonic() - started < 0.9 * ROUTER_QUERY_TIMEOUT
+        return found is None or (answered and any(t.agent != self.i for t in found))
+
+    # --- closing ---------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop the watchdog and close the session, waiting at most CLOSE_WAIT: a dead link must not keep us."""
+        self._stopped.set()
+        if self.session is None:
+            return
+
+        def close_quietly() -> None:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+        closer = threading.Thread(target=close_quietly, name="close", daemon=True)
+        closer.start()
+        closer.join(CLOSE_WAIT)

@@ -1,0 +1,93 @@
+"""What the subcommands share: the scenario argument, the run id, loading, option checks."""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from pathlib import Path
+
+from agent_runtime.contract import keys
+from agent_runtime.contract.run_options import SCENARIO_OPTIONS, RunOptions, add_run_arguments, from_args
+from agent_runtime.contract.zenoh_options import options_from_args
+from agent_runtime.core.errors import ConsensusError, raise_if
+
+
+def scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="a scenario TOML file, e.g. scenarios/paper.toml")
+    add_run_arguments(p, SCENARIO_OPTIONS, group="scenario overrides")
+
+
+def run_id_of(args, default: str) -> str:
+    try:
+        return keys.check_run_id(args.run_id or default)
+    except ValueError as exc:
+        raise ConsensusError(f"--run-id: {exc}") from None
+
+
+def run_id_arg(p: argparse.ArgumentParser, default_help: str) -> None:
+    p.add_argument("--run-id", help=f"keeps runs on the same Zenoh network apart ({default_help}); "
+                                    f"letters, digits, '_', '.', '-', at most {keys.MAX_RUN_ID} characters")
+
+
+def load(args):
+    from agent_runtime.core.budget import check_run_budget
+    from agent_runtime.core.scenario import load_scenario
+
+    spec = load_scenario(args.scenario, controller=args.controller, t_final=args.t_final)
+    check_run_budget(spec, allow_large=getattr(args, "allow_large", False))
+    return spec
+
+
+def default_run_id(args) -> str:
+    return keys.run_id_from(Path(args.scenario).stem)
+
+
+def run_options(args, run_id: str) -> RunOptions:
+    return from_args(args, scenario=args.scenario, run_id=run_id, zenoh=options_from_args(args))
+
+
+def warn_insecure(args, who: str) -> None:
+    if not getattr(args, "secure", None):
+        logging.getLogger("consensus").warning(
+            "%s: plain TCP without authentication: any process on the network can read and forge this run's "
+            "messages (use --secure DIR from `consensus secure init`)", who)
+
+
+def check_out(out: str | None, scenario: str, force: bool) -> None:
+    """``--out`` is checked before anything starts: never the scenario, never a silent overwrite."""
+    if not out:
+        return
+    p = Path(out)
+    problems = []
+    if p.exists() and p.is_dir():
+        problems.append(f"--out {out}: is a directory, expected a .rrd file path")
+    elif p.exists() and Path(scenario).exists() and p.resolve() == Path(scenario).resolve():
+        problems.append(f"--out {out}: is the scenario file itself")
+    elif p.exists() and not force:
+        problems.append(f"--out {out}: exists; pass --force to overwrite it")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not problems:
+        if not parent.exists():
+            try:
+                parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                problems.append(f"--out {out}: cannot create its folder {parent} ({exc.strerror})")
+        if parent.exists() and not (parent.is_dir() and os.access(parent, os.W_OK | os.X_OK)):
+            problems.append(f"--out {out}: its folder {parent} is not writable")
+    raise_if(problems, ConsensusError)
+
+
+def linger_text(seconds: float) -> str:
+    import math
+
+    return "until Ctrl-C" if math.isinf(seconds) else f"for {seconds:g} s (Ctrl-C stops it sooner; --serve-linger)"
+
+
+def serving_text(linger: float) -> str:
+    import math
+
+    if math.isinf(linger):
+        return "  serving from now until Ctrl-C"
+    if linger <= 0:
+        return "  serving from now until the run ends (--serve-linger 0)"
+    return f"  serving from now until {linger:g} s after the run (Ctrl-C stops it sooner)"

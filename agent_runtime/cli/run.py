@@ -1,0 +1,93 @@
+"""``consensus run SCENARIO``: the main job (router, monitor, one process per agent, verdict)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from agent_runtime.cli.common import (check_out, linger_text, load, run_id_arg, run_id_of, run_options, scenario_args,
+                                      serving_text)
+from agent_runtime.contract.run_options import AGENT_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
+from agent_runtime.contract.zenoh_options import add_zenoh_arguments
+from agent_runtime.core.errors import ConsensusError
+from viewer.sinks import add_viewer_arguments
+
+
+def cmd_run(args) -> int:
+    import dataclasses
+
+    from agent_runtime.launch.launcher import LaunchOptions, launch, new_run_id
+    from viewer.sinks import check_sinks, sinks_from_args, viewer_argv
+
+    spec = load(args)
+    run_id = run_id_of(args, new_run_id(spec.name))
+    runs_dir = Path(args.runs_dir)
+    out_dir = runs_dir / run_id
+    if out_dir.resolve().parent != runs_dir.resolve():
+        raise ConsensusError(f"--run-id {run_id}: its folder {out_dir} would not be inside --runs-dir {runs_dir}")
+    sinks = sinks_from_args(args, run_id, default_dir=runs_dir)
+    if sinks.save:
+        check_out(sinks.save, args.scenario, args.force)
+    if args.agent_mode == "peer" and not args.insecure:
+        raise ConsensusError("--agent-mode peer needs --insecure: in secure mode every process is a client of the "
+                             "router, which enforces the access-control policy (peers could link around it)")
+    check_sinks(sinks)  # before any process starts: a viewer that cannot work is one line and exit 2
+    server = None
+    if sinks.serve:  # first thing: the URL works from now on, before the monitor and the agents exist
+        from viewer.server import WebViewerServer
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        server = WebViewerServer.start(sinks, out_dir / "viewer-server.log")
+        for line in server.lines() + [serving_text(sinks.serve_linger)]:
+            print(line, file=sys.stderr, flush=True)
+        sinks = dataclasses.replace(sinks, serve_url=server.grpc_url)
+    try:
+        viewer_args = viewer_argv(sinks)
+        ready = None
+        if sinks.live():  # agents start only once the monitor's viewer took the recording
+            out_dir.mkdir(parents=True, exist_ok=True)
+            ready = out_dir / "viewer-ready.json"
+            ready.unlink(missing_ok=True)
+            viewer_args += ["--ready-file", str(ready)]
+        opts = LaunchOptions(run=run_options(args, run_id), out_dir=out_dir, rrd=sinks.save,
+                             viewer_args=tuple(viewer_args), own_router=not args.connect, agent_mode=args.agent_mode,
+                             insecure=args.insecure, check_reference=not args.no_check, monitor_ready=ready)
+        if args.insecure:
+            print("warning: --insecure: plain TCP, no authentication: any process that reaches the router can read "
+                  "and forge this run's messages", file=sys.stderr)
+        code = launch(opts, spec)
+        if server is not None and code != 130 and sinks.serve_linger > 0:
+            print(f"serving run {run_id} at {server.web_url} {linger_text(sinks.serve_linger)}", file=sys.stderr,
+                  flush=True)
+            print(f"viewer server {server.linger(sinks.serve_linger)}", file=sys.stderr)
+        return code
+    finally:
+        if server is not None:
+            server.stop()
+
+
+def register(command, common) -> None:
+    """Add the subcommand: ``command(name, **kw)`` makes its subparser, ``common`` holds the shared flags."""
+    p = command("run", help="run a scenario: one process per agent plus the monitor",
+                description="Spawn one agent process per agent and the monitor, show progress, print a summary "
+                            "(final outputs, the target, the largest error, the drift of the invariant sum, the "
+                            "deviation from the in-process reference). Exit code 0 only when every agent finished, "
+                            "the numbers equal the reference, nothing was rejected and the recording is complete; "
+                            "1 otherwise (the summary says why); 2 for a refused scenario or option. The launcher "
+                            "opens its own Zenoh router on a free loopback port with mutual TLS and a default-deny "
+                            "access-control policy (a fresh CA per run); with --connect the agents and the monitor "
+                            "join that router instead.")
+    scenario_args(p)
+    run_id_arg(p, "default: <scenario name>-<time>-<random>")
+    p.add_argument("--runs-dir", default="runs", help="where recordings and logs go (default: runs/)")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument("--no-check", action="store_true", help="skip the comparison with the in-process reference")
+    p.add_argument("--insecure", action="store_true",
+                   help="plain TCP without certificates or access control (prints a warning)")
+    p.add_argument("--agent-mode", choices=("peer", "client"), default="client",
+                   help="zenoh mode of the agents when the launcher starts the router: clients of the router "
+                        "(default: every message and token goes through it, robust at any N) or peers that find "
+                        "each other by gossip and link directly (one hop less; discovery can lag under load)")
+    add_run_arguments(p, [n for n in AGENT_OPTIONS if n not in SCENARIO_OPTIONS and n != "secure"])
+    add_viewer_arguments(p)
+    add_zenoh_arguments(p, default_mode="client")
+    p.set_defaults(func=cmd_run)

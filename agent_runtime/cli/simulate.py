@@ -1,0 +1,85 @@
+"""``consensus simulate SCENARIO``: the in-process reference simulation (no Zenoh)."""
+from __future__ import annotations
+
+from agent_runtime.cli.common import load, scenario_args
+
+
+def cmd_simulate(args) -> int:
+    import numpy as np
+
+    from agent_runtime.core import invariant
+    from agent_runtime.core.agent_designs import dynamics_of
+    from agent_runtime.core.fast_reference import simulate_fast
+    from agent_runtime.core.network import simulate
+
+    fast = getattr(args, "fast", False)  # callers that build their own Namespace may omit it
+    if args.csv:
+        from viewer.table import check_output_path
+
+        check_output_path(args.csv, "--csv")  # before the simulation, not after
+    spec = load(args)
+    dyn = dynamics_of(spec)
+    res = (simulate_fast if fast else simulate)(spec, dyn)
+    err = np.abs(res.error())
+    q = spec.consensus_weights()
+    drift = float(invariant.drift(q, res.z, res.z[0]).max())
+    mode = " (fast mode: equal to the lockstep kernel up to round-off, not bit for bit)" if fast else ""
+    print(f"in-process reference{mode}: {spec.name}, {len(spec.ids)} agents, {spec.n_steps} RK4 steps of h = {spec.h:g}")
+    print(f"  target {spec.target_label} = {np.array2string(res.target, precision=6)}")
+    if any(spec.window(i) != (0, spec.n_steps) for i in spec.ids):
+        _print_membership(spec, res)
+    else:
+        for n, i in enumerate(spec.ids):
+            print(f"  agent {i:>3}: y(T) = {np.array2string(res.y[-1, n], precision=6):<14} "
+                  f"|e(T)| = {err[-1, n].max():.2e}")
+        print(f"  largest |e_i(T)| = {err[-1].max():.3e}; drift of sum q_i z_i = {drift:.3e}")
+    if args.csv:
+        from viewer.table import reference_table, write_csv
+
+        write_csv(reference_table(res, dyn), args.csv)
+        print(f"  wrote {args.csv}")
+    return 0
+
+
+def _print_membership(spec, res) -> None:
+    """Scheduled joins and leaves: who was a member when, and each final component against its own average."""
+    import numpy as np
+
+    from agent_runtime.core import invariant
+    from agent_runtime.core.membership import component_targets, final_components, plan_from_scenario
+
+    plan = plan_from_scenario(spec)
+    for i in spec.ids:
+        first, last = plan.windows[i]
+        joined = f"joins at t = {first * spec.h:g}" if first > 0 else ""
+        left = f"leaves at t = {(last + 1) * spec.h:g}" if last < spec.n_steps else ""
+        n = spec.ids.index(i)
+        state = (f"y(T) = {np.array2string(res.y[-1, n], precision=6)}" if last == spec.n_steps
+                 else f"y at its last step = {np.array2string(res.y[last, n], precision=6)}")
+        print(f"  agent {i:>3}: {state}" + "".join(f"; {w}" for w in (joined, left) if w))
+    q, y0 = spec.consensus_weights(), spec.initial_outputs()
+    comps = final_components(spec, plan)
+    targets = component_targets(spec, comps)
+    for comp in comps:
+        idx = [spec.ids.index(i) for i in comp]
+        value = targets[comp[0]]
+        worst = float(np.abs(res.y[-1, idx] - value).max())
+        drift = float(invariant.drift(q[idx], res.z[-1, idx], y0[idx]))
+        print(f"  component {comp}: the average of its own entry values {np.round(value, 6).tolist()}, "
+              f"largest |e_i(T)| = {worst:.3e}, drift of its sum {drift:.3e}")
+
+
+def register(command, common) -> None:
+    """Add the subcommand: ``command(name, **kw)`` makes its subparser, ``common`` holds the shared flags."""
+    p = command("simulate", help="the in-process reference simulation (same RK4 kernel, no Zenoh)",
+                description="Step the whole network in this process with the lockstep kernel every agent uses "
+                            "(the exact mode, which `consensus run` reproduces bit for bit), or with --fast as one "
+                            "linear system; print the final outputs and the drift of the invariant sum.")
+    scenario_args(p)
+    p.add_argument("--csv", metavar="FILE", help="write the trajectories as a tidy CSV table "
+                                                 "(the same columns as `consensus export --csv`)")
+    p.add_argument("--fast", action="store_true",
+                   help="one matrix per RK4 step for the whole network (agent_runtime.core.fast_reference), "
+                        "about 100x faster; equal to the default exact mode only up to round-off. "
+                        "`consensus run` checks the agents against the exact mode, bit for bit")
+    p.set_defaults(func=cmd_simulate)

@@ -1,0 +1,168 @@
+"""The options every process of one run shares: each default, flag and help text stated once.
+
+``RunOptions`` is what the launcher, an agent, the monitor and the design
+worker must agree on.  ``OPTIONS`` describes each option's command-line flag;
+``add_run_arguments`` adds them to a parser, ``RunOptions.from_args`` reads
+them back, and ``child_argv`` turns them into the argv of a child process,
+so ``from_args(parse(child_argv(o)))`` gives ``o`` again (tested).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from agent_runtime.contract.zenoh_options import ZenohOptions
+
+CONTROLLER_CHOICES = ("state", "output", "static")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What every process of a run must agree on (the scenario's digest covers the scenario itself)."""
+
+    scenario: str
+    run_id: str
+    controller: str | None = None  # override every agent's controller
+    t_final: float | None = None  # override the scenario's horizon
+    stage_timeout: float = 5.0
+    barrier_timeout: float = 60.0
+    realtime: float | None = None  # pace steps at this factor of the wall clock
+    telemetry: bool = True
+    monitor: bool = True  # agents wait for the monitor at the start barrier
+    express: bool = False
+    allow_large: bool = False  # accept runs beyond the size bounds of scenario.run_budget
+    secure: str | None = None  # a secure bundle directory (security.py); None: plain TCP
+    design_cache: str | None = None  # a directory the agents share identical designs in (design_cache.py)
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+
+    def with_(self, **changes: Any) -> "RunOptions":
+        return replace(self, **changes)
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, found {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, found {text!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class Flag:
+    """How one ``RunOptions`` field appears on a command line."""
+
+    name: str  # the RunOptions field
+    flag: str
+    help: str
+    kind: str = "value"  # "value" | "true" (store_true) | "false" (store_false)
+    type: Any = None
+    metavar: str | None = None
+    choices: Sequence[str] | None = None
+
+    def add(self, parser: argparse.ArgumentParser | argparse._ArgumentGroup, default: Any) -> None:
+        dest = self.name
+        text = self.help.format(default=default)
+        if self.kind == "true":
+            parser.add_argument(self.flag, dest=dest, action="store_true", default=False, help=text)
+        elif self.kind == "false":
+            parser.add_argument(self.flag, dest=dest, action="store_false", default=True, help=text)
+        else:
+            parser.add_argument(self.flag, dest=dest, type=self.type, metavar=self.metavar, choices=self.choices,
+                                default=default, help=text)
+
+    def argv(self, value: Any, default: Any) -> list[str]:
+        if value == default:
+            return []
+        if self.kind in ("true", "false"):
+            return [self.flag]
+        return [self.flag, repr(value) if isinstance(value, float) else str(value)]
+
+
+#: Every shared option's flag, once.  Help texts may use {default}.
+OPTIONS: dict[str, Flag] = {f.name: f for f in (
+    Flag("controller", "--controller", "use this controller for every agent (ctr:state, ctr:output, "
+         "thm:static-output), overriding the file", choices=CONTROLLER_CHOICES),
+    Flag("t_final", "--t-final", "override the scenario's final time", type=_positive, metavar="T"),
+    Flag("stage_timeout", "--stage-timeout", "an agent stops when an in-neighbour's stage value is S seconds "
+         "late (default {default:g})", type=_positive, metavar="S"),
+    Flag("barrier_timeout", "--barrier-timeout", "give up when not every process is at the start barrier "
+         "after S seconds (default {default:g})", type=_positive, metavar="S"),
+    Flag("realtime", "--realtime-factor", "pace the steps at FACTOR x the wall clock (1 = real time) without "
+         "changing the numbers; see also --realtime", type=_positive, metavar="FACTOR"),
+    Flag("telemetry", "--no-telemetry", "agents send no telemetry, so there is no monitor and no recording "
+         "(benchmarks)", kind="false"),
+    Flag("monitor", "--no-monitor", "agents start without waiting for a monitor (no recording)", kind="false"),
+    Flag("express", "--express", "send each stage message at once instead of through zenoh's batching "
+         "(measured no faster here: BENCHMARKS.md)", kind="true"),
+    Flag("allow_large", "--allow-large", "accept a run beyond the size bounds (steps, memory) instead of "
+         "refusing it up front", kind="true"),
+    Flag("secure", "--secure", "a secure bundle directory (`consensus secure init`): mutual TLS with this "
+         "process's certificate and the run's access-control policy", metavar="DIR"),
+    Flag("design_cache", "--design-cache", "agents with the same plant and design options compute their design "
+         "once, sharing it in DIR, and at most one design process per core runs at once (consensus run gives "
+         "<run folder>/designs)", metavar="DIR"),
+)}
+
+SCENARIO_OPTIONS = ("controller", "t_final", "allow_large")
+AGENT_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "realtime", "telemetry", "monitor",
+                                    "express", "secure", "design_cache")
+MONITOR_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "secure")
+_DEFAULTS = {f.name: f.default for f in fields(RunOptions) if f.name in OPTIONS}
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, names: Iterable[str],
+                      group: str | None = "run options") -> None:
+    """Add the flags of ``names`` (see ``OPTIONS``) to ``parser``."""
+    target = parser.add_argument_group(group) if group else parser
+    names = list(names)
+    for name in names:
+        OPTIONS[name].add(target, _DEFAULTS[name])
+    if "realtime" in names:  # the common case without a number: no value, so no ambiguity with a path
+        target.add_argument("--realtime", dest="realtime", action="store_const", const=1.0,
+                            help="pace the steps to the wall clock (same as --realtime-factor 1)")
+
+
+def from_args(args: argparse.Namespace, *, scenario: str, run_id: str, zenoh: ZenohOptions) -> RunOptions:
+    """The ``RunOptions`` of a parsed command line (options it does not have keep their defaults)."""
+    given = {name: getattr(args, name) for name in OPTIONS if hasattr(args, name)}
+    return RunOptions(scenario=scenario, run_id=run_id, zenoh=zenoh, **given)
+
+
+def option_argv(opts: RunOptions, names: Iterable[str]) -> list[str]:
+    """The flags that reproduce ``names`` of ``opts`` (only those that differ from the default)."""
+    out: list[str] = []
+    for name in names:
+        out += OPTIONS[name].argv(getattr(opts, name), _DEFAULTS[name])
+    return out
+
+
+def consensus_argv(command: str, *args: str) -> list[str]:
+    """``python -m agent_runtime.cli COMMAND ARGS``: how the launcher starts its children."""
+    return [sys.executable, "-m", "agent_runtime.cli", command, *args]
+
+
+def agent_argv(opts: RunOptions, agent_id: int, *, result: str | None = None,
+               zenoh: ZenohOptions | None = None) -> list[str]:
+    """The command line of agent ``agent_id`` of this run."""
+    extra = ["--result", result] if result else []
+    return consensus_argv("agent", opts.scenario, "--id", str(agent_id), "--run-id", opts.run_id, *extra,
+                          *option_argv(opts, AGENT_OPTIONS), *(zenoh or opts.zenoh).to_args())
+
+
+def monitor_argv(opts: RunOptions, *, summary: str | None = None, viewer_args: Sequence[str] = (),
+                 zenoh: ZenohOptions | None = None) -> list[str]:
+    """The command line of the monitor of this run."""
+    extra = ["--summary", summary] if summary else []
+    return consensus_argv("monitor", opts.scenario, "--run-id", opts.run_id, *extra,
+                          *option_argv(opts, MONITOR_OPTIONS), *viewer_args, *(zenoh or opts.zenoh).to_args())
+
+
+def design_argv(opts: RunOptions, agent_id: int) -> list[str]:
+    """The command line of the short-lived design process of one agent."""
+    return [sys.executable, "-m", "agent_runtime.agent.design_process", opts.scenario, "--id", str(agent_id),
+            *option_argv(opts, SCENARIO_OPTIONS)]

@@ -1,0 +1,253 @@
+"""The monitor's ledger: exactly one telemetry row per (agent, step), and what became complete.
+
+Pure (no I/O, no Zenoh): the monitor process (``process.py``) feeds it checked
+batches and hands what it returns to the recording.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent_runtime.contract.protocol import Reject, TelemetryBatch
+from agent_runtime.core import invariant
+from agent_runtime.core.errors import WireError
+from agent_runtime.core.membership import component_targets, components, neighbour_map
+from agent_runtime.core.scenario import ScenarioSpec
+
+
+@dataclass
+class Life:
+    """One stretch of steps an agent computes: [first, last]; ``open_end``: it departed unannounced."""
+
+    first: int
+    last: int
+    incarnation: int | None = None
+    open_end: bool = False
+
+
+@dataclass
+class Rows:
+    """Steps that became complete: network figures, and per agent the rows and their targets."""
+
+    t: np.ndarray
+    max_abs_error: np.ndarray
+    drift: np.ndarray
+    agents: dict[int, tuple[np.ndarray, np.ndarray]]  # agent -> (step indices, targets (K, m))
+
+
+class TelemetryLedger:
+    """Exactly one row per (agent, step); pure (no I/O).
+
+    ``add`` refuses, with a ``WireError`` carrying its ``Reject`` reason, a
+    batch that repeats rows already held (``DUPLICATE`` when identical,
+    ``OVERLAP`` and a named conflict when not), a batch from another
+    incarnation or with a sequence number that does not increase, times that
+    are not k h, or rows beyond the horizon.  ``complete_rows`` hands out the
+    steps that every member has now reported, with max_i |e_i| and the drift
+    of the invariant sum (``invariant.py``).
+
+    Open membership (docs/membership.md): each agent has lives, stretches of
+    steps it computes (its scheduled window at first); a planned leave ends
+    one at the step announced, a departure noticed by a neighbour ends it at
+    whatever arrived (``open_end``), and a batch of a new incarnation after a
+    departure opens a new one (a restart).  The target of member i at step k
+    is the weighted average of the entry values z_j(first) of the members of
+    its connected component at k; the drift is that of each component's sum.
+    """
+
+    def __init__(self, spec: ScenarioSpec) -> None:
+        self.spec = spec
+        self.ids = spec.ids
+        self.index = {i: n for n, i in enumerate(self.ids)}
+        self.m = spec.agents[0].plant.m
+        n = spec.n_steps + 1
+        self.y = np.full((n, len(self.ids), self.m), np.nan)
+        self.z = np.full_like(self.y, np.nan)
+        self.u = np.full_like(self.y, np.nan)
+        self.V = np.full((n, len(self.ids)), np.nan)
+        self.gv = np.full_like(self.V, np.nan)
+        self.have = np.zeros((n, len(self.ids)), dtype=bool)
+        self.q = spec.consensus_weights()
+        self.target = spec.target()
+        self.z0 = spec.initial_outputs()  # z_i(0) = y_i(0) = C_i x_i(0), also a joiner's entry value
+        self.open = spec.open_membership
+        self.lives: dict[int, list[Life]] = {i: [Life(*spec.window(i))] for i in self.ids}
+        self.neighbours = neighbour_map(spec)
+        self.done_upto = min(life.first for lives in self.lives.values() for life in lives)
+        self.last_seq: dict[int, int] = {}
+        self.conflicts: list[str] = []
+        self.membership_log: list[str] = []
+
+    # --- who is expected when ---------------------------------------------------------------
+    @property
+    def incarnation(self) -> dict[int, int]:
+        """The incarnation pinned for each agent's current life."""
+        return {i: lives[-1].incarnation for i, lives in self.lives.items() if lives[-1].incarnation is not None}
+
+    def pin(self, sender: int, incarnation: int) -> None:
+        life = self.lives[sender][-1]
+        if life.incarnation is None:
+            life.incarnation = incarnation
+
+    def last_row(self, i: int) -> int:
+        rows = np.flatnonzero(self.have[:, self.index[i]])
+        return int(rows[-1]) if rows.size else -1
+
+    def left(self, i: int, leave_step: int) -> None:
+        """Agent i announced its departure: its last step is leave_step - 1."""
+        life = self.lives[i][-1]
+        if leave_step - 1 <= life.last and not life.open_end:
+            how = "as scheduled" if leave_step - 1 == life.last else "announced"
+            life.last = max(leave_step - 1, life.first - 1)
+            self.membership_log.append(f"agent {i} left at t = {leave_step * self.spec.h:g} (step {leave_step}, "
+                                       f"{how})")
+
+    def departed(self, i: int, step: int, why: str) -> None:
+        """A neighbour saw agent i go at ``step`` (a crash, a stop, a drop): what arrived is all there is."""
+        life = self.lives[i][-1]
+        if life.open_end or step > life.last:
+            return
+        life.last, life.open_end = step, True
+        self.membership_log.append(f"agent {i} left at t = {step * self.spec.h:g} (step {step}): {why}")
+
+    def _expected(self, i: int, k: int) -> bool:
+        for life in self.lives[i]:
+            if life.first <= k <= life.last:
+                return not life.open_end or k <= self.last_row(i)
+        return False
+
+    def _settled(self, k: int) -> bool:
+        """Were the members the same at k - 2, k - 1 and k (so every departure's flow is out of z at k)?"""
+        now = self.members_at(k)
+        return all(self.members_at(b) == now for b in (k - 1, k - 2) if b >= 0)
+
+    def members_at(self, k: int) -> list[int]:
+        return [i for i in self.ids if any(life.first <= k <= life.last for life in self.lives[i])]
+
+    def components_at(self, k: int) -> list[list[int]]:
+        """The connected components of the union graph among the members at step k."""
+        return components(self.neighbours, self.members_at(k))
+
+    def targets_at(self, k: int) -> dict[int, np.ndarray]:
+        """Each member's target at step k: its component's weighted average of entry values."""
+        if not self.open:
+            return {i: self.target for i in self.members_at(k)}
+        return component_targets(self.spec, self.components_at(k))
+
+    # --- rows ----------------------------------------------------------------------------------
+    def _refuse(self, reason: Reject, text: str, conflict: bool = False) -> WireError:
+        if conflict:
+            self.conflicts.append(text)
+        return WireError(reason, f"{reason}: {text}")
+
+    def add(self, batch: TelemetryBatch) -> None:
+        j, rows, k0 = batch.sender, batch.rows, batch.k0
+        life = self.lives[j][-1]
+        scheduled_entry = life.first > 0 and k0 == life.first and len(self.lives[j]) == 1
+        if life.incarnation is None:
+            life.incarnation = batch.incarnation
+        elif life.incarnation != batch.incarnation:
+            if self.open and (life.open_end or k0 > life.last) and k0 > self.last_row(j):
+                life = Life(k0, self.spec.n_steps, batch.incarnation)  # a restart: a new life
+                self.lives[j].append(life)
+                self.last_seq.pop(j, None)
+                self.membership_log.append(f"agent {j} joined at t = {k0 * self.spec.h:g} (step {k0})")
+            else:
+                raise self._refuse(Reject.INCARNATION, f"telemetry from two incarnations of agent {j} "
+                                   f"({life.incarnation:x} and {batch.incarnation:x}): two processes claim id {j}, "
+                                   "or an injector", conflict=True)
+        if batch.seq <= self.last_seq.get(j, -1):
+            raise self._refuse(Reject.SEQUENCE, f"agent {j} batch sequence number {batch.seq} after "
+                               f"{self.last_seq[j]} (a replay or a second writer)")
+        n = self.have.shape[0]
+        if k0 < 0 or k0 + rows > n:
+            raise self._refuse(Reject.OUT_OF_RANGE, f"agent {j} rows {k0}..{k0 + rows - 1} outside steps 0..{n - 1}")
+        h = self.spec.h
+        if any(t != (k0 + r) * h for r, t in enumerate(batch.t)):
+            raise self._refuse(Reject.FIELD, f"agent {j} batch from step {k0}: times are not k h")
+        a = self.index[j]
+        m = self.m
+        y = np.asarray(batch.y).reshape(rows, m)
+        z = np.asarray(batch.z).reshape(rows, m)
+        u = np.asarray(batch.u).reshape(rows, m)
+        held = self.have[k0:k0 + rows, a]
+        if held.any():
+            same = (np.array_equal(self.y[k0:k0 + rows, a][held], y[held])
+                    and np.array_equal(self.z[k0:k0 + rows, a][held], z[held])
+                    and np.array_equal(self.u[k0:k0 + rows, a][held], u[held]))
+            if same and held.all():
+                raise self._refuse(Reject.DUPLICATE, f"agent {j} steps {k0}..{k0 + rows - 1} again")
+            raise self._refuse(Reject.OVERLAP, f"conflicting telemetry for agent {j} at steps {k0}..{k0 + rows - 1}: "
+                               "two processes claim its id, or an injector", conflict=not same)
+        self.last_seq[j] = batch.seq
+        self.y[k0:k0 + rows, a] = y
+        self.z[k0:k0 + rows, a] = z
+        self.u[k0:k0 + rows, a] = u
+        if batch.V is not None:
+            self.V[k0:k0 + rows, a] = batch.V
+        if batch.gv is not None:
+            self.gv[k0:k0 + rows, a] = batch.gv
+        self.have[k0:k0 + rows, a] = True
+        if scheduled_entry:  # its first rows, checked and kept
+            self.membership_log.append(f"agent {j} joined at t = {k0 * h:g} (step {k0}, as scheduled)")
+        if k0 == life.first and not np.allclose(y[0], self.z0[a], rtol=1e-12, atol=1e-300):
+            self.conflicts.append(f"agent {j} reports y({k0 * h:g}) = {y[0].tolist()} at its entry, the scenario "
+                                  f"gives {self.z0[a].tolist()}: it does not run this scenario's initial state")
+
+    def complete_rows(self) -> Rows | None:
+        """The steps every expected member has reported since the last call, with their figures, or None."""
+        upto = self.done_upto
+        n = self.have.shape[0]
+        while upto < n and all(self.have[upto, self.index[i]] for i in self.ids if self._expected(i, upto)):
+            upto += 1
+        if upto == self.done_upto:
+            return None
+        steps = range(self.done_upto, upto)
+        self.done_upto = upto
+        err = np.zeros(len(steps))
+        drift = np.zeros(len(steps))
+        per_agent: dict[int, tuple[list[int], list[np.ndarray]]] = {}
+        for r, k in enumerate(steps):
+            targets = self.targets_at(k)
+            present = [i for i in targets if self.have[k, self.index[i]]]
+            if present:
+                err[r] = max(float(np.abs(self.y[k, self.index[i]] - targets[i]).max()) for i in present)
+            if self.open and not self._settled(k):
+                continue  # a departure's flows leave z at the end of its step: no invariant sum in between
+            for comp in (self.components_at(k) if self.open else [self.members_at(k)]):
+                idx = [self.index[i] for i in comp if self.have[k, self.index[i]]]
+                if len(idx) == len(comp) and idx:
+                    drift[r] = max(drift[r], float(invariant.drift(self.q[idx], self.z[k, idx], self.z0[idx])))
+            for i in present:
+                ks, ts = per_agent.setdefault(i, ([], []))
+                ks.append(k)
+                ts.append(targets[i])
+        return Rows(t=np.asarray(steps, dtype=float) * self.spec.h, max_abs_error=err, drift=drift,
+                    agents={i: (np.asarray(ks), np.asarray(ts)) for i, (ks, ts) in per_agent.items()})
+
+    def leftover_rows(self) -> dict[int, np.ndarray]:
+        """Rows held but never handed out (steps that never completed): logged at the end as they are."""
+        return {i: np.flatnonzero(self.have[self.done_upto:, n]) + self.done_upto for i, n in self.index.items()
+                if self.have[self.done_upto:, n].any()}
+
+    def rows_per_agent(self) -> dict[int, int]:
+        return {i: int(self.have[:, n].sum()) for i, n in self.index.items()}
+
+    def _life_complete(self, i: int, life: Life) -> bool:
+        col = self.have[:, self.index[i]]
+        last = min(life.last, self.last_row(i)) if life.open_end else life.last
+        return last < life.first or bool(col[life.first:last + 1].all())
+
+    def agent_complete(self, i: int) -> bool:
+        """Every step of each of its lives is here (up to what arrived, for a departure unannounced)."""
+        lives = self.lives[i]
+        inside = np.zeros(self.have.shape[0], dtype=bool)
+        for life in lives:
+            inside[life.first:life.last + 1] = True
+        stray = self.have[:, self.index[i]] & ~inside
+        return all(self._life_complete(i, life) for life in lives) and not stray.any()
+
+    @property
+    def complete(self) -> bool:
+        return all(self.agent_complete(i) for i in self.ids)

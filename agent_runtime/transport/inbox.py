@@ -1,0 +1,89 @@
+"""The one queue a process's main thread waits on, which no traffic can fill.
+
+Zenoh callbacks run on Zenoh's own threads.  They decode and check what
+arrives *there* and put only well-formed messages of this run into the
+inbox (at most ``FLOOD_LIMIT`` pending per sender: beyond that they are
+dropped and counted as a flood); junk is counted and dropped at once.  Token
+changes, stop requests and anything else the main thread must react to go
+into the same queue.  Producers never block, so a Zenoh delivery thread is
+never stalled by a slow consumer (which would back-pressure the router and
+every link behind it), and the consumer always waits with a deadline.
+"""
+from __future__ import annotations
+
+import enum
+import queue
+import threading
+from collections import Counter
+from typing import Any
+
+from agent_runtime.contract.protocol import Reject
+from agent_runtime.core.errors import WireError
+
+FLOOD_LIMIT = 4096  # valid-looking messages pending from one sender before further ones are dropped
+
+Empty = queue.Empty
+
+
+class InboxKind(enum.Enum):
+    """What an inbox item is: the first element of every item, the rest its payload."""
+
+    MESSAGE = "message"  # (sender, checked message): put_message
+    REJECTED = "rejected"  # (sender, WireError): the first refusal of a reason, to be reported once
+    TOKEN = "token"  # a liveliness token changed: (token or agent id, appeared)
+    DONE_TOKEN = "done token"  # an agent's done token appeared: (agent id,)
+    STOP = "stop"  # (AgentFault,): stop the stepping thread with this fault
+    LEAVE = "leave"  # (): leave the run at an announced step (open membership)
+
+
+class Inbox:
+    """A multi-producer, single-consumer queue with per-sender bounds and rejection counters."""
+
+    def __init__(self, flood_limit: int = FLOOD_LIMIT) -> None:
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self.flood_limit = flood_limit
+        self.pending: Counter[int] = Counter()
+        self.rejected: Counter[tuple[int, Reject]] = Counter()  # (sender's key, reason) -> count
+        self.first_rejection: dict[Reject, str] = {}
+
+    def put_message(self, sender: int, msg: Any) -> None:
+        """A checked message from ``sender``'s key; dropped (and counted) beyond the flood limit."""
+        with self._lock:
+            if self.pending[sender] >= self.flood_limit:
+                self.rejected[(sender, Reject.FLOOD)] += 1
+                return
+            self.pending[sender] += 1
+        self._q.put((InboxKind.MESSAGE, sender, msg))
+
+    def reject(self, sender: int, err: WireError) -> None:
+        """Count a refused message; the first of each reason is also queued, to be reported once."""
+        with self._lock:
+            self.rejected[(sender, err.reason)] += 1
+            new = err.reason not in self.first_rejection
+            if new:
+                self.first_rejection[err.reason] = str(err)
+        if new:
+            self._q.put((InboxKind.REJECTED, sender, err))
+
+    def put(self, kind: InboxKind, *payload: Any) -> None:
+        self._q.put((kind, *payload))
+
+    def get(self, timeout: float) -> tuple:
+        """The next item; raises ``Empty`` after ``timeout`` seconds."""
+        item = self._q.get(timeout=max(timeout, 0.0))
+        if item[0] is InboxKind.MESSAGE:
+            with self._lock:
+                self.pending[item[1]] -= 1
+        return item
+
+    def empty(self) -> bool:
+        """Nothing waiting (a snapshot: a producer may put right after)."""
+        return self._q.empty()
+
+    def rejected_by_reason(self) -> dict[str, int]:
+        with self._lock:
+            out: Counter[str] = Counter()
+            for (_, reason), n in self.rejected.items():
+                out[str(reason)] += n
+            return dict(out)

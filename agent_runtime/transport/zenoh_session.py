@@ -1,0 +1,83 @@
+"""The only place that opens Zenoh sessions: one layered config helper for every command.
+
+The configuration of a session is built in layers, like zenoh's own examples:
+
+1. the base: ``--zenoh-config FILE`` if given (a zenoh JSON5 file, read as
+   zenoh reads it), otherwise this runtime's defaults: a client of
+   ``tcp/127.0.0.1:7447`` (a router listens there), multicast scouting off,
+   so a run on one machine never leaks onto the LAN;
+2. the role's own entries (the TLS certificates and, for the router, the
+   access-control policy of a secure bundle: ``security.py``);
+3. ``--mode``, ``--connect``, ``--listen``, ``--multicast``: only those given;
+4. ``--zenoh-cfg KEY=JSON5`` (repeatable): any key, last, so an expert can
+   override anything.
+
+The default topology is a router (started by ``consensus run`` or
+``consensus router``) with every agent and the monitor as its clients: the
+router routes every message and liveliness token, so nothing depends on
+discovery.  Peers (``--mode peer``) learn each other's locators through the
+router's gossip and link directly (one hop less), but since zenoh 1.9 a peer
+does not forward data for other peers and under load a peer was seen to miss
+another's token for seconds.
+"""
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+
+from agent_runtime.contract.zenoh_options import DEFAULT_ROUTER, LOOPBACK_ANY_PORT, ZenohOptions
+
+
+def resolved_layers(opts: ZenohOptions, role_entries: Sequence[tuple[str, str]] = ()) -> list[tuple[str, str]]:
+    """The (key, JSON5) pairs applied on top of the base, in order: later ones win.
+
+    Without a config file the base is this runtime's defaults (a loopback
+    client without multicast, a router listening on ``DEFAULT_ROUTER``, a
+    peer on a free loopback port); then the role's entries; then the flags
+    that were given; then ``--zenoh-cfg``.
+    """
+    entries: list[tuple[str, str]] = []
+    if opts.config_file is None:  # layer 1: this runtime's defaults
+        mode = opts.mode or "client"
+        entries.append(("mode", json.dumps(mode)))
+        entries.append(("connect/endpoints", json.dumps([DEFAULT_ROUTER] if mode != "router" else [])))
+        listen = {"peer": [LOOPBACK_ANY_PORT], "router": [DEFAULT_ROUTER]}.get(mode, [])
+        entries.append(("listen/endpoints", json.dumps(listen)))
+        entries.append(("scouting/multicast/enabled", "false"))
+    entries.extend(role_entries)  # layer 2
+    if opts.mode is not None:  # layer 3: only what was given
+        entries.append(("mode", json.dumps(opts.mode)))
+    if opts.connect is not None:
+        entries.append(("connect/endpoints", json.dumps(list(opts.connect))))
+    if opts.listen is not None:
+        entries.append(("listen/endpoints", json.dumps(list(opts.listen))))
+    if opts.multicast is not None:
+        entries.append(("scouting/multicast/enabled", json.dumps(opts.multicast)))
+    entries.extend(opts.settings)  # layer 4
+    return entries
+
+
+def make_config(opts: ZenohOptions, role_entries: Sequence[tuple[str, str]] = ()):
+    import zenoh
+
+    try:
+        conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    except (zenoh.ZError, OSError, ValueError) as exc:
+        raise ConnectionError(f"cannot read the zenoh config file {opts.config_file}: {exc}") from None
+    for key, value in resolved_layers(opts, role_entries):
+        try:
+            conf.insert_json5(key, value)
+        except (zenoh.ZError, ValueError) as exc:
+            raise ConnectionError(f"zenoh config key {key!r} = {value}: {exc}") from None
+    return conf
+
+
+def open_session(opts: ZenohOptions, role_entries: Sequence[tuple[str, str]] = ()):
+    """Open a session, turning zenoh's terse failures into a message naming the endpoints."""
+    import zenoh
+
+    conf = make_config(opts, role_entries)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ConnectionError(f"cannot open a zenoh session ({opts.describe()}): {exc}") from None
