@@ -175,8 +175,10 @@ def test_a_late_joiner_enters_with_its_own_output_and_the_average_includes_it(tm
 
 def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
     procs, endpoint = net
-    spec = load_scenario(RING)
-    flags = ("--no-monitor", "--realtime-factor", "2")
+    # 60 s of simulated time: the restart (a new process, its design, its handshake) takes seconds of
+    # wall time, more under load; whenever it rejoins, it gets the 19 s it needs to agree again
+    spec = load_scenario(RING, t_final=60.0)
+    flags = ("--no-monitor", "--realtime-factor", "2", "--t-final", "60")
     for i in spec.ids:
         procs.start(f"agent-{i}", agent_cmd(RING, i, "rejoin", endpoint, *flags))
     wait_running(tmp_path, spec.ids)
@@ -190,11 +192,12 @@ def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
     assert procs.wait("agent-6-again", 60) == 0, procs.log("agent-6-again")
     r6 = result(tmp_path, 6)
     assert r6["membership"]["joined"] and r6["membership"]["first"] > 0, r6["membership"]
+    assert (spec.n_steps - r6["membership"]["first"]) * spec.h >= 19.0, f"rejoined too late to agree: {r6['membership']}"
     for i in (1, 5):  # its ring neighbours record two lives of their edge with 6
         assert len(result(tmp_path, i)["membership"]["edges"]["6"]) == 2, result(tmp_path, i)["membership"]
     average = np.mean([entry(spec, i) for i in spec.ids])  # it entered with its own output again
     sum_is_kept(spec, tmp_path, spec.ids)  # exact: its first life's flows left every neighbour's z
-    for i in spec.ids:  # it came back at t of about 11: 19 s to agree again
+    for i in spec.ids:  # 19 s or more to agree again
         assert abs(result(tmp_path, i)["final_y"][0] - average) < 10 * CONVERGED, (i, result(tmp_path, i)["final_y"])
 
 
