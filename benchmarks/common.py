@@ -69,6 +69,9 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
+from agent_runtime.system.files import write_json_atomic
+from agent_runtime.system.processes import stop_process_groups
+
 BENCH_DIR = Path(__file__).resolve().parent
 RESULTS_DIR = BENCH_DIR / "results"
 RESULT_PREFIX = "BENCH_RESULT "
@@ -121,10 +124,7 @@ def write_results(name: str, data: dict[str, Any], out: Path | None = None) -> P
     path = Path(out) if out is not None else RESULTS_DIR / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     doc = {"benchmark": name, "env": env_info(), **data}
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2, default=_json_default) + "\n")
-    tmp.replace(path)
-    return path
+    return write_json_atomic(path, doc, indent=2, default=_json_default)
 
 
 def _json_default(o: Any) -> Any:
@@ -660,22 +660,8 @@ class WorkerPool:
 
     def kill_all(self, grace: float = 2.0) -> None:
         """SIGTERM every live child's process group, then SIGKILL after ``grace``."""
-        live = [p for p in self.procs if p.popen.poll() is None]
-        for p in live:
-            _killpg(p.pid, signal.SIGTERM)
-        end = time.monotonic() + grace
-        for p in live:
-            try:
-                p.popen.wait(timeout=max(0.0, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        for p in self.procs:  # group members may outlive the leader: always KILL the group
-            _killpg(p.pid, signal.SIGKILL)
-            if p.popen.poll() is None:
-                try:
-                    p.popen.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    pass
+        # group members may outlive the leader: always KILL the group (sweep)
+        stop_process_groups([p.popen for p in self.procs], grace, sweep=True)
 
 
 def _die_with_parent() -> None:
@@ -689,13 +675,6 @@ def _die_with_parent() -> None:
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
     except Exception:
-        pass
-
-
-def _killpg(pgid: int, sig: int) -> None:
-    try:
-        os.killpg(pgid, sig)
-    except (ProcessLookupError, PermissionError):
         pass
 
 

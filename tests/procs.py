@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -11,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from agent_runtime.system.processes import free_port  # noqa: F401  (re-exported for the tests)
+from agent_runtime.system.processes import stop_process_groups
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -45,13 +45,7 @@ class Procs:
         return {n: p.wait(timeout=max(0.1, deadline - time.monotonic())) for n, p in self.procs.items()}
 
     def kill_all(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait()
+        stop_process_groups(self.procs.values(), term=False)
 
 
 def wait_for_log(procs: Procs, name: str, text: str, timeout: float = 60.0) -> None:

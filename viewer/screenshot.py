@@ -17,7 +17,6 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import signal
 import subprocess
 import tempfile
 import time
@@ -25,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from agent_runtime.core.errors import ConsensusError, ViewerError, ViewerUnavailable
-from agent_runtime.system.processes import free_port
+from agent_runtime.system.processes import free_port, stop_process_groups
 
 #: Seconds for the viewer to start and answer its first request (llvmpipe on 2 busy cores is slow).
 START_TIMEOUT = 60.0
@@ -145,18 +144,7 @@ class HeadlessViewer:
 
     def close(self) -> None:
         """Stop the viewer and its launcher (SIGTERM, then SIGKILL). Idempotent."""
-        if self._proc.poll() is None:
-            for sig in (signal.SIGTERM, signal.SIGKILL):
-                try:
-                    os.killpg(self._proc.pid, sig)
-                except ProcessLookupError:
-                    break
-                try:
-                    self._proc.wait(timeout=STOP_TIMEOUT)
-                    break
-                except subprocess.TimeoutExpired:
-                    continue
-        self._proc.wait()
+        stop_process_groups([self._proc], STOP_TIMEOUT)
         self._log.close()
 
     def __enter__(self) -> HeadlessViewer:

@@ -24,7 +24,6 @@ in one line instead of a flush that times out half a minute later.
 """
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 import re
@@ -36,6 +35,7 @@ import time
 from pathlib import Path
 
 from agent_runtime.core.errors import ViewerError
+from agent_runtime.system.processes import die_with_parent, stop_process_groups
 from viewer.sinks import (NATIVE_VIEWER_PORT, SERVE_GRPC_PORT, WEB_VIEWER_PORT, ViewerSinks, bind_problem, grpc_url,
                           rerun_executable, tcp_problem, url_host, web_viewer_url)
 
@@ -46,13 +46,6 @@ ATTEMPTS = 4  # picked ports can be taken between the pick and the bind (another
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _SOURCE = re.compile(r"\s+at \S+\.rs:\d+(?::\d+)?")  # where in rerun's sources: noise for a user
 _LOOPBACK = ("127.0.0.1", "localhost", "::1")
-
-
-def _die_with_parent() -> None:
-    try:  # Linux: the server gets SIGTERM when its owner dies, even by SIGKILL
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
 
 
 def _free_port(host: str) -> int:
@@ -149,7 +142,7 @@ class WebViewerServer:
             env = dict(os.environ, NO_COLOR="1", RUST_LOG=os.environ.get("RUST_LOG", "info"))
             with open(log_path, "ab") as logf:
                 proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
-                                        env=env, start_new_session=True, preexec_fn=_die_with_parent)
+                                        env=env, start_new_session=True, preexec_fn=die_with_parent)
             notes = [f"{what} {default} was taken: using {port}" for what, default, port, given in
                      (("gRPC port", SERVE_GRPC_PORT, grpc, sinks.serve_port),
                       ("web port", WEB_VIEWER_PORT, web, sinks.web_port)) if given is None and port != default]
@@ -216,18 +209,7 @@ class WebViewerServer:
 
     def stop(self) -> None:
         """SIGTERM the server's process group, then SIGKILL. Idempotent."""
-        for sig in (signal.SIGTERM, signal.SIGKILL):
-            if self._proc.poll() is not None:
-                break
-            try:
-                os.killpg(self._proc.pid, sig)
-            except ProcessLookupError:
-                break
-            try:
-                self._proc.wait(timeout=STOP_TIMEOUT)
-            except subprocess.TimeoutExpired:
-                continue
-        self._proc.wait()
+        stop_process_groups([self._proc], STOP_TIMEOUT)
 
 
 _spawned: list[subprocess.Popen] = []  # viewers this process started: their windows are the user's

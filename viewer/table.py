@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agent_runtime.core.errors import ConsensusError
+from agent_runtime.system.files import replacing
 
 if TYPE_CHECKING:  # only attributes are used: no scipy import for the CLI
     from agent_runtime.core.control_law import LocalDynamics
@@ -173,12 +174,6 @@ def check_output_path(path: str | Path, what: str) -> Path:
     return p
 
 
-def _part_file(out: Path) -> Path:
-    """A temporary file beside ``out``: a failed write never leaves half a table behind."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return out.with_name(f".{out.name}.{os.getpid()}.part")
-
-
 def _rows(table: Mapping[str, np.ndarray]) -> Iterable[list[Any]]:
     cols = [table[c] for c in COLUMNS]
     kinds = [c in INT_COLUMNS for c in COLUMNS]
@@ -190,16 +185,12 @@ def write_csv(table: Mapping[str, np.ndarray], out: str | Path) -> Path:
     """The table as CSV: header ``COLUMNS``, floats in round-trip precision, NaN as ``nan``."""
     check_table(table)
     dest = Path(out)
-    tmp = _part_file(dest)
-    try:
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    with replacing(dest) as tmp:  # a failed write never leaves half a table behind
         with tmp.open("w", newline="") as f:
             w = csv.writer(f)
             w.writerow(COLUMNS)
             w.writerows(_rows(table))
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return dest
 
 
@@ -210,13 +201,9 @@ def write_parquet(table: Mapping[str, np.ndarray], out: str | Path) -> Path:
 
     check_table(table)
     dest = Path(out)
-    tmp = _part_file(dest)
-    try:
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    with replacing(dest) as tmp:
         pq.write_table(pa.table({c: np.asarray(table[c]) for c in COLUMNS}), str(tmp))
-        os.replace(tmp, dest)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return dest
 
 

@@ -48,6 +48,7 @@ from agent_runtime.core.design import relabel_report
 from agent_runtime.core.design_options import DesignOptions
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.plant import Plant
+from agent_runtime.system.files import write_atomic  # a reader sees the old file or the whole new one
 
 log = logging.getLogger("consensus.design_cache")
 
@@ -227,12 +228,6 @@ def _entry_bytes(key: str, plant: Plant, options: DesignOptions, origin: str, dy
                           "sha256": hashlib.sha256(body).hexdigest()})
 
 
-def _write_atomically(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)  # a reader sees the old file or the whole new one
-
-
 def _same_dynamics_frame(dyn: Any, plant: Plant, options: DesignOptions) -> str | None:
     """Why the stored dynamics cannot be this plant's closed loop, or None."""
     if not isinstance(dyn, dict):
@@ -355,8 +350,8 @@ def _cached_design(folder: Path, agent_id: int, label: str, plant: Plant, option
             try:
                 dynamics, report = compute()
             except DesignRefused as err:
-                _write_atomically(path, _entry_bytes(key, plant, options, label, None, None, err.detail))
+                write_atomic(path, _entry_bytes(key, plant, options, label, None, None, err.detail))
                 raise
         stored = {k: v for k, v in dynamics.items() if k != "agent_id"}
-        _write_atomically(path, _entry_bytes(key, plant, options, label, stored, report, None))
+        write_atomic(path, _entry_bytes(key, plant, options, label, stored, report, None))
     return CachedDesign(key=key, dynamics=dict(dynamics), report=report, origin=label, computed=True)

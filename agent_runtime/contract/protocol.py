@@ -59,6 +59,7 @@ from typing import Any
 import msgpack
 
 from agent_runtime.core.errors import ConsensusError, WireError
+from agent_runtime.system.files import write_json_atomic
 
 SCHEMA_VERSION = 2
 HELLO_STEP = -1  # barrier messages: "I am here and can reach you"
@@ -557,14 +558,6 @@ def unpack_design(payload: bytes, digest: str) -> tuple[dict[str, Any], str]:
 # ---------------------------------------------------------------------------- result files (JSON)
 
 
-def _write_json(path: str | Path, payload: dict[str, Any]) -> None:
-    """Atomically: a reader never sees half a file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
-    os.replace(tmp, path)
-
-
 def _read_json(path: str | Path, what: str) -> dict[str, Any]:
     try:
         data = json.loads(Path(path).read_text())
@@ -617,7 +610,7 @@ class AgentResult:
 
     def write(self, path: str | Path | None) -> None:
         if path:
-            _write_json(path, {"v": SCHEMA_VERSION, **asdict(self)})
+            write_json_atomic(path, {"v": SCHEMA_VERSION, **asdict(self)})
 
     @classmethod
     def read(cls, path: str | Path) -> "AgentResult":
@@ -653,7 +646,7 @@ class MonitorSummary:
 
     def write(self, path: str | Path | None) -> None:
         if path:
-            _write_json(path, {"v": SCHEMA_VERSION, **asdict(self)})
+            write_json_atomic(path, {"v": SCHEMA_VERSION, **asdict(self)})
 
     @classmethod
     def read(cls, path: str | Path) -> "MonitorSummary":

@@ -39,7 +39,7 @@ from agent_runtime.core import invariant
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.membership import Plan, component_targets, final_components, plan_from_records
 from agent_runtime.core.scenario import ScenarioSpec
-from agent_runtime.system.processes import die_with_parent, free_port
+from agent_runtime.system.processes import die_with_parent, free_port, stop_process_groups
 from agent_runtime.transport.zenoh_session import open_session
 
 log = logging.getLogger("consensus.run")
@@ -48,6 +48,7 @@ SUMMARY_FILE = "summary.txt"
 AGENTS_FILE = "agents.json"  # agent id -> pid, for `consensus leave`  # the summary as printed, kept in the run's folder
 DESIGNS_DIR = "designs"  # the agents' shared designs, in the run's folder (unless --design-cache names one)
 MONITOR_GRACE = 30.0  # s the monitor may take to close its recording after the agents left
+STOP_GRACE = 3.0  # s a child may take to close its files after SIGTERM before SIGKILL
 MONITOR_READY_TIMEOUT = 90.0  # s the monitor may take to attach its live viewers (a spawned viewer starts slowly)
 
 
@@ -79,18 +80,9 @@ def spawn(cmd: Sequence[str], log_path: Path) -> subprocess.Popen:
                                 preexec_fn=die_with_parent, start_new_session=True)
 
 
-def stop_all(procs: dict[str, subprocess.Popen], grace: float = 3.0) -> None:
-    """SIGTERM every child still running, then SIGKILL what is left after ``grace`` seconds."""
-    for p in procs.values():
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + grace
-    for p in procs.values():
-        try:
-            p.wait(timeout=max(0.05, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+def stop_all(procs: dict[str, subprocess.Popen], grace: float = STOP_GRACE) -> None:
+    """SIGTERM every child still running (each leads its own process group), SIGKILL what is left after ``grace``."""
+    stop_process_groups(procs.values(), grace)
 
 
 def _tail(path: Path, lines: int = 6) -> str:

@@ -66,6 +66,7 @@ from pathlib import Path
 
 from agent_runtime.contract.keys import PREFIX, check_run_id
 from agent_runtime.core.errors import ConsensusError, raise_if
+from agent_runtime.system.files import write_atomic
 
 ROUTER, MONITOR, LAUNCHER = "router", "monitor", "launcher"
 AGENT = "agent"                  # in the table: the agent that owns the key (``{i}``)
@@ -349,10 +350,7 @@ def _write_private(path: Path, data: bytes) -> None:
 
 
 def _write_public(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    write_atomic(path, text, mode=0o644)
 
 
 def _san(hosts: Sequence[str]):
