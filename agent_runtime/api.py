@@ -7,11 +7,12 @@
     quick = api.simulate(spec, fast=True)                # one matrix per step: ~100x faster, equal up to round-off
     run = api.run(spec, t_final=5.0)                     # agent processes over Zenoh, mutual TLS
     assert run.ok, run.summary
+    run.verdict.checks                                   # every check: kind, name, figures, failures
     table = api.read_recording(run.recording)            # dict of arrays: t, agent, channel, y, z, e, u, ...
 
 Everything here is a thin layer over the modules the command line uses
-(``scenario``, ``designs``, ``network``, ``launch``, ``viewer.readback``):
-the same checks, the same numbers, the same exit verdict.
+(``core.scenario``, ``core.agent_designs``, ``core.network``, ``launch.launcher``,
+``launch.verdict``, ``viewer.readback``): the same checks, the same numbers, the same verdict.
 """
 from __future__ import annotations
 
@@ -23,10 +24,13 @@ from typing import Any
 import numpy as np
 
 from agent_runtime.contract import keys
+from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.protocol import AgentResult, MonitorSummary
+from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder
 from agent_runtime.contract.run_options import RunOptions
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.scenario import ScenarioSpec, load_scenario, save_scenario, scenario_from_dict
+from agent_runtime.launch.verdict import Verdict
 
 __all__ = ["RunReport", "design", "read_recording", "run", "scenario", "simulate"]
 
@@ -87,18 +91,19 @@ class RunReport:
     results: Mapping[int, AgentResult | str]  # the agent's result, or why there is none
     monitor: MonitorSummary | None
     summary: str
+    verdict: Verdict | None = None  # every check of the run (None if it was interrupted)
 
     @property
     def ok(self) -> bool:
         """Every check of ``consensus run`` passed (exit code 0)."""
-        return self.exit_code == 0
+        return self.exit_code == ExitCode.OK
 
     def final_outputs(self) -> np.ndarray:
         """y_i(T) of every agent that finished, one row per agent in id order."""
         return np.array([r.final_y for r in self.results.values() if isinstance(r, AgentResult) and r.final_y])
 
 
-def run(spec: ScenarioSpec | Mapping[str, Any] | str | Path, *, runs_dir: str | Path = "runs",
+def run(spec: ScenarioSpec | Mapping[str, Any] | str | Path, *, runs_dir: str | Path = DEFAULT_RUNS_DIR,
         run_id: str | None = None, insecure: bool = False, viewers: Sequence[str] = ("save",),
         out: str | Path | None = None, check_reference: bool = True, progress: bool = False,
         controller: str | None = None, t_final: float | None = None, **options: Any) -> RunReport:
@@ -109,7 +114,7 @@ def run(spec: ScenarioSpec | Mapping[str, Any] | str | Path, *, runs_dir: str | 
     run's folder as ``scenario.json``.
     """
     from agent_runtime.core.budget import check_run_budget
-    from agent_runtime.launch.launcher import SUMMARY_FILE, LaunchOptions, launch, new_run_id
+    from agent_runtime.launch.launcher import LaunchOptions, launch, new_run_id
 
     spec = scenario(spec, controller=controller, t_final=t_final)
     check_run_budget(spec, allow_large=bool(options.get("allow_large", False)))
@@ -117,33 +122,32 @@ def run(spec: ScenarioSpec | Mapping[str, Any] | str | Path, *, runs_dir: str | 
         run_id = keys.check_run_id(run_id or new_run_id(spec.name))
     except ValueError as exc:
         raise ConsensusError(str(exc)) from None
-    folder = Path(runs_dir) / run_id
-    folder.mkdir(parents=True, exist_ok=True)
-    path = save_scenario(spec, folder / "scenario.json")
-    rrd = str(out) if out else (str(Path(runs_dir) / f"{run_id}.rrd") if "save" in viewers else None)
+    folder = RunFolder(Path(runs_dir), run_id)
+    folder.path.mkdir(parents=True, exist_ok=True)
+    path = save_scenario(spec, folder.scenario)
+    rrd = str(out) if out else (str(folder.recording) if "save" in viewers else None)
     viewer_args: list[str] = []
     for v in viewers:
         viewer_args += ["--viewer", v]
     if rrd and "save" in viewers:
         viewer_args += ["--out", rrd]
-    opts = LaunchOptions(run=RunOptions(scenario=str(path), run_id=run_id, **options), out_dir=folder, rrd=rrd,
+    opts = LaunchOptions(run=RunOptions(scenario=str(path), run_id=run_id, **options), folder=folder, rrd=rrd,
                          viewer_args=tuple(viewer_args), insecure=insecure, check_reference=check_reference,
                          progress=progress)
-    code = launch(opts, load_scenario(path))
+    launched = launch(opts, load_scenario(path))
     results: dict[int, AgentResult | str] = {}
     for i in spec.ids:
         try:
-            results[i] = AgentResult.read(folder / f"agent-{i}.json")
+            results[i] = AgentResult.read(folder.agent_result(i))
         except ConsensusError as err:
             results[i] = str(err)
     try:
-        monitor = MonitorSummary.read(folder / "monitor.json")
+        monitor = MonitorSummary.read(folder.monitor_summary)
     except ConsensusError:
         monitor = None
-    summary_file = folder / SUMMARY_FILE
-    return RunReport(exit_code=code, run_id=run_id, folder=folder, recording=Path(rrd) if rrd else None,
-                     results=results, monitor=monitor,
-                     summary=summary_file.read_text() if summary_file.exists() else "")
+    return RunReport(exit_code=int(launched.exit_code), run_id=run_id, folder=folder.path,
+                     recording=Path(rrd) if rrd else None, results=results, monitor=monitor,
+                     summary=folder.summary.read_text() if folder.summary.exists() else "", verdict=launched.verdict)
 
 
 def read_recording(path: str | Path) -> dict[str, np.ndarray]:

@@ -9,11 +9,14 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.system.processes import free_port  # noqa: F401  (re-exported for the tests)
 from agent_runtime.system.processes import stop_process_groups
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
+#: the run folder of processes started with ``Procs`` (their working directory): file names relative to it
+HERE = RunFolder.at(".")
 
 
 def consensus(*args: str) -> list[str]:
@@ -61,19 +64,19 @@ def wait_for_log(procs: Procs, name: str, text: str, timeout: float = 60.0) -> N
 
 
 def result(folder: Path, agent: int) -> dict:
-    return json.loads((folder / f"agent-{agent}.json").read_text())
+    return json.loads(RunFolder.at(folder).agent_result(agent).read_text())
 
 
 def agent_cmd(scenario: str | Path, agent: int, run_id: str, endpoint: str, *extra: str,
               mode: str = "client") -> list[str]:
     listen = ["--listen", "tcp/127.0.0.1:0"] if mode == "peer" else []
     return consensus("agent", str(scenario), "--id", str(agent), "--run-id", run_id, "--mode", mode,
-                     "--connect", endpoint, *listen, "--result", f"agent-{agent}.json", *extra)
+                     "--connect", endpoint, *listen, "--result", str(HERE.agent_result(agent)), *extra)
 
 
 def monitor_cmd(scenario: str | Path, run_id: str, endpoint: str, out: str, *extra: str) -> list[str]:
     return consensus("monitor", str(scenario), "--run-id", run_id, "--mode", "client", "--connect", endpoint,
-                     "--out", out, "--summary", "monitor.json", *extra)
+                     "--out", out, "--summary", str(HERE.monitor_summary), *extra)
 
 
 def router_cmd(endpoint: str) -> list[str]:

@@ -19,6 +19,7 @@ import pytest
 
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.protocol import EventKind, MonitorSummary, Reject
+from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
@@ -68,7 +69,7 @@ class Run:
     def wait_running(self, ids=IDS, timeout: float = 90.0) -> None:
         deadline = time.monotonic() + timeout
         for i in ids:
-            path = self.tmp / f"agent-{i}.json"
+            path = RunFolder.at(self.tmp).agent_result(i)
             while True:
                 try:
                     if json.loads(path.read_text())["status"] in ("running", "done"):
@@ -250,7 +251,7 @@ def test_a_fake_monitor_token_leaves_an_incomplete_recording_that_says_so(tmp_ru
     finally:
         session.close()
     assert codes == {i: 0 for i in IDS}
-    summary = MonitorSummary.read(run.tmp / "monitor.json")
+    summary = MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary)
     assert mcode == 1 and not summary.complete
     assert min(summary.rows.values()) < summary.expected_rows
 
@@ -278,7 +279,7 @@ def test_forged_events_and_telemetry_are_refused_counted_and_fail_the_recording(
         session.close()
     assert codes == {i: 0 for i in IDS}
     run.assert_identical_to_reference()
-    summary = MonitorSummary.read(run.tmp / "monitor.json")
+    summary = MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary)
     assert summary.rows == {str(i): run.spec.n_steps + 1 for i in IDS}  # every real step, once
     assert summary.rejected.get(str(Reject.INCARNATION), 0) >= 3, summary.rejected
     assert any("telemetry from two incarnations of agent 2" in c for c in summary.conflicts), summary.conflicts
@@ -382,4 +383,4 @@ def test_in_secure_mode_a_stranger_cannot_connect_and_an_agent_cannot_speak_for_
     run.assert_identical_to_reference()
     for i, r in run.results().items():
         assert r["rejected"] == {}, (i, r["rejected"])  # denied at the router: nothing even arrived
-    assert MonitorSummary.read(run.tmp / "monitor.json").complete
+    assert MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary).complete

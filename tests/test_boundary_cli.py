@@ -1,5 +1,7 @@
 """Validate at the boundary, before anything starts: run ids, output paths, run sizes; one-line errors.
 
+(The launcher's verdict on what a run left behind is tested in test_verdict.py.)
+
 Every case runs the real ``consensus`` command and checks that it refuses at once (exit code 2), says
 what was wrong in one message without a traceback, and started or wrote nothing.
 """
@@ -10,10 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from agent_runtime.contract.protocol import AgentResult, AgentStatus, MonitorSummary
-from agent_runtime.contract.run_options import RunOptions
-from agent_runtime.core.scenario import load_scenario
-from agent_runtime.launch.launcher import LaunchOptions, summary
 from tests.procs import SCENARIOS, consensus, paper_variant
 
 PAPER = SCENARIOS / "paper.toml"
@@ -62,55 +60,3 @@ def test_a_run_too_large_is_refused_with_its_figures_before_allocating(tmp_path)
     for command in ("simulate", "run", "monitor"):
         err = refused(command, str(scen), cwd=tmp_path)
         assert "--allow-large" in err and "GiB" in err and "steps" in err, err
-
-
-# --------------------------------------------------------------------------- the launcher's verdict
-
-
-def fake_run(tmp_path: Path, *, perturb: float = 0.0, drift: float = 0.0, rejected=None, monitor=None):
-    """Result files as agents and a monitor would leave them, from the real reference."""
-    from agent_runtime.core.agent_designs import dynamics_of
-    from agent_runtime.core.network import simulate
-
-    scen = paper_variant(tmp_path / "v.toml", t_final="0.5")
-    spec = load_scenario(scen)
-    dyn = dynamics_of(spec)
-    ref = simulate(spec, dyn)
-    out = tmp_path / "run"
-    out.mkdir()
-    for n, i in enumerate(spec.ids):
-        s = ref.states[i][-1].copy()
-        s[0] += perturb if i == 1 else 0.0
-        s[-1] += drift if i == 1 else 0.0
-        AgentResult(agent=i, status=AgentStatus.DONE, final_state=s.tolist(), final_y=dyn[i].output(s).tolist(),
-                    final_z=dyn[i].abstraction(s).tolist(), rejected=(rejected or {}) if i == 2 else {}).write(
-            out / f"agent-{i}.json")
-    (monitor or MonitorSummary(run="v", complete=True, expected_rows=spec.n_steps + 1,
-                               rows={str(i): spec.n_steps + 1 for i in spec.ids})).write(out / "monitor.json")
-    opts = LaunchOptions(run=RunOptions(scenario=str(scen), run_id="v"), out_dir=out, rrd="v.rrd")
-    return summary(opts, spec, 1.0)
-
-
-def test_the_verdict_passes_a_run_that_equals_the_reference(tmp_path):
-    text, ok = fake_run(tmp_path)
-    assert ok and "FAILED" not in text and "(identical)" in text
-
-
-def test_the_verdict_fails_when_the_numbers_differ_from_the_reference(tmp_path):
-    text, ok = fake_run(tmp_path, perturb=1e-9)
-    assert not ok and "DIFFERS" in text and "differ from the in-process reference" in text
-
-
-def test_the_verdict_fails_when_the_invariant_sum_drifts(tmp_path):
-    text, ok = fake_run(tmp_path, drift=1e-3)
-    assert not ok and "drifted by 1.000e-03" in text
-
-
-def test_the_verdict_fails_on_rejected_messages_and_incomplete_recordings(tmp_path):
-    text, ok = fake_run(tmp_path, rejected={"malformed": 3})
-    assert not ok and "agent 2 rejected 3 messages (3 malformed)" in text
-    (tmp_path / "run").rename(tmp_path / "run1")
-    (tmp_path / "v.toml").unlink()
-    text, ok = fake_run(tmp_path, monitor=MonitorSummary(run="v", complete=False, expected_rows=51,
-                                                         rows={"1": 51, "2": 20, "3": 51, "4": 51}))
-    assert not ok and "recording v.rrd is incomplete: rows per agent {'2': 20} of 51" in text

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from agent_runtime.agent import design_cache as dc
+from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core.agent_designs import design_one
 from agent_runtime.core.design_options import DesignOptions, GainSpec
 from agent_runtime.core.errors import ConsensusError
@@ -330,12 +331,13 @@ def test_a_run_of_16_identical_agents_designs_once_and_is_identical_to_the_refer
                           capture_output=True, text=True, timeout=220, cwd=tmp_path, env=env())
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "(identical)" in proc.stdout
-    logs = [(tmp_path / "same16" / f"agent-{i}.log").read_text() for i in range(1, 17)]
+    run = RunFolder(tmp_path, "same16")
+    logs = [run.agent_log(i).read_text() for i in range(1, 17)]
     assert sum("design computed" in t for t in logs) == 1
     assert sum("design shared by agent" in t for t in logs) == 15
-    assert len(list((tmp_path / "same16" / "designs").glob("*.design"))) == 1
+    assert len(list(run.designs.glob("*.design"))) == 1
     own = design_network(load_scenario(scen))
     recorded = {a["id"]: a["report"] for a in read_agents(tmp_path / "same16.rrd")}
     assert recorded == {i: report for i, (_, report) in own.items()}  # each under its own name
-    results = [json.loads((tmp_path / "same16" / f"agent-{i}.json").read_text()) for i in range(1, 17)]
+    results = [json.loads(run.agent_result(i).read_text()) for i in range(1, 17)]
     assert all(r["status"] == "done" and r["launch_to_first_step"] is not None for r in results)

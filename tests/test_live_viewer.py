@@ -32,7 +32,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
+from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core.errors import ConsensusError
+from agent_runtime.system.processes import stop_process_groups
 from tests.procs import SCENARIOS, consensus, free_port
 from viewer.sinks import (DEFAULT_CONNECT_URL, ViewerSinks, add_viewer_arguments, check_sinks, parse_grpc_url,
                           sinks_from_args, tcp_problem, viewer_argv, web_viewer_url)
@@ -99,9 +102,7 @@ class Launcher:
         return self.wait(60)
 
     def kill(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGKILL)  # children die with it (PR_SET_PDEATHSIG)
-            self.proc.wait()
+        stop_process_groups([self.proc], term=False)  # children die with it (PR_SET_PDEATHSIG)
 
 
 def agent_statuses(run_dir: Path) -> list[str]:
@@ -112,7 +113,7 @@ def still_running(launcher: Launcher, run_dir: Path) -> bool:
     """The launcher runs, every agent says it steps, and the monitor has not summed up."""
     statuses = agent_statuses(run_dir)
     return (launcher.proc.poll() is None and len(statuses) == 4 and set(statuses) == {"running"}
-            and not (run_dir / "monitor.json").exists())
+            and not RunFolder.at(run_dir).monitor_summary.exists())
 
 
 def agent_pixels(png: Path, tol: int = 30) -> list[int]:
@@ -248,6 +249,8 @@ def test_a_native_viewer_that_cannot_open_a_window_fails_before_any_agent_starts
     assert not list(tmp_path.rglob("agent-*.log")), "an agent was started"
     summary = json.loads(next(tmp_path.rglob("monitor.json")).read_text())
     assert "the native viewer did not start" in summary["viewer_error"]
+    # the launcher's words are the monitor's, read from its summary (not from its log)
+    assert summary["status"] == "failed" and errors[0].startswith(f"error: {summary['error']} (no agent was started")
 
 
 def test_a_serve_port_that_is_taken_fails_before_any_agent_starts(tmp_path: Path) -> None:
@@ -261,11 +264,15 @@ def test_a_serve_port_that_is_taken_fails_before_any_agent_starts(tmp_path: Path
 
 def test_the_monitor_alone_checks_its_viewer_too(tmp_path: Path) -> None:
     url = f"rerun+http://127.0.0.1:{free_port()}/proxy"
-    r = subprocess.run(consensus("monitor", str(PAPER), "--viewer", "connect", "--connect-url", url), cwd=tmp_path,
-                       capture_output=True, text=True, timeout=120)
+    summary = tmp_path / "monitor.json"
+    summary.write_text("a summary of an earlier run")  # must not speak for this one
+    r = subprocess.run(consensus("monitor", str(PAPER), "--viewer", "connect", "--connect-url", url,
+                                 "--summary", str(summary)), cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
     assert len(errors) == 1 and url in errors[0] and "connection refused" in errors[0], r.stderr
+    failed = MonitorSummary.read(summary)  # what stopped it is in its summary, in the same words
+    assert failed.status is MonitorStatus.FAILED and errors[0] == f"error: {failed.error}" and not failed.complete
 
 
 # --------------------------------------------------------------------------- served runs, for real
@@ -339,7 +346,7 @@ def test_a_viewer_that_goes_away_during_the_run_fails_the_run_and_the_file_stays
         if run is not None:
             run.kill()
     assert code == 1, run.stdout
-    summary = json.loads((run_dir / "monitor.json").read_text())
+    summary = json.loads(RunFolder.at(run_dir).monitor_summary.read_text())
     assert summary["complete"] and url in (summary["viewer_error"] or ""), summary
     assert re.search(r"^FAILED:\n(  .*\n)*  viewer: the live viewer \(" + re.escape(url), run.stdout, re.M), run.stdout
 

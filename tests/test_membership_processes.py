@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent_runtime.contract.run_folder import AgentPids, RunFolder
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.membership import plan_from_records
 from agent_runtime.core.network import simulate
@@ -43,10 +44,11 @@ def entry(spec, i) -> float:
 
 def wait_running(folder: Path, ids, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
+    run = RunFolder.at(folder)
     for i in ids:
         while True:
             try:
-                if json.loads((folder / f"agent-{i}.json").read_text())["status"] in ("running", "done", "left"):
+                if json.loads(run.agent_result(i).read_text())["status"] in ("running", "done", "left"):
                     break
             except (OSError, ValueError, KeyError):
                 pass
@@ -90,7 +92,7 @@ def replay_matches(spec, folder: Path, ids) -> None:
     records = {}
     for i in spec.ids:
         try:
-            records[i] = json.loads((folder / f"agent-{i}.json").read_text()).get("membership")
+            records[i] = json.loads(RunFolder.at(folder).agent_result(i).read_text()).get("membership")
         except OSError:
             records[i] = None
     ref = simulate(spec, dynamics_of(spec), plan=plan_from_records(spec, records))
@@ -101,7 +103,7 @@ def replay_matches(spec, folder: Path, ids) -> None:
 
 def test_a_crash_leaves_five_that_reach_their_own_average(tmp_path):
     spec, run, folder = launch_ring_running(tmp_path, "crash")
-    pid = json.loads((folder / "agents.json").read_text())["4"]
+    pid = AgentPids.read(RunFolder.at(folder).agents).pids[4]
     os.kill(pid, signal.SIGKILL)
     code, out = finish(run)
     assert code == 0, out
@@ -127,7 +129,7 @@ def test_a_scheduled_leave_splits_the_graph_and_each_part_reaches_its_own_averag
         assert abs(result(folder, i)["final_y"][0] - target) < 1e-6, (i, target)
     assert result(folder, 3)["status"] == "left"
     assert "component [1, 2]" in out and "component [4, 5, 6]" in out and "(identical)" in out, out
-    summary = json.loads((folder / "monitor.json").read_text())
+    summary = json.loads(RunFolder.at(folder).monitor_summary.read_text())
     assert summary["complete"], summary
     assert sorted(c["members"] for c in summary["components"]) == [[1, 2], [4, 5, 6]]
     assert any("agent 3 left" in e for e in summary["membership"]), summary["membership"]
@@ -183,7 +185,7 @@ def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
     time.sleep(1.0)
     os.kill(procs.procs["agent-6"].pid, signal.SIGKILL)
     time.sleep(2.0)
-    (tmp_path / "agent-6.json").unlink()
+    RunFolder.at(tmp_path).agent_result(6).unlink()
     procs.start("agent-6-again", agent_cmd(RING, 6, "rejoin", endpoint, *flags))
     for i in (1, 2, 3, 4, 5):
         assert procs.wait(f"agent-{i}", 200) == 0, procs.log(f"agent-{i}")

@@ -50,10 +50,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from tests.procs import ROOT, Procs, consensus, paper_variant, result, wait_for_log
+from tests.procs import HERE, ROOT, Procs, consensus, paper_variant, result, wait_for_log
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(150)]
 
@@ -224,11 +225,12 @@ def start_run(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_id
     procs.start("router", fabric.cli("R", "router", "--secure", bundle, "--listen", ENDPOINT))
     wait_listening(fabric, procs)
     procs.start("monitor", fabric.cli("R", "monitor", scenario, "--run-id", run_id, "--secure", bundle,
-                                      "--connect", ENDPOINT, "--out", "run.rrd", "--summary", "monitor.json"))
+                                      "--connect", ENDPOINT, "--out", "run.rrd",
+                                      "--summary", str(HERE.monitor_summary)))
     for i, side in SIDE.items():
         procs.start(f"agent-{i}", fabric.cli(side, "agent", scenario, "--id", str(i), "--run-id", run_id,
                                              "--secure", bundle, "--connect", ENDPOINT,
-                                             "--result", f"agent-{i}.json", *agent_extra))
+                                             "--result", str(HERE.agent_result(i)), *agent_extra))
 
 
 def wait_listening(fabric: Fabric, procs: Procs, timeout: float = 30.0) -> None:
@@ -256,7 +258,7 @@ def assert_bit_identical(procs: Procs, folder: Path, scenario: Path) -> None:
         r = result(folder, i)
         assert r["status"] == "done", (i, r, procs.log(f"agent-{i}"))
         np.testing.assert_array_equal(np.array(r["final_state"]), ref.states[i][-1], err_msg=f"agent {i}")
-    s = json.loads((folder / "monitor.json").read_text())
+    s = json.loads(RunFolder.at(folder).monitor_summary.read_text())
     assert s["status"] == "complete" and s["complete"], s
     assert all(n == spec.n_steps + 1 for n in s["rows"].values()), s["rows"]
 
@@ -352,7 +354,7 @@ def test_long_cut_of_namespace_b_stops_everyone_naming_the_cut(fabric, procs, tm
         print(f"agent {i} ({SIDE[i]}): exit {procs.procs[f'agent-{i}'].returncode}, fault {r['fault']}, "
               f"culprit {r['culprit']}: {r['error']}")
         assert procs.procs[f"agent-{i}"].returncode == 3 and r["status"] == "fault", (r, procs.log(f"agent-{i}"))
-    summary = json.loads((tmp_path / "monitor.json").read_text())
+    summary = json.loads(RunFolder.at(tmp_path).monitor_summary.read_text())
     assert summary["status"] == "incomplete" and not summary["complete"], summary
     problems = _blame_problems(results)
     if problems:

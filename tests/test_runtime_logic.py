@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent_runtime.agent.presence import Change, Presence
+from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.agent.slots import Offer, StageSlots
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.protocol import Reject, StageMessage, TelemetryBatch

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core.agent_designs import design_network
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
@@ -141,7 +142,7 @@ def test_clients_of_one_router_started_in_any_order(tmp_path):
     spec, ref = reference(scen)
     for i in spec.ids:
         np.testing.assert_array_equal(np.array(result(tmp_path, i)["final_state"]), ref.states[i][-1])
-    summary = json.loads((tmp_path / "monitor.json").read_text())
+    summary = json.loads(RunFolder.at(tmp_path).monitor_summary.read_text())
     assert summary["complete"] and all(n == spec.n_steps + 1 for n in summary["rows"].values())
     check_recording_against_reference(tmp_path / "clients.rrd", spec, ref)
 

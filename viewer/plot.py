@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.core.errors import ConsensusError
 
 from . import readback
@@ -48,7 +49,7 @@ class PlotResult:
     @property
     def exit_code(self) -> int:
         """0 when every recording was complete, ``readback.EXIT_DAMAGED`` otherwise."""
-        return readback.EXIT_DAMAGED if self.warnings else 0
+        return readback.EXIT_DAMAGED if self.warnings else ExitCode.OK
 
 
 def plot_outputs(recordings: Sequence[str | Path], out_png: str | Path, titles: Sequence[str] | None = None) -> Path:

@@ -58,6 +58,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
+from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.core.errors import ConsensusError
 
 from .entities import (ABSTRACTION, ERROR, EVENTS, GRAPH, INPUT, NET_MAX_ERROR, NET_SUM_DRIFT, OUTPUTS, REPORTS, RUN,
@@ -71,7 +72,7 @@ _AGENT_RE = re.compile(r"^/outputs/agent_(\d+)$")
 
 #: ``consensus export`` / ``plot`` exit code when the output was written from a damaged
 #: recording (like an INCOMPLETE monitor run); 0 = complete, 2 = nothing written.
-EXIT_DAMAGED = 1
+EXIT_DAMAGED = ExitCode.FAILED
 
 
 class RecordingNotFoundError(ConsensusError, FileNotFoundError):
@@ -728,7 +729,7 @@ class ExportResult:
     @property
     def exit_code(self) -> int:
         """0 for a complete recording, ``EXIT_DAMAGED`` when written from a salvaged one."""
-        return EXIT_DAMAGED if self.readback.damaged else 0
+        return EXIT_DAMAGED if self.readback.damaged else ExitCode.OK
 
 
 def check_outputs(recordings: list[str | Path], outputs: list[tuple[str | Path, str]]) -> None:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote, urlsplit
 
+from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder
 from agent_runtime.core.errors import ConsensusError, ViewerError, raise_if
 
 NATIVE_VIEWER_PORT = 9876  # rr.spawn / `rerun` / the default of --viewer connect
@@ -119,7 +120,7 @@ def add_viewer_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--serve-url", metavar="URL", default=None, help=argparse.SUPPRESS)
 
 
-def sinks_from_args(args: argparse.Namespace, run_id: str, default_dir: str | Path = "runs") -> ViewerSinks:
+def sinks_from_args(args: argparse.Namespace, run_id: str, default_dir: str | Path = DEFAULT_RUNS_DIR) -> ViewerSinks:
     """Turn parsed ``add_viewer_arguments`` options into a :class:`ViewerSinks`; every misuse at once."""
     modes = list(getattr(args, "viewer", None) or ["save"])
     out = getattr(args, "out", None)
@@ -156,7 +157,7 @@ def sinks_from_args(args: argparse.Namespace, run_id: str, default_dir: str | Pa
     raise_if(problems, ConsensusError, header="viewer options" if len(problems) > 1 else None)
     linger = serve_opts["--serve-linger"]
     return ViewerSinks(
-        save=(out or str(Path(default_dir) / f"{run_id}.rrd")) if save else None,
+        save=(out or str(RunFolder(Path(default_dir), run_id).recording)) if save else None,
         spawn="spawn" in modes,
         connect=(url or DEFAULT_CONNECT_URL) if "connect" in modes else None,
         serve=serve,

@@ -42,7 +42,7 @@ from agent_runtime.agent.ending import finish_done, finish_leave
 from agent_runtime.agent.exchange import ZenohExchange
 from agent_runtime.agent.joining import Membership
 from agent_runtime.agent.link import Link
-from agent_runtime.agent.presence import Presence
+from agent_runtime.contract.presence import Presence
 from agent_runtime.agent.receive import Receiver, Rejections
 from agent_runtime.agent.slots import StageSlots
 from agent_runtime.agent.state import Phase, Position

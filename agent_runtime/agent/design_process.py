@@ -19,6 +19,7 @@ import signal
 import sys
 
 from agent_runtime.contract import protocol
+from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.run_options import SCENARIO_OPTIONS, add_run_arguments
 from agent_runtime.core.errors import ConsensusError
 
@@ -40,10 +41,10 @@ def main(argv: list[str] | None = None) -> int:
         dyn, report = design_one(spec.agent(args.id))
     except ConsensusError as err:
         print(str(err), file=sys.stderr)
-        return 2
+        return ExitCode.INVALID  # the agent keeps this answer about its plant (design_cache.DesignRefused)
     sys.stdout.buffer.write(protocol.pack_design(dyn.to_dict(), report, spec.digest))
     sys.stdout.buffer.flush()
-    return 0
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

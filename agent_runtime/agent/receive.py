@@ -20,7 +20,7 @@ import time
 from collections import Counter
 from typing import TYPE_CHECKING, Protocol
 
-from agent_runtime.agent.presence import Change, Presence
+from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.agent.slots import Offer, StageSlots
 from agent_runtime.agent.state import Position
 from agent_runtime.agent.telemetry import Events

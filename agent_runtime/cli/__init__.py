@@ -13,7 +13,7 @@
 
 Each subcommand is a module of this package with ``register(command, common)``
 (its flags) and its ``cmd_*`` function; this module only assembles the parser
-and maps exceptions to exit codes.  The options every process of a run shares
+and maps exceptions to exit codes (``contract/exit_codes.py``).  The options every process of a run shares
 are defined once in ``contract/run_options.py``; the Zenoh flags once in
 ``contract/zenoh_options.py``; the viewer flags once in ``viewer/sinks.py``.
 Common flags (``-v``) work before or after the subcommand.
@@ -25,6 +25,7 @@ import logging
 import sys
 
 from agent_runtime.cli import agent, design, export, leave, monitor, plot, router, run, screenshot, secure, simulate
+from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.core.errors import AgentFault, ConsensusError
 
 EPILOG = """examples:
@@ -83,13 +84,13 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConsensusError as err:
         print(f"error: {err}", file=sys.stderr)
-        return 2
+        return ExitCode.INVALID
     except AgentFault as err:
         print(f"error: {err}", file=sys.stderr)
-        return 3
+        return ExitCode.FAULT
     except ConnectionError as err:
         print(f"error: {err}", file=sys.stderr)
-        return 4
+        return ExitCode.TRANSPORT
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from agent_runtime.cli.common import load, scenario_args
+from agent_runtime.contract.exit_codes import ExitCode
 
 
 def cmd_design(args) -> int:
@@ -27,7 +28,7 @@ def cmd_design(args) -> int:
     for a in spec.agents:
         print()
         print(designs[a.id][1])
-    return 0
+    return ExitCode.OK
 
 
 def register(command, common) -> None:

@@ -5,32 +5,30 @@ import os
 from pathlib import Path
 
 from agent_runtime.cli.common import run_id_of
+from agent_runtime.contract.exit_codes import ExitCode
+from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, AgentPids, RunFolder
 from agent_runtime.core.errors import ConsensusError
 
 
 def cmd_leave(args) -> int:
     """SIGTERM to one agent of a run `consensus run` started: with open membership it announces its last step."""
-    import json
     import signal
 
-    from agent_runtime.launch.launcher import AGENTS_FILE
-
     run_id = run_id_of(args, "")
-    path = Path(args.runs_dir) / run_id / AGENTS_FILE
-    try:
-        pids = json.loads(path.read_text())
-    except (OSError, ValueError):
-        raise ConsensusError(f"{path}: no agents file: is {run_id!r} a run of `consensus run` in {args.runs_dir}?") from None
-    pid = pids.get(str(args.id))
+    path = RunFolder(Path(args.runs_dir), run_id).agents
+    if not path.exists():
+        raise ConsensusError(f"{path}: no agents file: is {run_id!r} a run of `consensus run` in {args.runs_dir}?")
+    pids = AgentPids.read(path).pids
+    pid = pids.get(args.id)
     if pid is None:
-        raise ConsensusError(f"run {run_id!r} has no agent {args.id}; its agents are {sorted(map(int, pids))}")
+        raise ConsensusError(f"run {run_id!r} has no agent {args.id}; its agents are {sorted(pids)}")
     try:
-        os.kill(int(pid), signal.SIGTERM)
+        os.kill(pid, signal.SIGTERM)
     except ProcessLookupError:
         raise ConsensusError(f"agent {args.id} of run {run_id!r} (pid {pid}) is not running") from None
     print(f"asked agent {args.id} of run {run_id!r} to leave (SIGTERM to pid {pid}); with on_departure = "
           '"continue" it announces its last step and the others go on without it')
-    return 0
+    return ExitCode.OK
 
 
 def register(command, common) -> None:
@@ -42,5 +40,6 @@ def register(command, common) -> None:
                             "An agent started by hand leaves the same way on Ctrl-C or SIGTERM.")
     p.add_argument("run_id", metavar="RUN_ID", help="the run's id (its folder under --runs-dir)")
     p.add_argument("--id", type=int, required=True, help="the agent that leaves")
-    p.add_argument("--runs-dir", default="runs", help="where `consensus run` put the run (default: runs/)")
+    p.add_argument("--runs-dir", default=DEFAULT_RUNS_DIR,
+                   help=f"where `consensus run` put the run (default: {DEFAULT_RUNS_DIR}/)")
     p.set_defaults(func=cmd_leave)

@@ -8,19 +8,35 @@ from pathlib import Path
 
 from agent_runtime.cli.common import (default_run_id, linger_text, load, run_id_arg, run_id_of, run_options,
                                       scenario_args, serving_text, warn_insecure)
+from agent_runtime.contract.exit_codes import ExitCode
+from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
+from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder, ViewerReady
 from agent_runtime.contract.run_options import MONITOR_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
 from viewer.sinks import add_viewer_arguments
 
 
 def cmd_monitor(args) -> int:
+    run_id = run_id_of(args, default_run_id(args))
+    if args.summary:
+        Path(args.summary).unlink(missing_ok=True)  # a summary of an earlier run must not speak for this one
+    try:
+        return _cmd_monitor(args, run_id)
+    except Exception as err:
+        if args.summary and not Path(args.summary).exists():  # it stopped before the monitor wrote its own
+            from agent_runtime.monitor.process import failure_text
+
+            MonitorSummary(run=run_id, status=MonitorStatus.FAILED, error=failure_text(err)).write(args.summary)
+        raise
+
+
+def _cmd_monitor(args, run_id: str) -> int:
     import dataclasses
     import signal
 
     from viewer.sinks import check_sinks, sinks_from_args
 
     spec = load(args)
-    run_id = run_id_of(args, default_run_id(args))
     sinks = sinks_from_args(args, run_id)
     check_sinks(sinks)  # a viewer that cannot work is one line and exit 2, before anything starts
     warn_insecure(args, "monitor")
@@ -42,15 +58,15 @@ def cmd_monitor(args) -> int:
         if sinks.serve and not sinks.serve_url:  # on its own (not under consensus run): host the run itself
             from viewer.server import WebViewerServer
 
-            log_dir = Path(sinks.save).parent if sinks.save else Path("runs")
-            server = WebViewerServer.start(sinks, log_dir / f"{run_id}.server.log")
+            runs_dir = Path(sinks.save).parent if sinks.save else Path(DEFAULT_RUNS_DIR)
+            server = WebViewerServer.start(sinks, RunFolder(runs_dir, run_id).monitor_server_log)
             for line in server.lines() + [serving_text(sinks.serve_linger)]:
                 print(f"monitor: {line}", file=sys.stderr, flush=True)
             sinks = dataclasses.replace(sinks, serve_url=server.grpc_url)
         return _monitor(args, spec, run_id, sinks, opts, role_entries, mlog, server)
     except KeyboardInterrupt:
         print("monitor: stopped before the recording began", file=sys.stderr)
-        return 130
+        return ExitCode.INTERRUPTED
     finally:
         if server is not None:
             server.stop()
@@ -67,19 +83,17 @@ def _monitor(args, spec, run_id, sinks, opts, role_entries, mlog, server) -> int
                         average_label=spec.target_label, sinks=sinks, t_final=spec.t_final)
         for what, url in rec.urls.items():
             mlog.info("monitor: live viewer (%s): %s", what, url)
-        if args.ready_file:
-            _write_ready(args.ready_file, rec.urls)
+        if args.ready_file:  # the launcher starts the agents once this file exists
+            ViewerReady(urls=rec.urls).write(args.ready_file)
         return rec
 
-    mon = Monitor(spec, MonitorConfig(run_id=run_id, zenoh=opts.zenoh, barrier_timeout=opts.barrier_timeout,
-                                      stage_timeout=opts.stage_timeout, summary_path=args.summary,
-                                      role_entries=tuple(role_entries)), factory)
+    mon = Monitor(spec, MonitorConfig.of(opts, summary_path=args.summary, role_entries=tuple(role_entries)), factory)
     mlog.info("monitor: run %r, waiting for %d agents", run_id, len(spec.agents))
     try:
         summary = mon.run()
     except KeyboardInterrupt:
         print(f"monitor: stopped; the recording holds what arrived -> {sinks.save or 'the viewer'}", file=sys.stderr)
-        return 130
+        return ExitCode.INTERRUPTED
     where = sinks.save or "the viewer"
     print(f"monitor: recording {'complete' if summary.complete else 'INCOMPLETE'} -> {where}; rows per agent "
           f"{summary.rows}" + (f"; conflicts {summary.conflicts}" if summary.conflicts else "")
@@ -88,16 +102,7 @@ def _monitor(args, spec, run_id, sinks, opts, role_entries, mlog, server) -> int
         print(f"monitor: serving the run at {server.web_url} {linger_text(sinks.serve_linger)}", file=sys.stderr,
               flush=True)
         print(f"monitor: viewer server {server.linger(sinks.serve_linger)}", file=sys.stderr)
-    return 0 if summary.complete and not summary.viewer_error else 1
-
-
-def _write_ready(path: str, urls: dict[str, str]) -> None:
-    """Tell the launcher that the viewer sinks are attached (atomically: it only looks for the file)."""
-    import json
-
-    tmp = Path(f"{path}.tmp")
-    tmp.write_text(json.dumps({"urls": urls}))
-    tmp.replace(path)
+    return ExitCode.OK if summary.complete and not summary.viewer_error else ExitCode.FAILED
 
 
 def register(command, common) -> None:

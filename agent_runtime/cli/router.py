@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 from agent_runtime.cli.common import warn_insecure
+from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.run_options import add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments, options_from_args
 
@@ -31,7 +32,7 @@ def cmd_router(args) -> int:
         pass
     finally:
         session.close()
-    return 0
+    return ExitCode.OK
 
 
 def register(command, common) -> None:

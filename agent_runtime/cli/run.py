@@ -6,6 +6,8 @@ from pathlib import Path
 
 from agent_runtime.cli.common import (check_out, linger_text, load, run_id_arg, run_id_of, run_options, scenario_args,
                                       serving_text)
+from agent_runtime.contract.exit_codes import ExitCode
+from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder
 from agent_runtime.contract.run_options import AGENT_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
 from agent_runtime.core.errors import ConsensusError
@@ -20,11 +22,11 @@ def cmd_run(args) -> int:
 
     spec = load(args)
     run_id = run_id_of(args, new_run_id(spec.name))
-    runs_dir = Path(args.runs_dir)
-    out_dir = runs_dir / run_id
-    if out_dir.resolve().parent != runs_dir.resolve():
-        raise ConsensusError(f"--run-id {run_id}: its folder {out_dir} would not be inside --runs-dir {runs_dir}")
-    sinks = sinks_from_args(args, run_id, default_dir=runs_dir)
+    folder = RunFolder(Path(args.runs_dir), run_id)
+    if not folder.inside_runs_dir():
+        raise ConsensusError(f"--run-id {run_id}: its folder {folder.path} would not be inside --runs-dir "
+                             f"{folder.runs_dir}")
+    sinks = sinks_from_args(args, run_id, default_dir=folder.runs_dir)
     if sinks.save:
         check_out(sinks.save, args.scenario, args.force)
     if args.agent_mode == "peer" and not args.insecure:
@@ -35,27 +37,22 @@ def cmd_run(args) -> int:
     if sinks.serve:  # first thing: the URL works from now on, before the monitor and the agents exist
         from viewer.server import WebViewerServer
 
-        out_dir.mkdir(parents=True, exist_ok=True)
-        server = WebViewerServer.start(sinks, out_dir / "viewer-server.log")
+        folder.path.mkdir(parents=True, exist_ok=True)
+        server = WebViewerServer.start(sinks, folder.viewer_server_log)
         for line in server.lines() + [serving_text(sinks.serve_linger)]:
             print(line, file=sys.stderr, flush=True)
         sinks = dataclasses.replace(sinks, serve_url=server.grpc_url)
     try:
-        viewer_args = viewer_argv(sinks)
-        ready = None
-        if sinks.live():  # agents start only once the monitor's viewer took the recording
-            out_dir.mkdir(parents=True, exist_ok=True)
-            ready = out_dir / "viewer-ready.json"
-            ready.unlink(missing_ok=True)
-            viewer_args += ["--ready-file", str(ready)]
-        opts = LaunchOptions(run=run_options(args, run_id), out_dir=out_dir, rrd=sinks.save,
-                             viewer_args=tuple(viewer_args), own_router=not args.connect, agent_mode=args.agent_mode,
-                             insecure=args.insecure, check_reference=not args.no_check, monitor_ready=ready)
+        # with live viewers, agents start only once the monitor's viewer took the recording
+        opts = LaunchOptions(run=run_options(args, run_id), folder=folder, rrd=sinks.save,
+                             viewer_args=tuple(viewer_argv(sinks)), own_router=not args.connect,
+                             agent_mode=args.agent_mode, insecure=args.insecure, check_reference=not args.no_check,
+                             live_viewers=sinks.live())
         if args.insecure:
             print("warning: --insecure: plain TCP, no authentication: any process that reaches the router can read "
                   "and forge this run's messages", file=sys.stderr)
-        code = launch(opts, spec)
-        if server is not None and code != 130 and sinks.serve_linger > 0:
+        code = launch(opts, spec).exit_code
+        if server is not None and code != ExitCode.INTERRUPTED and sinks.serve_linger > 0:
             print(f"serving run {run_id} at {server.web_url} {linger_text(sinks.serve_linger)}", file=sys.stderr,
                   flush=True)
             print(f"viewer server {server.linger(sinks.serve_linger)}", file=sys.stderr)
@@ -78,7 +75,8 @@ def register(command, common) -> None:
                             "join that router instead.")
     scenario_args(p)
     run_id_arg(p, "default: <scenario name>-<time>-<random>")
-    p.add_argument("--runs-dir", default="runs", help="where recordings and logs go (default: runs/)")
+    p.add_argument("--runs-dir", default=DEFAULT_RUNS_DIR,
+                   help=f"where recordings and logs go (default: {DEFAULT_RUNS_DIR}/)")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--no-check", action="store_true", help="skip the comparison with the in-process reference")
     p.add_argument("--insecure", action="store_true",

@@ -3,13 +3,15 @@ from __future__ import annotations
 
 import argparse
 
+from agent_runtime.contract.exit_codes import ExitCode
+
 
 def cmd_screenshot(args) -> int:
     from viewer.screenshot import screenshot
 
     views = screenshot(args.recording, args.output, window_size=args.size)
     print(f"wrote {args.output} ({len(views)} views)")
-    return 0
+    return ExitCode.OK
 
 
 def _window_size(text: str) -> tuple[int, int]:

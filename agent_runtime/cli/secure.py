@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from agent_runtime.cli.common import default_run_id, run_id_arg, run_id_of
+from agent_runtime.contract.exit_codes import ExitCode
 
 
 def cmd_secure_init(args) -> int:
@@ -16,7 +17,7 @@ def cmd_secure_init(args) -> int:
     print(f"  use it with: consensus router --secure {bundle.directory} --listen tls/0.0.0.0:7447")
     print(f"               consensus agent {args.scenario} --id I --run-id {run_id} --secure DIR "
           "--connect tls/<router host>:7447")
-    return 0
+    return ExitCode.OK
 
 
 def register(command, common) -> None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from agent_runtime.cli.common import load, scenario_args
+from agent_runtime.contract.exit_codes import ExitCode
 
 
 def cmd_simulate(args) -> int:
@@ -38,15 +39,16 @@ def cmd_simulate(args) -> int:
 
         write_csv(reference_table(res, dyn), args.csv)
         print(f"  wrote {args.csv}")
-    return 0
+    return ExitCode.OK
 
 
 def _print_membership(spec, res) -> None:
-    """Scheduled joins and leaves: who was a member when, and each final component against its own average."""
+    """Scheduled joins and leaves: who was a member when, and each final component against its own average
+    (the check ``consensus run``'s verdict makes of a run: ``launch.verdict.component_checks``)."""
     import numpy as np
 
-    from agent_runtime.core import invariant
-    from agent_runtime.core.membership import component_targets, final_components, plan_from_scenario
+    from agent_runtime.core.membership import final_components, plan_from_scenario
+    from agent_runtime.launch.verdict import component_checks
 
     plan = plan_from_scenario(spec)
     for i in spec.ids:
@@ -57,16 +59,13 @@ def _print_membership(spec, res) -> None:
         state = (f"y(T) = {np.array2string(res.y[-1, n], precision=6)}" if last == spec.n_steps
                  else f"y at its last step = {np.array2string(res.y[last, n], precision=6)}")
         print(f"  agent {i:>3}: {state}" + "".join(f"; {w}" for w in (joined, left) if w))
-    q, y0 = spec.consensus_weights(), spec.initial_outputs()
     comps = final_components(spec, plan)
-    targets = component_targets(spec, comps)
-    for comp in comps:
-        idx = [spec.ids.index(i) for i in comp]
-        value = targets[comp[0]]
-        worst = float(np.abs(res.y[-1, idx] - value).max())
-        drift = float(invariant.drift(q[idx], res.z[-1, idx], y0[idx]))
-        print(f"  component {comp}: the average of its own entry values {np.round(value, 6).tolist()}, "
-              f"largest |e_i(T)| = {worst:.3e}, drift of its sum {drift:.3e}")
+    members = [i for comp in comps for i in comp]  # the members at the last step: they computed every step
+    final_y = {i: res.y[-1, spec.ids.index(i)] for i in members}
+    final_z = {i: res.z[-1, spec.ids.index(i)] for i in members}
+    for check in component_checks(spec, comps, final_y, final_z):
+        for line in check.shown:
+            print(f"  {line}")
 
 
 def register(command, common) -> None:

@@ -1,10 +1,17 @@
-"""Everything that crosses a process boundary, stated once.
+"""The messages and result files of a run, stated once.
 
-Between the processes of a run travel: stage messages and aborts (key
-``z/<i>``), telemetry batches (``telemetry/<i>``), events (``event/<i>``),
-the design of one agent (design worker -> agent, msgpack on stdout), and the
-result files the launcher reads (``AgentResult``, ``MonitorSummary``, JSON).
-Key expressions are built in ``keys.py``; this module holds the payloads.
+Between the processes of a run travel, on agent i's key ``z/<i>`` (a fixed
+binary layout, below): stage values (``StageMessage``), the barrier hello (a
+stage message of step ``HELLO_STEP``), aborts (``AbortMessage``), and with
+open membership the five ``MemberKind`` messages drop, join, offer, answer
+and wait (``MemberMessage``); on ``telemetry/<i>`` telemetry batches
+(``TelemetryBatch``) and on ``event/<i>`` typed events (``Event``), both
+msgpack maps; the design of one agent (design process -> agent, msgpack on
+stdout: ``pack_design``); and the result files the launcher reads
+(``AgentResult``, ``MonitorSummary``, JSON).  Key expressions are built in
+``keys.py``, the run folder's file names and its small files (the ready
+file, ``agents.json``) are in ``run_folder.py``, the design-cache files in
+``design_file.py``; this module holds the payloads.
 
 Every message carries the same header: the schema version, the run, the
 scenario digest, the sender id, the sender's *incarnation* (a random number
@@ -155,6 +162,15 @@ class EventKind(enum.StrEnum):
     LEFT = "left"  # membership: an agent left the run
     JOINED = "joined"  # membership: an agent joined the run
     RECORDING = "recording"  # the monitor's verdict on its recording
+
+
+class MonitorStatus(enum.StrEnum):
+    """Where the monitor is, as its summary file says."""
+
+    RUNNING = "running"
+    COMPLETE = "complete"  # every step of every agent recorded exactly once, no conflict
+    INCOMPLETE = "incomplete"  # it ended with rows missing or conflicting (``rows``, ``conflicts`` say which)
+    FAILED = "failed"  # an error stopped it (``error`` says what: a viewer that cannot attach, a barrier timeout)
 
 
 class AgentStatus(enum.StrEnum):
@@ -558,7 +574,8 @@ def unpack_design(payload: bytes, digest: str) -> tuple[dict[str, Any], str]:
 # ---------------------------------------------------------------------------- result files (JSON)
 
 
-def _read_json(path: str | Path, what: str) -> dict[str, Any]:
+def read_json_file(path: str | Path, what: str) -> dict[str, Any]:
+    """A result file's JSON map, of this schema version; one ``ConsensusError`` naming the file otherwise."""
     try:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
@@ -614,7 +631,7 @@ class AgentResult:
 
     @classmethod
     def read(cls, path: str | Path) -> "AgentResult":
-        data = _read_json(path, "agent result")
+        data = read_json_file(path, "agent result")
         data.pop("v")
         res = _from_dict(cls, data, path, "agent result")
         try:
@@ -640,7 +657,8 @@ class MonitorSummary:
     rejected: dict[str, int] = field(default_factory=dict)  # Reject value -> count
     conflicts: list[str] = field(default_factory=list)
     viewer_error: str | None = None  # a live viewer sink that failed
-    status: str = "running"
+    status: MonitorStatus = MonitorStatus.RUNNING
+    error: str | None = None  # what stopped the monitor (status FAILED), in its own words
     membership: list[str] = field(default_factory=list)  # open membership: who left and joined, when
     components: list[dict] = field(default_factory=list)  # at the end: members, target, largest |e|
 
@@ -650,6 +668,19 @@ class MonitorSummary:
 
     @classmethod
     def read(cls, path: str | Path) -> "MonitorSummary":
-        data = _read_json(path, "monitor summary")
+        data = read_json_file(path, "monitor summary")
         data.pop("v")
-        return _from_dict(cls, data, path, "monitor summary")
+        summary = _from_dict(cls, data, path, "monitor summary")
+        problems = []
+        try:
+            summary.status = MonitorStatus(summary.status)
+        except ValueError:
+            problems.append(f"status {brief(summary.status)} is not one of {[str(s) for s in MonitorStatus]}")
+        for name in ("error", "viewer_error"):
+            if getattr(summary, name) is not None and not isinstance(getattr(summary, name), str):
+                problems.append(f"field {name!r} must be a text or null, found {brief(getattr(summary, name))}")
+        if not isinstance(summary.complete, bool):
+            problems.append(f"field 'complete' must be true or false, found {brief(summary.complete)}")
+        if problems:
+            raise ConsensusError(problems, header=f"{path}: malformed monitor summary")
+        return summary

@@ -29,7 +29,10 @@ from typing import Protocol
 import numpy as np
 
 from agent_runtime.contract import keys, protocol
-from agent_runtime.contract.protocol import Event, EventKind, FaultKind, MonitorSummary, Reject, TelemetryBatch
+from agent_runtime.contract.presence import Change, Presence
+from agent_runtime.contract.protocol import (Event, EventKind, FaultKind, MonitorStatus, MonitorSummary, Reject,
+                                            TelemetryBatch)
+from agent_runtime.contract.run_options import RunOptions
 from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.errors import AgentFault, ConsensusError, WireError
 from agent_runtime.core.scenario import ScenarioSpec
@@ -41,6 +44,13 @@ log = logging.getLogger("consensus.monitor")
 
 QUIET_LINGER = 1.0  # s without news, once every unfinished agent is gone, before the monitor gives up
 LAST_WORDS = 1.0  # s after an agent's token vanished for its last event to arrive (another route)
+
+
+def failure_text(err: BaseException) -> str:
+    """What stopped the monitor, for its summary: our own errors in their words, anything else with its type."""
+    if isinstance(err, (ConsensusError, AgentFault, ConnectionError)):
+        return str(err)
+    return f"{type(err).__name__}: {err}"
 
 
 class Sink(Protocol):
@@ -66,10 +76,17 @@ class MonitorConfig:
 
     run_id: str
     zenoh: ZenohOptions = ZenohOptions()
-    barrier_timeout: float = 60.0
-    stage_timeout: float = 5.0
+    barrier_timeout: float = RunOptions.barrier_timeout  # the run's defaults, stated in run_options.py
+    stage_timeout: float = RunOptions.stage_timeout
     summary_path: str | None = None
     role_entries: tuple[tuple[str, str], ...] = ()  # TLS entries of a secure bundle
+
+    @classmethod
+    def of(cls, opts: RunOptions, *, summary_path: str | None = None,
+           role_entries: tuple[tuple[str, str], ...] = ()) -> "MonitorConfig":
+        """The monitor's part of a run's shared options."""
+        return cls(run_id=opts.run_id, zenoh=opts.zenoh, barrier_timeout=opts.barrier_timeout,
+                   stage_timeout=opts.stage_timeout, summary_path=summary_path, role_entries=tuple(role_entries))
 
 
 class Monitor:
@@ -83,12 +100,11 @@ class Monitor:
         self.ledger = TelemetryLedger(spec)
         self.inbox = Inbox()
         self.reports: dict[int, str] = {}
+        self.presence = Presence(spec.ids, spec.digest)  # what the agents' liveliness tokens say
         self.vanished: dict[int, float] = {}  # agent -> when its liveliness token vanished
         self.said_over: set[int] = set()  # agents that said why they stopped (fault, stop, left)
-        self.finished_token: set[int] = set()  # agents whose done token appeared
         self.done: set[int] = set()  # agents that said they are done
         self._heard: set[int] = set()  # agents whose telemetry reached the monitor
-        self.alive_seen: set[int] = set()
         self.event_seq: dict[int, int] = {}
         self.sink: Sink | None = None
         self._reported: set[int] = set()  # agents whose design report went to the sink
@@ -127,11 +143,8 @@ class Monitor:
 
         def on_token(sample) -> None:
             tok = keys.parse_token(str(sample.key_expr), run)
-            if tok is not None and tok.kind == keys.TokenKind.ALIVE and tok.agent in ids and tok.digest == env.digest:
-                inbox.put(InboxKind.TOKEN, tok.agent, sample.kind == zenoh.SampleKind.PUT)
-            elif tok is not None and tok.kind == keys.TokenKind.DONE and tok.agent in ids:
-                if sample.kind == zenoh.SampleKind.PUT:  # it finished every step: its end is no departure
-                    inbox.put(InboxKind.DONE_TOKEN, tok.agent)
+            if tok is not None:  # read by the main thread's Presence (ids and digest checked there)
+                inbox.put(InboxKind.TOKEN, tok, sample.kind == zenoh.SampleKind.PUT)
 
         self.tel_sub = s.declare_subscriber(keys.telemetry_all(run), on_telemetry)
         self.ev_sub = s.declare_subscriber(keys.event_all(run), on_event)
@@ -153,17 +166,14 @@ class Monitor:
                 self._take_batch(msg)
             return True
         if kind is InboxKind.TOKEN:
-            _, j, appeared = item
-            if appeared:
-                self.alive_seen.add(j)
-            elif j in self.alive_seen:
+            _, tok, appeared = item
+            if self.presence.update(tok, appeared) is Change.GONE:
+                j = tok.agent
                 self.vanished.setdefault(j, time.monotonic())
-                if self.ledger.open and j not in self.done and j not in self.finished_token:
+                # a done token means it finished every step: its end is no departure
+                if self.ledger.open and j not in self.done and j not in self.presence.finished:
                     self.ledger.departed(j, self.ledger.last_row(j) + 1, "its process ended")
                     self._log_network()
-            return False
-        if kind is InboxKind.DONE_TOKEN:
-            self.finished_token.add(item[1])
             return False
         if kind is InboxKind.REJECTED:
             _, j, err = item
@@ -323,6 +333,7 @@ class Monitor:
         return bool(self.over) and quiet > 2 * self.cfg.stage_timeout + QUIET_LINGER
 
     def run(self) -> MonitorSummary:
+        """Record the run; the summary file is written however it ends, with what stopped it (``error``)."""
         try:
             self._make_sink()
             self._open()
@@ -335,6 +346,9 @@ class Monitor:
                 except Empty:
                     pass
                 self._forward_reports()
+        except Exception as err:  # whatever stopped it goes into the summary: the launcher reads it from there
+            self.summary.status, self.summary.error = MonitorStatus.FAILED, failure_text(err)
+            raise
         finally:
             self._finish()
         return self.summary
@@ -357,7 +371,8 @@ class Monitor:
                              "max_abs_error": max(float(np.abs(self.ledger.y[last, self.ledger.index[i]]
                                                                - targets[i]).max()) for i in comp)}
                             for comp in self.ledger.components_at(last)]
-        s.status = "complete" if s.complete else "incomplete"
+        if s.status is not MonitorStatus.FAILED:
+            s.status = MonitorStatus.COMPLETE if s.complete else MonitorStatus.INCOMPLETE
         if self.sink is not None:
             t_end = self.spec.n_steps * self.spec.h
             if s.complete:

@@ -1,13 +1,20 @@
 """The one queue a process's main thread waits on, which no traffic can fill.
 
-Zenoh callbacks run on Zenoh's own threads.  They decode and check what
-arrives *there* and put only well-formed messages of this run into the
-inbox (at most ``FLOOD_LIMIT`` pending per sender: beyond that they are
-dropped and counted as a flood); junk is counted and dropped at once.  Token
-changes, stop requests and anything else the main thread must react to go
-into the same queue.  Producers never block, so a Zenoh delivery thread is
-never stalled by a slow consumer (which would back-pressure the router and
-every link behind it), and the consumer always waits with a deadline.
+Zenoh callbacks run on Zenoh's own threads and never block: they put what
+the main thread must react to into the inbox, and the main thread always
+waits on it with a deadline.  A Zenoh delivery thread is therefore never
+stalled by a slow consumer (which would back-pressure the router and every
+link behind it).
+
+* The monitor's callbacks decode and check telemetry and events *there* and
+  put only well-formed messages of this run (``put_message``: at most
+  ``FLOOD_LIMIT`` pending per sender, beyond that dropped and counted as a
+  flood); junk is counted and dropped at once (``reject``).
+* An agent's stage messages do not come through here: each in-neighbour's
+  key has a ring channel of its own (``agent/link.py``), read and checked by
+  the stepping thread (``agent/receive.py``).  Its inbox carries token
+  changes, stop requests and leave requests, which wake the stepping thread.
+* Both put liveliness token changes here, read by their ``Presence``.
 """
 from __future__ import annotations
 
@@ -30,8 +37,7 @@ class InboxKind(enum.Enum):
 
     MESSAGE = "message"  # (sender, checked message): put_message
     REJECTED = "rejected"  # (sender, WireError): the first refusal of a reason, to be reported once
-    TOKEN = "token"  # a liveliness token changed: (token or agent id, appeared)
-    DONE_TOKEN = "done token"  # an agent's done token appeared: (agent id,)
+    TOKEN = "token"  # a liveliness token changed: (keys.Token, appeared)
     STOP = "stop"  # (AgentFault,): stop the stepping thread with this fault
     LEAVE = "leave"  # (): leave the run at an announced step (open membership)
 

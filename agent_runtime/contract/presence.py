@@ -1,6 +1,7 @@
-"""What the liveliness tokens say about the other processes of a run.
+"""What the liveliness tokens say about the processes of a run: the one reading of them.
 
-Pure: fed (token, appeared) pairs by whoever listens (the agent's link).
+Pure: fed (token, appeared) pairs by whoever listens: the agent (its link),
+the monitor and the launcher's progress line each keep one ``Presence``.
 Tokens of ids outside the scenario are ignored, never a reason to refuse;
 agent and monitor tokens count only with this run's digest; a disappearance
 counts only for a token seen appearing.
@@ -29,7 +30,8 @@ class Presence:
         self.digest = digest
         self.alive: set[int] = set()
         self.ready: set[int] = set()
-        self.done: set[int] = set()
+        self.done: set[int] = set()  # done tokens held now
+        self.finished: set[int] = set()  # done tokens ever seen: the agent had every final message it needed
         self.monitor = False
         self.monitor_lost = False
         self.gone: set[int] = set()
@@ -67,9 +69,15 @@ class Presence:
         held = self.ready if tok.kind == keys.TokenKind.READY else self.done
         if appeared:
             held.add(tok.agent)
+            if tok.kind == keys.TokenKind.DONE:
+                self.finished.add(tok.agent)
         else:
             held.discard(tok.agent)
         return None
+
+    def seen(self, j: int) -> bool:
+        """Whether j's alive token (of this digest) ever appeared."""
+        return j in self.alive or j in self.gone
 
     def back(self, j: int) -> None:
         """A liveliness query found j alive after all (a forged or flapping token must not kill it)."""

@@ -1,0 +1,118 @@
+"""The run folder (contract/run_folder.py): every file of a run by name, the small files read back checked,
+and the monitor's failure read by the launcher from the monitor's summary, never from its log."""
+from __future__ import annotations
+
+import json
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from agent_runtime.contract.protocol import SCHEMA_VERSION, MonitorStatus, MonitorSummary
+from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, AgentPids, RunFolder, ViewerReady
+from agent_runtime.core.errors import ConsensusError
+
+
+def test_every_file_of_a_run_has_one_name(tmp_path: Path) -> None:
+    f = RunFolder(tmp_path / "runs", "paper-1")
+    inside = {f.agent_result(3): "agent-3.json", f.agent_log(3): "agent-3.log", f.monitor_summary: "monitor.json",
+              f.monitor_log: "monitor.log", f.summary: "summary.txt", f.agents: "agents.json", f.designs: "designs",
+              f.secure: "secure", f.scenario: "scenario.json", f.viewer_ready: "viewer-ready.json",
+              f.viewer_server_log: "viewer-server.log"}
+    for path, name in inside.items():
+        assert path == tmp_path / "runs" / "paper-1" / name
+    assert f.recording == tmp_path / "runs" / "paper-1.rrd"  # beside the folder, with the other runs' recordings
+    assert f.monitor_server_log == tmp_path / "runs" / "paper-1.server.log"
+    assert RunFolder.at(f.path) == f and RunFolder.at(".").agent_result(1) == Path("agent-1.json")
+    assert f.inside_runs_dir() and not RunFolder(tmp_path / "runs", "..").inside_runs_dir()
+    assert DEFAULT_RUNS_DIR == "runs"
+
+
+def test_the_default_runs_dir_is_the_one_the_commands_and_the_api_use() -> None:
+    import inspect
+
+    from agent_runtime import api
+    from agent_runtime.cli import build_parser
+    from viewer import sinks
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for command in ("run", "leave"):
+        (runs,) = [a for a in sub.choices[command]._actions if a.dest == "runs_dir"]
+        assert runs.default == DEFAULT_RUNS_DIR
+    assert inspect.signature(api.run).parameters["runs_dir"].default == DEFAULT_RUNS_DIR
+    assert inspect.signature(sinks.sinks_from_args).parameters["default_dir"].default == DEFAULT_RUNS_DIR
+
+
+def test_the_ready_file_and_the_agents_file_round_trip(tmp_path: Path) -> None:
+    ViewerReady(urls={"connect": "rerun+http://127.0.0.1:9876/proxy"}).write(tmp_path / "ready.json")
+    assert ViewerReady.read(tmp_path / "ready.json").urls == {"connect": "rerun+http://127.0.0.1:9876/proxy"}
+    AgentPids({2: 4242, 10: 77}).write(tmp_path / "agents.json")
+    assert AgentPids.read(tmp_path / "agents.json").pids == {2: 4242, 10: 77}
+    assert json.loads((tmp_path / "agents.json").read_text())["v"] == SCHEMA_VERSION
+
+
+@pytest.mark.parametrize("content, words", [
+    ("not json", ["unreadable pid file"]),
+    (json.dumps({"v": SCHEMA_VERSION - 1, "pids": {"1": 5}}), [f"not a pid file of schema {SCHEMA_VERSION}"]),
+    (json.dumps({"v": SCHEMA_VERSION, "pids": {"1": 5, "x": 6, "3": -1, "4": "7"}}),
+     ["agent id 'x' is not a number", "agent 3: pid -1", "agent 4: pid '7'"]),
+    (json.dumps({"v": SCHEMA_VERSION, "pids": [1, 2]}), ["field 'pids' must be a map, found list"]),
+])
+def test_a_malformed_agents_file_is_one_error_naming_the_file_and_every_problem(tmp_path, content, words):
+    path = tmp_path / "agents.json"
+    path.write_text(content)
+    with pytest.raises(ConsensusError) as err:
+        AgentPids.read(path)
+    assert str(path) in str(err.value) and all(w in str(err.value) for w in words), str(err.value)
+
+
+def test_a_malformed_ready_file_and_monitor_summary_are_refused(tmp_path: Path) -> None:
+    bad = tmp_path / "ready.json"
+    bad.write_text(json.dumps({"v": SCHEMA_VERSION, "urls": {"connect": 5}}))
+    with pytest.raises(ConsensusError, match="urls \\['connect'\\] are not texts"):
+        ViewerReady.read(bad)
+    MonitorSummary(run="r", status=MonitorStatus.FAILED, error="it broke").write(tmp_path / "m.json")
+    back = MonitorSummary.read(tmp_path / "m.json")
+    assert back.status is MonitorStatus.FAILED and back.error == "it broke"
+    data = json.loads((tmp_path / "m.json").read_text())
+    (tmp_path / "m.json").write_text(json.dumps({**data, "status": "fine", "error": 3}))
+    with pytest.raises(ConsensusError) as err:
+        MonitorSummary.read(tmp_path / "m.json")
+    assert "status 'fine' is not one of" in str(err.value) and "field 'error' must be a text" in str(err.value)
+
+
+# --------------------------------------------------------------------------- the monitor's failure, from its summary
+
+#: a stand-in monitor: its log says one thing (a decoy "error: " line), its summary another; it exits 2
+MONITOR = textwrap.dedent("""
+    import sys
+    from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
+    print("error: the words in the log, which nobody must read", flush=True)
+    if sys.argv[2] == "summary":
+        MonitorSummary(run="r", status=MonitorStatus.FAILED,
+                       error="--viewer connect: the viewer at X refused the recording").write(sys.argv[1])
+    sys.exit(2)
+""")
+
+
+@pytest.mark.parametrize("leaves", ["summary", "nothing"])
+def test_the_launcher_says_why_the_monitor_stopped_as_its_summary_says(tmp_path: Path, leaves: str) -> None:
+    from agent_runtime.launch.launcher import spawn, wait_for_viewer
+
+    folder = RunFolder(tmp_path, "r")
+    folder.path.mkdir()
+    proc = spawn([sys.executable, "-c", MONITOR, str(folder.monitor_summary), leaves], folder.monitor_log)
+    try:
+        with pytest.raises(ConsensusError) as err:
+            wait_for_viewer(proc, folder, timeout=120)  # the timeout only guards a hang: the child exits at once
+    finally:
+        proc.kill()
+        proc.wait()
+    text = str(err.value)
+    assert "the words in the log" not in text and f"monitor log: {folder.monitor_log}" in text
+    if leaves == "summary":
+        assert text.startswith("--viewer connect: the viewer at X refused the recording (no agent was started")
+    else:
+        assert text.startswith("the monitor exited with status 2 and left no summary")

@@ -1,0 +1,187 @@
+"""The verdict of a run (launch/verdict.py): every check computed once, each one able to fail.
+
+The run's files are written as agents and a monitor would leave them, from the real in-process
+reference (the oracle the launcher uses too); each test breaks one thing and checks that exactly
+the check that should fail fails, with its figures, and that the summary says FAILED and exit 1.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent_runtime.contract.exit_codes import ExitCode
+from agent_runtime.contract.protocol import AgentResult, AgentStatus, FaultKind, MonitorStatus, MonitorSummary
+from agent_runtime.contract.run_folder import RunFolder
+from agent_runtime.core.scenario import load_scenario
+from agent_runtime.launch.verdict import Check, CheckKind, Verdict, component_check, judge, read_run
+from tests.procs import SCENARIOS, paper_variant
+
+K = CheckKind
+
+
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory):
+    """The paper scenario over 0.5 s and its reference: (spec, dynamics, reference)."""
+    from agent_runtime.core.agent_designs import dynamics_of
+    from agent_runtime.core.network import simulate
+
+    spec = load_scenario(paper_variant(tmp_path_factory.mktemp("scen") / "v.toml", t_final="0.5"))
+    dyn = dynamics_of(spec)
+    return spec, dyn, simulate(spec, dyn)
+
+
+def write_run(tmp_path: Path, paper, *, perturb: float = 0.0, drift: float = 0.0, rejected=None, conflicts=(),
+              monitor: MonitorSummary | None | str = "complete", skip=(), status=None) -> RunFolder:
+    """A run's folder: every agent done with the reference's final state, unless told otherwise."""
+    spec, dyn, ref = paper
+    folder = RunFolder(tmp_path / "runs", "v")
+    folder.path.mkdir(parents=True)
+    for i in spec.ids:
+        if i in skip:
+            continue
+        s = ref.states[i][-1].copy()
+        s[0] += perturb if i == 1 else 0.0
+        s[-1] += drift if i == 1 else 0.0
+        res = AgentResult(agent=i, status=AgentStatus.DONE, step=spec.n_steps, final_state=s.tolist(),
+                          final_y=dyn[i].output(s).tolist(), final_z=dyn[i].abstraction(s).tolist(),
+                          rejected=(rejected or {}) if i == 2 else {}, conflicts=list(conflicts) if i == 3 else [])
+        if status is not None and i == 4:
+            res.status, res.error, res.fault, res.culprit = status, "agent 4: in-neighbour 3 died", FaultKind.DIED, 3
+        res.write(folder.agent_result(i))
+    if monitor == "complete":
+        monitor = MonitorSummary(run="v", complete=True, expected_rows=spec.n_steps + 1, status=MonitorStatus.COMPLETE,
+                                 rows={str(i): spec.n_steps + 1 for i in spec.ids})
+    if isinstance(monitor, MonitorSummary):
+        monitor.write(folder.monitor_summary)
+    return folder
+
+
+def verdict_of(folder: RunFolder, paper, *, exit_codes=None, live_viewer=False) -> Verdict:
+    spec = paper[0]
+    return judge(spec, folder, read_run(folder, spec, monitor=True, exit_codes=exit_codes), wall=1.0,
+                 recording="v.rrd", live_viewer=live_viewer)
+
+
+def failed(v: Verdict) -> list[tuple[CheckKind, str]]:
+    return [(c.kind, c.name) for c in v.checks if not c.passed]
+
+
+def assert_fails(v: Verdict, *expected: tuple[CheckKind, str]) -> str:
+    """Exactly ``expected`` failed; the summary says FAILED and lists each failure; the exit code is 1."""
+    assert failed(v) == list(expected), failed(v)
+    text = v.render()
+    assert not v.ok and v.exit_code == ExitCode.FAILED == 1
+    assert "\nFAILED:\n" in text and all(f"  {f}" in text for f in v.failures) and v.failures
+    return text
+
+
+def test_a_run_equal_to_the_reference_passes_every_check_in_order(tmp_path, paper):
+    v = verdict_of(write_run(tmp_path, paper), paper)
+    assert v.ok and v.exit_code == ExitCode.OK and v.failures == []
+    assert [c.kind for c in v.checks] == [K.AGENT, K.MESSAGES] * 4 + [K.INVARIANT, K.RECORDING, K.REFERENCE]
+    (ref,) = v.of(K.REFERENCE)
+    assert ref.figures["deviation"] == 0.0 and ref.figures["agents"] == [1, 2, 3, 4]
+    text = v.render()
+    assert "FAILED" not in text and "(identical)" in text and text.startswith("run v (paper")
+    assert text.count("\n  agent ") == 4 and "recording v.rrd: complete" in text
+    # the largest error is the one each agent check measured, against the same target
+    target = paper[0].target()
+    errs = [float(np.abs(np.array(paper[1][i].output(paper[2].states[i][-1])) - target).max()) for i in paper[0].ids]
+    assert v.of(K.INVARIANT)[0].figures["max_abs_error"] == max(errs)
+
+
+def test_a_verdict_with_one_failed_check_renders_failed_and_exit_1():
+    v = Verdict(header=("run x",), checks=(Check(K.AGENT, "agent 1", shown=("agent 1: fine",)),
+                                           Check(K.VIEWER, "viewer", failures=("viewer: gone",))))
+    assert v.render() == "run x\n  agent 1: fine\nFAILED:\n  viewer: gone" and v.exit_code == 1
+    assert Verdict(header=("run x",), checks=(Check(K.AGENT, "agent 1"),)).exit_code == 0
+
+
+def test_the_reference_check_fails_when_a_state_differs(tmp_path, paper):
+    v = verdict_of(write_run(tmp_path, paper, perturb=1e-9), paper)
+    text = assert_fails(v, (K.REFERENCE, "in-process reference"))
+    assert v.of(K.REFERENCE)[0].figures["deviation"] == pytest.approx(1e-9, rel=1e-3) and "DIFFERS" in text
+    assert "differ from the in-process reference" in text
+
+
+def test_the_invariant_check_fails_when_the_sum_drifts(tmp_path, paper):
+    v = verdict_of(write_run(tmp_path, paper, drift=1e-3), paper)
+    text = assert_fails(v, (K.INVARIANT, "invariant sum q_i z_i"), (K.REFERENCE, "in-process reference"))
+    assert v.of(K.INVARIANT)[0].figures["drift"] == pytest.approx(1e-3, rel=1e-6)
+    assert "drifted by 1.000e-03" in text
+
+
+def test_the_messages_check_fails_on_rejections_and_conflicts(tmp_path, paper):
+    v = verdict_of(write_run(tmp_path, paper, rejected={"malformed": 3}, conflicts=["two values for (4, 1)"]), paper)
+    text = assert_fails(v, (K.MESSAGES, "agent 2: messages"), (K.MESSAGES, "agent 3: messages"))
+    assert "agent 2 rejected 3 messages (3 malformed)" in text and "agent 3: two values for (4, 1)" in text
+
+
+def test_the_agent_check_fails_without_a_result_with_a_fault_and_with_a_bad_exit_code(tmp_path, paper):
+    folder = write_run(tmp_path, paper, skip=(3,), status=AgentStatus.FAULT)
+    folder.agent_log(4).write_text("starting\nstepping\nerror: agent 4: in-neighbour 3 died\n")
+    v = verdict_of(folder, paper, exit_codes={1: 0, 2: 3, 3: None, 4: 3})
+    text = assert_fails(v, (K.AGENT, "agent 2"), (K.AGENT, "agent 3"), (K.AGENT, "agent 4"))
+    assert f"agent 3: {folder.agent_result(3)}: no agent result" in text and str(folder.agent_log(3)) in text
+    assert "agent 4: fault: agent 4: in-neighbour 3 died\n      log: " in text and "      stepping" in text
+    assert "agent 2: its process exited with status 3" in text
+    assert v.of(K.AGENT)[3].figures["fault"] == FaultKind.DIED and v.of(K.AGENT)[3].figures["culprit"] == 3
+    assert not v.of(K.INVARIANT) and not v.of(K.REFERENCE)  # not every agent finished: nothing to compare
+
+
+def test_the_recording_check_fails_when_incomplete_when_it_refused_and_without_a_summary(tmp_path, paper):
+    short = MonitorSummary(run="v", complete=False, expected_rows=51, rows={"1": 51, "2": 20, "3": 51, "4": 51},
+                           rejected={"run id": 2}, status=MonitorStatus.INCOMPLETE)
+    text = assert_fails(verdict_of(write_run(tmp_path / "a", paper, monitor=short), paper),
+                        (K.RECORDING, "recording v.rrd"))
+    assert "recording v.rrd is incomplete: rows per agent {'2': 20} of 51" in text
+    assert "the monitor rejected 2 messages (2 run id)" in text and "recording v.rrd: INCOMPLETE" in text
+    folder = write_run(tmp_path / "b", paper, monitor=None)
+    text = assert_fails(verdict_of(folder, paper), (K.RECORDING, "recording v.rrd"))
+    assert f"the monitor left no summary ({folder.monitor_summary}: no monitor summary" in text
+
+
+def test_the_viewer_check_fails_on_the_monitor_s_viewer_error(tmp_path, paper):
+    spec = paper[0]
+    mon = MonitorSummary(run="v", complete=True, expected_rows=spec.n_steps + 1, status=MonitorStatus.COMPLETE,
+                         rows={str(i): spec.n_steps + 1 for i in spec.ids}, viewer_error="the viewer at X went away")
+    v = verdict_of(write_run(tmp_path, paper, monitor=mon), paper)
+    assert "viewer: the viewer at X went away" in assert_fails(v, (K.VIEWER, "viewer"))
+    passing = verdict_of(write_run(tmp_path / "ok", paper), paper, live_viewer=True)
+    assert passing.ok and passing.of(K.VIEWER)[0].figures == {"error": None}
+
+
+# --------------------------------------------------------------------------- one component (open membership)
+
+
+@pytest.fixture(scope="module")
+def membership():
+    """The membership scenario's scheduled joins and leaves, in process: (spec, comps, final y, final z)."""
+    from agent_runtime.core.agent_designs import dynamics_of
+    from agent_runtime.core.membership import final_components, plan_from_scenario
+    from agent_runtime.core.network import simulate
+
+    spec = load_scenario(SCENARIOS / "membership.toml")
+    res = simulate(spec, dynamics_of(spec))
+    comps = final_components(spec, plan_from_scenario(spec))
+    members = [i for c in comps for i in c]
+    return (spec, comps, {i: res.y[-1, spec.ids.index(i)] for i in members},
+            {i: res.z[-1, spec.ids.index(i)] for i in members})
+
+
+def test_a_component_check_passes_on_the_reference_and_fails_on_a_drift_or_a_missing_member(membership):
+    from agent_runtime.core.membership import component_targets
+
+    spec, comps, y, z = membership
+    targets = component_targets(spec, comps)
+    comp = comps[0]
+    good = component_check(spec, comp, targets[comp[0]], y, z)
+    assert good.passed and good.kind is K.COMPONENT and good.figures["drift"] <= good.figures["tolerance"]
+    assert good.shown[0].startswith(f"component {sorted(comp)}: the average of its own entry values")
+    moved = {**z, comp[0]: z[comp[0]] + 1e-3}
+    drifted = component_check(spec, comp, targets[comp[0]], y, moved)
+    assert not drifted.passed and "its sum drifted by" in drifted.failures[0]
+    missing = component_check(spec, comp, targets[comp[0]], {i: v for i, v in y.items() if i != comp[-1]}, z)
+    assert missing.failures == (f"component {sorted(comp)}: agents {[comp[-1]]} did not finish",)
