@@ -56,7 +56,7 @@ def test_every_table_of_the_specification_is_in_the_schema() -> None:
         obj = objects[table.name]
         assert list(obj["properties"]) == list(table.names), table.name
         assert obj["additionalProperties"] is False
-        assert all(obj["properties"][k.name]["description"] == k.doc for k in table.keys)
+        assert all(obj["properties"][k.name]["description"] == k.description for k in table.keys)
 
 
 @pytest.mark.parametrize("path", BUNDLED, ids=[p.stem for p in BUNDLED])
@@ -137,3 +137,28 @@ def test_an_absurd_or_unused_value_fails_both(validator: jsonschema.Draft202012V
     raw = _paper()
     change(raw)
     _both_refuse(validator, raw)
+
+
+def test_a_default_is_stated_once_the_loader_takes_it_and_the_schema_names_it() -> None:
+    """A scenario that leaves every optional key out gets the specification's defaults, and no other."""
+    from agent_runtime.core.design_options import DesignOptions
+    from agent_runtime.core.scenario_schema import AGENT, GRAPH, TOP
+
+    raw = tomllib.loads(PAPER.read_text())
+    for key in ("h", "seed", "controller", "telemetry_every", "allow_unbalanced", "on_departure"):
+        raw.pop(key, None)
+    for a in raw["agents"]:
+        a.pop("controller", None)
+        a.pop("static_lambda", None)
+    spec = scenario_from_dict(raw, source="defaults")
+    assert (spec.h, spec.seed, spec.telemetry_every, spec.allow_unbalanced, spec.on_departure) == tuple(
+        TOP[k].default for k in ("h", "seed", "telemetry_every", "allow_unbalanced", "on_departure"))
+    assert {a.controller for a in spec.agents} == {TOP["controller"].default}
+    assert {a.options.static_lambda for a in spec.agents} == {AGENT["static_lambda"].default}
+    assert AGENT["static_lambda"].default == DesignOptions.static_lambda  # the design's own default
+    schema = json_schema()
+    for table, obj in ((TOP, schema), (AGENT, schema["$defs"]["agent"]), (GRAPH, schema["$defs"]["graph"])):
+        for k in table.keys:
+            prop = obj["properties"][k.name]
+            assert prop.get("default") == k.default
+            assert k.default is None or prop["description"].endswith(f"(default {json.dumps(k.default)}).")

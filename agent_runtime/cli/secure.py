@@ -5,6 +5,7 @@ from pathlib import Path
 
 from agent_runtime.cli.common import default_run_id, run_id_arg, run_id_of
 from agent_runtime.contract.exit_codes import ExitCode
+from agent_runtime.contract.zenoh_options import DEFAULT_PORT
 
 
 def cmd_secure_init(args) -> int:
@@ -14,9 +15,9 @@ def cmd_secure_init(args) -> int:
     bundle = secure_init(args.scenario, Path(args.directory), run_id=run_id, hosts=tuple(args.host or ("127.0.0.1", "localhost")))
     print(f"wrote a secure bundle for run {run_id!r} to {bundle.directory}: a CA, one certificate and one zenoh "
           f"config per process ({', '.join(bundle.roles)}); key files are readable by you only.")
-    print(f"  use it with: consensus router --secure {bundle.directory} --listen tls/0.0.0.0:7447")
+    print(f"  use it with: consensus router --secure {bundle.directory} --listen tls/0.0.0.0:{DEFAULT_PORT}")
     print(f"               consensus agent {args.scenario} --id I --run-id {run_id} --secure DIR "
-          "--connect tls/<router host>:7447")
+          f"--connect tls/<router host>:{DEFAULT_PORT}")
     return ExitCode.OK
 
 

@@ -1,10 +1,13 @@
 """The options every process of one run shares: each default, flag and help text stated once.
 
 ``RunOptions`` is what the launcher, an agent, the monitor and the design
-worker must agree on.  ``OPTIONS`` describes each option's command-line flag;
-``add_run_arguments`` adds them to a parser, ``RunOptions.from_args`` reads
-them back, and ``child_argv`` turns them into the argv of a child process,
-so ``from_args(parse(child_argv(o)))`` gives ``o`` again (tested).
+process must agree on; its fields' defaults are the run's defaults (the
+monitor's ``MonitorConfig`` takes them from here).  ``OPTIONS`` describes each
+option's command-line flag; ``add_run_arguments`` adds them to a parser,
+``from_args`` reads them back, and ``agent_argv``, ``monitor_argv`` and
+``design_argv`` turn them into the argv of a child process (``option_argv``
+gives the flags alone), so ``from_args(parse(agent_argv(o, i)))`` gives ``o``
+again (tested).
 """
 from __future__ import annotations
 
@@ -15,8 +18,9 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from agent_runtime.contract.zenoh_options import ZenohOptions
+from agent_runtime.core.control_law import CONTROLLERS
 
-CONTROLLER_CHOICES = ("state", "output", "static")
+CONTROLLER_CHOICES = CONTROLLERS  # core/control_law.py: the laws an agent can run
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,8 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass, replace
 
-DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+DEFAULT_PORT = 7447  # zenoh's own default port: where a router of this runtime listens unless told
+DEFAULT_ROUTER = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 
@@ -75,7 +76,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, default_mode: str = 
     g = parser.add_argument_group("zenoh (layered: --zenoh-config FILE, then these flags, then --zenoh-cfg)")
     g.add_argument("--zenoh-config", metavar="FILE",
                    help="a zenoh JSON5 config file: the base of the session's configuration "
-                        "(without it: a client of tcp/127.0.0.1:7447, multicast scouting off)")
+                        f"(without it: a client of {DEFAULT_ROUTER}, multicast scouting off)")
     g.add_argument("--mode", choices=MODES, default=None,
                    help=f"zenoh session mode (default: {default_mode}, or the config file's)")
     g.add_argument("--connect", action="append", metavar="ENDPOINT",

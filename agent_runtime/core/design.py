@@ -56,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from agent_runtime.core.control_law import iss_gain, simulation_value
+from agent_runtime.core.control_law import CONTROLLERS, iss_gain, simulation_value
 from agent_runtime.core.design_options import DesignOptions, GainSpec
 from agent_runtime.core.errors import AssumptionError, DesignError, ShapeError, raise_if
 from agent_runtime.core.plant import (AssumptionKind, Plant, assumption_problems, check_assumptions, regulator_matrix,
@@ -81,7 +81,6 @@ __all__ = [
     "relabel_report",
 ]
 
-CONTROLLERS = ("state", "output", "static")
 METHODS = ("lqr", "place", "given")
 
 
@@ -408,7 +407,7 @@ def simulation_data(plant: Plant, P: np.ndarray, X: np.ndarray, R: np.ndarray) -
 # thm:static-output
 
 
-def static_output_certificate(plant: Plant, static_lambda: float = 2.0) -> StaticCertificate:
+def static_output_certificate(plant: Plant, static_lambda: float = DesignOptions.static_lambda) -> StaticCertificate:
     """Decide the conditions of thm:static-output by an SDP and build ``k``.
 
     The paper asks for ``P > 0`` and ``nu != 0`` with ``b^T P = nu c``

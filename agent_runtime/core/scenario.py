@@ -98,7 +98,7 @@ class ScenarioSpec:
     #: the tables it was built from (after overrides): what ``save_scenario`` writes back
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
     #: "stop" (a departure stops the run) or "continue" (the survivors re-average: docs/membership.md)
-    on_departure: str = "stop"
+    on_departure: str = TOP["on_departure"].default
 
     @property
     def open_membership(self) -> bool:
@@ -241,9 +241,9 @@ def _range_problem(val: float | int, lo: float | int, hi: float | int, kind: str
     return f"expected {kind} in {'(' if open_low else '['}{_fmt(lo)}, {_fmt(hi)}], found {val!r} ({why})"
 
 
-def _number(p: _Problems, raw: Mapping[str, Any], key: str, default: Any, spec: Key, *, where: str = "",
-            low_text: str | None = None) -> Any:
-    """A scalar key, checked against its type and bounds in the specification."""
+def _number(p: _Problems, raw: Mapping[str, Any], spec: Key, *, where: str = "", low_text: str | None = None) -> Any:
+    """A scalar key, checked against its type and bounds in the specification; its default when absent or refused."""
+    key, default = spec.name, spec.default
     if key not in raw:
         if spec.required:
             p.add(where + key, "is required")
@@ -389,10 +389,10 @@ def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> tuple[list[Agent
     if not isinstance(entries, list) or not entries:
         p.add("agents", "expected at least one [[agents]] table")
         return [], []
-    default_ctrl = raw.get("controller", "state")
+    default_ctrl = raw.get("controller", TOP["controller"].default)
     if default_ctrl not in CONTROLLERS:
         p.add("controller", f"expected one of {list(CONTROLLERS)}, found {default_ctrl!r}")
-        default_ctrl = "state"
+        default_ctrl = TOP["controller"].default
     defaults = raw.get("defaults", {}) or {}
     if not isinstance(defaults, Mapping):
         p.add("defaults", f"expected a table, found {defaults!r}")
@@ -444,13 +444,12 @@ def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> tuple[list[Agent
         ctrl = a.get("controller", default_ctrl)
         if ctrl not in CONTROLLERS:
             p.add(where + ".controller", f"expected one of {list(CONTROLLERS)}, found {ctrl!r}")
-            ctrl = "state"
+            ctrl = default_ctrl
         R = _matrix(p, where + ".R", a["R"]) if "R" in a else None
-        lam = _number(p, a, "static_lambda", 2.0, AGENT["static_lambda"], where=where + ".",
+        lam = _number(p, a, AGENT["static_lambda"], where=where + ".",
                       low_text=f"thm:static-output needs lambda > 1, found {a.get('static_lambda')!r}")
         options = DesignOptions(controller=ctrl, k=_gain(p, where + ".k", a.get("k"), dk),
-                                l=_gain(p, where + ".l", a.get("l"), dl), R=R,
-                                static_lambda=float(lam or 2.0))
+                                l=_gain(p, where + ".l", a.get("l"), dl), R=R, static_lambda=float(lam))
         if "x0" in a:
             x0 = _vector(p, where + ".x0", a["x0"], plant.n)
         else:  # the paper gives no initial conditions: draw them reproducibly from the seed
@@ -459,8 +458,8 @@ def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> tuple[list[Agent
         xi0 = _vector(p, where + ".xi0", a.get("xi0", [0.0] * plant.n), plant.n)
         if x0 is None or xi0 is None:
             continue
-        leave_at = _number(p, a, "leave_at", None, AGENT["leave_at"], where=where + ".")
-        join_at = _number(p, a, "join_at", None, AGENT["join_at"], where=where + ".")
+        leave_at = _number(p, a, AGENT["leave_at"], where=where + ".")
+        join_at = _number(p, a, AGENT["join_at"], where=where + ".")
         specs.append(AgentSpec(id=aid, name=name, plant=plant, options=options, x0=x0, xi0=xi0,
                                leave_at=None if leave_at is None else float(leave_at),
                                join_at=None if join_at is None else float(join_at)))
@@ -525,9 +524,9 @@ def _preset(p: _Problems, key: str, raw: Mapping[str, Any], ids: Sequence[int], 
         p.add(key + ".preset", f"presets number agents 1..{n}; the agent ids are {list(ids)}")
         return None
     where, before = key + ".", len(p.items)
-    w = _number(p, raw, "weight", 1.0, GRAPH["weight"], where=where)
-    center = _number(p, raw, "center", 1, GRAPH["center"], where=where)
-    seed = _number(p, raw, "seed", 0, GRAPH["seed"], where=where)
+    w = _number(p, raw, GRAPH["weight"], where=where)
+    center = _number(p, raw, GRAPH["center"], where=where)
+    seed = _number(p, raw, GRAPH["seed"], where=where)
     if unused or len(p.items) > before:
         return None
     try:
@@ -626,7 +625,7 @@ def _topology(p: _Problems, raw: Mapping[str, Any], ids: Sequence[int], h: float
             if "dwell" not in topo:
                 p.add("topology.dwell", "is required (schedule \"periodic\")")
                 return None, ()
-            dwell = _number(p, topo, "dwell", None, TOPOLOGY["dwell"], where="topology.")
+            dwell = _number(p, topo, TOPOLOGY["dwell"], where="topology.")
             if dwell is None:
                 return None, ()
             schedule = periodic(modes, float(dwell), sequence=seq)
@@ -701,14 +700,14 @@ def scenario_from_dict(raw: Mapping[str, Any], *, source: str = "<scenario>") ->
     p.unknown("(top level)", raw, TOP)
     name = _string(p, raw, "name", Path(source).stem)
     description = _string(p, raw, "description", "")
-    h = _number(p, raw, "h", 0.01, TOP["h"])
-    t_final = _number(p, raw, "t_final", None, TOP["t_final"])
-    seed = _number(p, raw, "seed", 0, TOP["seed"])
-    every = _number(p, raw, "telemetry_every", 50, TOP["telemetry_every"])
-    allow_unbalanced = raw.get("allow_unbalanced", False)
+    h = _number(p, raw, TOP["h"])
+    t_final = _number(p, raw, TOP["t_final"])
+    seed = _number(p, raw, TOP["seed"])
+    every = _number(p, raw, TOP["telemetry_every"])
+    allow_unbalanced = raw.get("allow_unbalanced", TOP["allow_unbalanced"].default)
     if not isinstance(allow_unbalanced, bool):
         p.add("allow_unbalanced", f"expected true or false, found {allow_unbalanced!r}")
-        allow_unbalanced = False
+        allow_unbalanced = TOP["allow_unbalanced"].default
     n_steps = 0
     if h and t_final:
         ratio = t_final / h
@@ -736,10 +735,10 @@ def scenario_from_dict(raw: Mapping[str, Any], *, source: str = "<scenario>") ->
         by_id = dict(zip(sorted(ids), weights)) if weights and len(weights) == len(ids) else {}
         schedule, report = _topology(p, raw, sorted(ids), h, allow_unbalanced,
                                      {i: by_id.get(i, 1.0) for i in ids})
-    on_departure = raw.get("on_departure", "stop")
+    on_departure = raw.get("on_departure", TOP["on_departure"].default)
     if on_departure not in DEPARTURE_POLICIES:
         p.add("on_departure", f"expected one of {list(DEPARTURE_POLICIES)}, found {on_departure!r}")
-        on_departure = "stop"
+        on_departure = TOP["on_departure"].default
     _membership_problems(p, agents, schedule, on_departure, h, t_final)
     if p.items:
         raise ScenarioError(p.items, header=f"{source}: {len(p.items)} problem(s) in the scenario")

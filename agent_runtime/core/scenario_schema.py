@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from agent_runtime.core.control_law import CONTROLLERS
+from agent_runtime.core.design_options import DesignOptions
 
 MAX_ABS = 1e100
 MIN_POSITIVE = 1e-100
@@ -100,12 +101,24 @@ EDGE = {"type": "array", "minItems": 2, "maxItems": 3, "prefixItems": [AGENT_ID,
 
 @dataclass(frozen=True)
 class Key:
-    """One key of a table: its JSON Schema (type and bounds) and what it means."""
+    """One key of a table: its JSON Schema (type and bounds), what it means, and its default.
+
+    ``default`` is the value the loader takes when the key is absent, stated
+    here once: the loader reads it from here, and the description (the JSON
+    Schema's, the editors') names it.  None: no constant default (the key is
+    required, or ``doc`` says how its default is found).
+    """
 
     name: str
     schema: Mapping[str, Any]
     doc: str
     required: bool = False
+    default: Any = None
+
+    @property
+    def description(self) -> str:
+        """``doc``, with the default when there is one."""
+        return self.doc if self.default is None else f"{self.doc} (default {json.dumps(self.default)})."
 
 
 @dataclass(frozen=True)
@@ -131,17 +144,17 @@ class Table:
 TOP = Table("scenario", "the top level", "A scenario: agents, graphs and how they switch, step and horizon.", (
     Key("name", STRING, "Shown in reports and run ids; default: the file name without .toml."),
     Key("description", STRING, "Free text."),
-    Key("h", POSITIVE, "The fixed RK4 step (default 0.01); it must divide t_final, the dwell and every "
-        "switching time."),
+    Key("h", POSITIVE, "The fixed RK4 step; it must divide t_final, the dwell and every switching time",
+        default=0.01),
     Key("t_final", POSITIVE, "The horizon: t_final / h steps are taken.", required=True),
-    Key("seed", _integer(0, MAX_INT), "Draws the initial state of every agent without x0 (default 0)."),
+    Key("seed", _integer(0, MAX_INT), "Draws the initial state of every agent without x0", default=0),
     Key("controller", {"enum": list(CONTROLLERS)}, "The interface of every agent that names none: "
-        "ctr:state, ctr:output or thm:static-output (default \"state\")."),
-    Key("telemetry_every", _integer(1, MAX_INT), "Steps per telemetry message (default 50)."),
-    Key("allow_unbalanced", BOOLEAN, "Accept a fixed unbalanced strongly connected digraph (default false)."),
+        "ctr:state, ctr:output or thm:static-output", default=DesignOptions.controller),
+    Key("telemetry_every", _integer(1, MAX_INT), "Steps per telemetry message", default=50),
+    Key("allow_unbalanced", BOOLEAN, "Accept a fixed unbalanced strongly connected digraph", default=False),
     Key("on_departure", {"enum": list(DEPARTURE_POLICIES)}, "What a departed agent does to the run: \"stop\" "
-        "it (default) or \"continue\" among the survivors, who re-average (undirected graphs only; "
-        "docs/membership.md)."),
+        "it or \"continue\" among the survivors, who re-average (undirected graphs only; docs/membership.md)",
+        default="stop"),
     Key("weights", {"type": "array", "minItems": 1, "items": POSITIVE},
         "rem:weighted: one weight per agent, in increasing agent id."),
     Key("defaults", _ref("defaults"), "The gain tables of agents that give none."),
@@ -177,7 +190,7 @@ AGENT = Table("agent", "an [[agents]] table", "One agent: x' = A x + B u, y = C 
     Key("l", _ref("gain"), "The observer gain l; default: [defaults.l]."),
     Key("R", MATRIX, "m x m free gain of lem:ab:integrator; default: the R minimising ||P (B R - X)||."),
     Key("static_lambda", {"type": "number", "exclusiveMinimum": 1, "maximum": MAX_ABS},
-        "lambda_hat > 1 of thm:static-output (default 2)."),
+        "lambda_hat > 1 of thm:static-output", default=DesignOptions.static_lambda),
     Key("leave_at", POSITIVE, "on_departure = \"continue\": the agent leaves the run at this time (a "
         "multiple of h; at or after t_final: never)."),
     Key("join_at", POSITIVE, "on_departure = \"continue\": the agent joins the run at this time (a "
@@ -202,9 +215,9 @@ GRAPH = Table("graph", "a [topology.graphs.NAME] table", "One graph: exactly one
     Key("undirected", {"type": "array", "items": EDGE}, "Pairs [i, j] or [i, j, w]: the edges i -> j and "
         "j -> i, weight w (default 1)."),
     Key("preset", {"enum": list(PRESETS)}, "A ready-made graph on the agents 1..N."),
-    Key("weight", POSITIVE, "preset \"path\" only: the weight of every edge (default 1)."),
-    Key("center", AGENT_ID, "preset \"star\" only: the centre (default 1)."),
-    Key("seed", _integer(0, MAX_INT), "preset \"random_balanced\" only: the graph's own seed (default 0)."),
+    Key("weight", POSITIVE, "preset \"path\" only: the weight of every edge", default=1.0),
+    Key("center", AGENT_ID, "preset \"star\" only: the centre", default=1),
+    Key("seed", _integer(0, MAX_INT), "preset \"random_balanced\" only: the graph's own seed", default=0),
 ))
 
 TABLES = (TOP, DEFAULTS, GAIN, AGENT, TOPOLOGY, GRAPH)
@@ -244,7 +257,8 @@ def _object(table: Table) -> dict[str, Any]:
     out: dict[str, Any] = {
         "type": "object",
         "description": table.doc,
-        "properties": {k.name: {**k.schema, "description": k.doc} for k in table.keys},
+        "properties": {k.name: {**k.schema, "description": k.description,
+                                **({} if k.default is None else {"default": k.default})} for k in table.keys},
         "additionalProperties": False,
     }
     required = [k.name for k in table.keys if k.required]

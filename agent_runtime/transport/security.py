@@ -65,6 +65,7 @@ from ipaddress import ip_address
 from pathlib import Path
 
 from agent_runtime.contract.keys import PREFIX, check_run_id
+from agent_runtime.contract.zenoh_options import DEFAULT_PORT
 from agent_runtime.core.errors import ConsensusError, raise_if
 from agent_runtime.system.files import write_atomic
 
@@ -74,7 +75,6 @@ OUT_NEIGHBOURS = "out-neighbours"  # in the table: every agent that has the owne
 
 PUT, TOKEN, WATCH = "put", "token", "watch"
 MANIFEST_VERSION = 1
-DEFAULT_PORT = 7447
 
 
 class SecurityError(ConsensusError):
@@ -421,7 +421,7 @@ def create_bundle(directory: Path, run_id: str, in_neighbours: Mapping[int, Sequ
                   force: bool = False) -> SecureBundle:
     """A fresh CA and one certificate per role (CN = role); the router's has SANs for ``hosts``.
 
-    ``router_endpoints`` default to ``tls/<hosts[0]>:7447``: the router listens
+    ``router_endpoints`` default to ``tls/<hosts[0]>:DEFAULT_PORT``: the router listens
     there and every client connects there.  Refuses a non-empty ``directory``
     unless ``force`` (which replaces the bundle files in it).
     """

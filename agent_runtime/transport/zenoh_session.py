@@ -4,7 +4,7 @@ The configuration of a session is built in layers, like zenoh's own examples:
 
 1. the base: ``--zenoh-config FILE`` if given (a zenoh JSON5 file, read as
    zenoh reads it), otherwise this runtime's defaults: a client of
-   ``tcp/127.0.0.1:7447`` (a router listens there), multicast scouting off,
+   ``zenoh_options.DEFAULT_ROUTER`` (a router listens there), multicast scouting off,
    so a run on one machine never leaks onto the LAN;
 2. the role's own entries (the TLS certificates and, for the router, the
    access-control policy of a secure bundle: ``security.py``);
