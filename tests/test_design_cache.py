@@ -1,9 +1,9 @@
 """The design cache (design_cache.py): identical designs computed once, checked before use, at most K at once.
 
 The oracle for a shared design is the agent's own design computed in this
-process (``designs.design_one``): a design taken from the cache must equal it
-exactly, report included.  Races are real: several processes started
-together on one directory.
+process (``agent_designs.design_one``): a design taken from the cache must equal
+it exactly, report included.  A hit is decided by the key, never by a report's
+text.  Races are real: several processes started together on one directory.
 """
 from __future__ import annotations
 
@@ -13,13 +13,13 @@ import subprocess
 import sys
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import pytest
 
 from agent_runtime.agent import design_cache as dc
+from agent_runtime.contract.design_file import DesignFile
 from agent_runtime.contract.run_folder import RunFolder
-from agent_runtime.core.agent_designs import design_one
+from agent_runtime.core.agent_designs import design_one, design_one_body
 from agent_runtime.core.design_options import DesignOptions, GainSpec
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.plant import make_plant
@@ -111,10 +111,11 @@ def test_the_key_changes_with_the_design_code(monkeypatch):
 
 
 def computing(agent, calls: list):
+    """What an agent's design process returns: its closed loop and its report's body."""
     def compute():
         calls.append(agent.id)
-        dyn, report = design_one(agent)
-        return dyn.to_dict(), report
+        dyn, body = design_one_body(agent)
+        return dyn.to_dict(), body
     return compute
 
 
@@ -132,8 +133,10 @@ def test_an_agent_with_the_same_plant_gets_exactly_its_own_design_without_comput
 
 
 @pytest.mark.parametrize("damage", ["flip a byte of the body", "truncate", "not msgpack", "another plant",
-                                    "another key", "a report of someone else"])
+                                    "another key", "other options", "no report"])
 def test_a_damaged_or_foreign_cache_file_is_refused_and_recomputed(tmp_path, ring, caplog, damage):
+    import dataclasses
+
     spec = load_scenario(ring)
     a1, a2 = spec.agent(1), spec.agent(2)
     calls: list[int] = []
@@ -141,23 +144,25 @@ def test_a_damaged_or_foreign_cache_file_is_refused_and_recomputed(tmp_path, rin
     key = dc.design_key(a1.plant, a1.options)
     path = tmp_path / f"{key}.design"
     data = path.read_bytes()
-    outer = msgpack.unpackb(data)
-    body = msgpack.unpackb(outer["body"])
+    stored = DesignFile.from_bytes(data)
     other = plant("1", A=[[0.0, 1.0], [-2.0, 0.0]])
     if damage == "flip a byte of the body":
-        at = data.index(outer["body"]) + len(outer["body"]) // 2
+        at = len(data) // 2  # inside the body, which is most of the file
         data = data[:at] + bytes([data[at] ^ 0x01]) + data[at + 1:]
     elif damage == "truncate":
         data = data[: len(data) // 2]
     elif damage == "not msgpack":
         data = b"\xc1" * 40
     elif damage == "another plant":  # a well-formed file under this key, made for other matrices
-        data = dc._entry_bytes(key, other, a1.options, "agent 1", body["dynamics"], body["report"], None)
+        data = DesignFile.made(key, other, a1.options, "agent 1", dynamics=stored.dynamics,
+                               report_body=stored.report_body).to_bytes()
     elif damage == "another key":  # the file of another (plant, options), renamed
-        data = dc._entry_bytes(dc.design_key(other, a1.options), a1.plant, a1.options, "agent 1",
-                               body["dynamics"], body["report"], None)
-    else:  # claims to come from agent 3, but the report is agent 1's
-        data = dc._entry_bytes(key, a1.plant, a1.options, "agent 3", body["dynamics"], body["report"], None)
+        data = dataclasses.replace(stored, key=dc.design_key(other, a1.options)).to_bytes()
+    elif damage == "other options":
+        data = DesignFile.made(key, a1.plant, dataclasses.replace(a1.options, static_lambda=3.0), "agent 1",
+                               dynamics=stored.dynamics, report_body=stored.report_body).to_bytes()
+    else:  # a design without its report
+        data = dataclasses.replace(stored, report_body=None).to_bytes()
     path.write_bytes(data)
     with caplog.at_level("WARNING", logger="consensus.design_cache"):
         got = dc.cached_design(tmp_path, 2, a2.plant, a2.options, computing(a2, calls), timeout=30)
@@ -166,6 +171,31 @@ def test_a_damaged_or_foreign_cache_file_is_refused_and_recomputed(tmp_path, rin
     own_dyn, own_report = design_one(a2)
     assert got.dynamics == own_dyn.to_dict() and got.report == own_report
     assert dc.read_entry(path, key, a2.plant, a2.options)[1] is None  # rewritten whole and valid
+
+
+def test_a_hit_is_decided_by_the_key_and_the_exact_plant_and_options_never_by_a_report_s_text(tmp_path, ring):
+    """A valid file under the key, made for exactly this plant and these options, is used whatever its report
+    says and whoever made it: the agent titles the stored body with its own name."""
+    import dataclasses
+
+    spec = load_scenario(ring)
+    a1, a5 = spec.agent(1), spec.agent(5)
+    calls: list[int] = []
+    dc.cached_design(tmp_path, 1, a1.plant, a1.options, computing(a1, calls), timeout=30)
+    key = dc.design_key(a5.plant, a5.options)
+    assert key == dc.design_key(a1.plant, a1.options)  # the same matrices and options: one key
+    path = tmp_path / f"{key}.design"
+    stored = DesignFile.from_bytes(path.read_bytes())
+    strange = "  a body that names agent 99: state feedback (ctr:state), and no design at all"
+    dataclasses.replace(stored, origin="someone", report_body=strange).write(path)
+    got = dc.cached_design(tmp_path, 5, a5.plant, a5.options, computing(a5, calls), timeout=30)
+    assert calls == [1] and not got.computed and got.origin == "someone"
+    assert got.report == f"agent 5: state feedback (ctr:state)\n{strange}"
+    assert got.dynamics == {**stored.dynamics, "agent_id": 5}
+    # and the true body, stored under this key, gives agent 5 exactly its own report
+    dataclasses.replace(stored, origin="agent 1").write(path)
+    again = dc.cached_design(tmp_path, 5, a5.plant, a5.options, computing(a5, calls), timeout=30)
+    assert calls == [1] and again.report == design_one(a5)[1] and again.origin == "agent 1"
 
 
 def test_a_refused_design_is_kept_and_named_for_the_next_agent_with_the_same_plant(tmp_path):
@@ -199,7 +229,7 @@ RACER = """
 import json, sys, time
 from pathlib import Path
 from agent_runtime.agent.design_cache import cached_design
-from agent_runtime.core.agent_designs import design_one
+from agent_runtime.core.agent_designs import design_one_body
 from agent_runtime.core.scenario import load_scenario
 
 scenario, agent_id, cache, counter, go = sys.argv[1:]
@@ -209,8 +239,8 @@ def compute():
     with open(counter, "a") as f:
         f.write(agent_id + "\\n")
     time.sleep(0.3)  # the others arrive while this one computes
-    dyn, report = design_one(agent)
-    return dyn.to_dict(), report
+    dyn, body = design_one_body(agent)
+    return dyn.to_dict(), body
 
 while not Path(go).exists():
     time.sleep(0.002)

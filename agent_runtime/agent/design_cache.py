@@ -6,16 +6,19 @@ options their designs are the same numbers, so a run's agents share a
 directory (``RunOptions.design_cache``; the launcher gives ``<run>/designs``):
 
 * ``<key>.design``: the design of one (plant, options), written atomically by
-  the first agent that needed it; ``key`` is :func:`design_key`.
+  the first agent that needed it; ``key`` is :func:`design_key`; its format
+  is ``contract/design_file.py`` (the closed loop and the report's body,
+  which names no agent: each agent titles it with its own name).
 * ``<key>.lock``: held (``fcntl.flock``) while that design is computed, so an
   agent with the same key waits for it instead of computing it again.
 * ``slots/slot-<i>``: ``os.cpu_count()`` slot files; a design process runs
   only while its agent holds one (:func:`design_slot`), so 64 agents do not
   start 64 design processes on two cores.
 
-A file is used only after it is checked: its schema, the key it names, the
-SHA-256 of its body, and the plant and options it was made for, compared
-exactly with the agent's own.  Anything else is refused (logged) and the
+A hit is decided by the key alone, and a file is used only after it is
+checked: its schema, the SHA-256 of its body, the key it names, and the
+plant and options it was made for, compared exactly with the agent's own;
+never by the text of its report.  Anything else is refused (logged) and the
 design is computed again.  Locks are released by the kernel when a process
 dies, so a crashed agent never blocks the others.
 
@@ -28,7 +31,6 @@ a directory is meant for one run, which the launcher's ``<run>/designs`` is.
 """
 from __future__ import annotations
 
-import dataclasses
 import errno
 import fcntl
 import hashlib
@@ -44,18 +46,18 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from agent_runtime.core.design import relabel_report
+from agent_runtime.contract.design_file import CACHE_SCHEMA, DesignFile, DesignFileError, canonical, plant_form
+from agent_runtime.core.design import titled_report
 from agent_runtime.core.design_options import DesignOptions
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.plant import Plant
-from agent_runtime.system.files import write_atomic  # a reader sees the old file or the whole new one
 
 log = logging.getLogger("consensus.design_cache")
 
-CACHE_SCHEMA = 1
-#: The modules whose code decides a design's numbers or its report.
+#: The modules whose code decides a design's numbers, its report or its key.
 DESIGN_SOURCES = ("core/design.py", "core/control_law.py", "core/plant.py", "core/design_options.py",
-                  "core/agent_designs.py", "agent/design_process.py", "agent/design_cache.py")
+                  "core/agent_designs.py", "agent/design_process.py", "agent/design_cache.py",
+                  "contract/design_file.py")
 SLOT_DIR = "slots"
 POLL_FIRST, POLL_MAX = 0.002, 0.02  # s between tries of a held lock (doubling)
 
@@ -90,27 +92,6 @@ class CachedDesign:
 # ---------------------------------------------------------------------------------------------- the key
 
 
-def _canonical(value: Any, where: str) -> Any:
-    """A msgpack-able, exact and deterministic form of one option value (numbers as float64/complex128 bits)."""
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return [type(value).__name__] + [[f.name, _canonical(getattr(value, f.name), f"{where}.{f.name}")]
-                                         for f in dataclasses.fields(value)]
-    try:
-        arr = np.asarray(value)
-    except (TypeError, ValueError):
-        arr = None
-    if arr is None or arr.dtype.kind not in "biufc":
-        raise TypeError(f"design key: {where} = {value!r} ({type(value).__name__}) has no canonical form")
-    arr = np.ascontiguousarray(arr, dtype=np.complex128 if arr.dtype.kind == "c" else np.float64)
-    return [arr.dtype.str, list(arr.shape), arr.tobytes()]
-
-
-def _plant_form(plant: Plant) -> list[Any]:
-    return [_canonical(getattr(plant, name), f"plant.{name}") for name in ("A", "B", "C")]
-
-
 _code_digest: str | None = None
 
 
@@ -131,7 +112,7 @@ def design_key(plant: Plant, options: DesignOptions) -> str:
 
     The plant's name is not part of it: two agents with the same matrices share a key.
     """
-    material = [CACHE_SCHEMA, code_digest(), np.__version__, _plant_form(plant), _canonical(options, "options")]
+    material = [CACHE_SCHEMA, code_digest(), np.__version__, plant_form(plant), canonical(options, "options")]
     return hashlib.sha256(msgpack.packb(material)).hexdigest()
 
 
@@ -220,18 +201,8 @@ def design_slot(directory: str | os.PathLike, slots: int | None = None, *, timeo
 # ---------------------------------------------------------------------------------------------- entries
 
 
-def _entry_bytes(key: str, plant: Plant, options: DesignOptions, origin: str, dynamics: dict[str, Any] | None,
-                 report: str | None, error: str | None) -> bytes:
-    body = msgpack.packb({"plant": _plant_form(plant), "options": _canonical(options, "options"),
-                          "origin": origin, "dynamics": dynamics, "report": report, "error": error})
-    return msgpack.packb({"v": CACHE_SCHEMA, "typ": "design-cache", "key": key, "body": body,
-                          "sha256": hashlib.sha256(body).hexdigest()})
-
-
-def _same_dynamics_frame(dyn: Any, plant: Plant, options: DesignOptions) -> str | None:
+def _same_dynamics_frame(dyn: dict[str, Any], plant: Plant, options: DesignOptions) -> str | None:
     """Why the stored dynamics cannot be this plant's closed loop, or None."""
-    if not isinstance(dyn, dict):
-        return "its dynamics are not a map"
     try:
         C = np.asarray(dyn["C"], dtype=float)
         if (dyn["n"], dyn["m"], dyn["controller"]) != (plant.n, plant.m, options.controller):
@@ -244,55 +215,36 @@ def _same_dynamics_frame(dyn: Any, plant: Plant, options: DesignOptions) -> str 
     return None
 
 
-def read_entry(path: Path, key: str, plant: Plant, options: DesignOptions) -> tuple[dict[str, Any] | None, str | None]:
-    """The checked body of a cache file: ``(body, None)``, ``(None, None)`` if there is none, or ``(None, why)``."""
+def read_entry(path: Path, key: str, plant: Plant, options: DesignOptions) -> tuple[DesignFile | None, str | None]:
+    """The checked cache file: ``(file, None)``, ``(None, None)`` if there is none, or ``(None, why)``.
+
+    It is this (plant, options)'s design when it names this key and was made for exactly this
+    plant and these options; its report's text decides nothing.
+    """
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
+        entry = DesignFile.read(path)
+    except DesignFileError as err:
+        return None, str(err)
+    if entry is None:
         return None, None
-    except OSError as exc:
-        return None, f"unreadable ({exc})"
-    try:
-        outer = msgpack.unpackb(data)
-    except Exception as exc:  # msgpack raises several types for truncated or garbled data
-        return None, f"not a cache file ({type(exc).__name__})"
-    if not isinstance(outer, dict) or outer.get("typ") != "design-cache" or outer.get("v") != CACHE_SCHEMA:
-        return None, f"not a design cache file of schema {CACHE_SCHEMA}"
-    if outer.get("key") != key:
-        return None, f"it names key {str(outer.get('key'))[:16]}..., expected {key[:16]}..."
-    body_bytes = outer.get("body")
-    if not isinstance(body_bytes, bytes) or hashlib.sha256(body_bytes).hexdigest() != outer.get("sha256"):
-        return None, "its body does not match its SHA-256 (corrupted)"
-    try:
-        body = msgpack.unpackb(body_bytes)
-    except Exception as exc:
-        return None, f"its body is not readable ({type(exc).__name__})"
-    if not isinstance(body, dict):
-        return None, "its body is not a map"
-    if body.get("plant") != _plant_form(plant):
+    if entry.key != key:
+        return None, f"it names key {entry.key[:16]}..., expected {key[:16]}..."
+    if entry.plant != plant_form(plant):
         return None, "it was made for another plant"
-    if body.get("options") != _canonical(options, "options"):
+    if entry.options != canonical(options, "options"):
         return None, "it was made for other design options"
-    if not isinstance(body.get("origin"), str):
-        return None, "it names no origin"
-    if body.get("error") is not None:
-        return (body, None) if isinstance(body["error"], str) else (None, "its error is not a text")
-    why = _same_dynamics_frame(body.get("dynamics"), plant, options)
-    if why is None and not isinstance(body.get("report"), str):
-        why = "it has no report"
-    return (None, why) if why else (body, None)
+    if entry.error is None and (why := _same_dynamics_frame(entry.dynamics, plant, options)) is not None:
+        return None, why
+    return entry, None
 
 
-def _for_agent(key: str, body: dict[str, Any], agent_id: int, label: str, controller: str) -> CachedDesign | str:
-    """The stored design given to this agent (its id and its name), or why it cannot be; a stored refusal raises."""
-    origin = body["origin"]
-    if body.get("error") is not None:
-        raise DesignRefused(f"{label}: design failed: the same plant and design options as {origin}, whose design "
-                            f"failed:\n{body['error']}", body["error"])
-    report = relabel_report(body["report"], controller, origin, label)
-    if report is None:
-        return f"its report does not start with the header of {origin}"
-    return CachedDesign(key=key, dynamics={**body["dynamics"], "agent_id": agent_id}, report=report, origin=origin,
+def _for_agent(key: str, entry: DesignFile, agent_id: int, label: str, controller: str) -> CachedDesign:
+    """The stored design given to this agent (its id, its name on the report); a stored refusal raises."""
+    if entry.error is not None:
+        raise DesignRefused(f"{label}: design failed: the same plant and design options as {entry.origin}, whose "
+                            f"design failed:\n{entry.error}", entry.error)
+    return CachedDesign(key=key, dynamics={**entry.dynamics, "agent_id": agent_id},
+                        report=titled_report(label, controller, entry.report_body), origin=entry.origin,
                         computed=False)
 
 
@@ -301,9 +253,9 @@ def cached_design(directory: str | os.PathLike, agent_id: int, plant: Plant, opt
                   slots: int | None = None) -> CachedDesign:
     """This agent's design: from ``directory`` if an agent with the same plant and options made it, else computed.
 
-    ``compute()`` returns ``(LocalDynamics.to_dict(), report)`` for this agent
-    (it runs the design process) and is called at most once, holding the
-    key's lock and a design slot.  A ``DesignRefused`` it raises is stored
+    ``compute()`` returns ``(LocalDynamics.to_dict(), report body)`` for this
+    agent (it runs the design process; ``design.report_body``) and is called at
+    most once, holding the key's lock and a design slot.  A ``DesignRefused`` it raises is stored
     too (agents with the same key get the same answer) and re-raised.
     ``timeout`` bounds each wait (for the key's lock, for a slot).
     """
@@ -327,31 +279,24 @@ def _cached_design(folder: Path, agent_id: int, label: str, plant: Plant, option
     folder.mkdir(parents=True, exist_ok=True)
     key = design_key(plant, options)
     path = folder / f"{key}.design"
-
-    def use(body: dict[str, Any]) -> CachedDesign | None:
-        got = _for_agent(key, body, agent_id, label, options.controller)
-        if isinstance(got, str):
-            log.warning("%s: refused the cached design %s: %s; computing it again", label, path, got)
-            return None
-        return got
-
-    body, _ = read_entry(path, key, plant, options)  # without the lock: a file is replaced whole, never rewritten
-    if body is not None and (got := use(body)) is not None:
-        return got
+    entry, _ = read_entry(path, key, plant, options)  # without the lock: a file is replaced whole, never rewritten
+    if entry is not None:
+        return _for_agent(key, entry, agent_id, label, options.controller)
     deadline = time.monotonic() + timeout
     with _exclusive(folder / f"{key}.lock", deadline,
                     f"{label}: waited {timeout:g} s for another agent's design of the same plant"):
-        body, why = read_entry(path, key, plant, options)
-        if body is not None and (got := use(body)) is not None:
-            return got
+        entry, why = read_entry(path, key, plant, options)
+        if entry is not None:
+            return _for_agent(key, entry, agent_id, label, options.controller)
         if why is not None:
             log.warning("%s: refused the cached design %s: %s; computing it again", label, path, why)
         with design_slot(folder, slots, timeout=max(0.0, deadline - time.monotonic()), who=label):
             try:
-                dynamics, report = compute()
+                dynamics, body = compute()
             except DesignRefused as err:
-                write_atomic(path, _entry_bytes(key, plant, options, label, None, None, err.detail))
+                DesignFile.made(key, plant, options, label, error=err.detail).write(path)
                 raise
         stored = {k: v for k, v in dynamics.items() if k != "agent_id"}
-        write_atomic(path, _entry_bytes(key, plant, options, label, stored, report, None))
-    return CachedDesign(key=key, dynamics=dict(dynamics), report=report, origin=label, computed=True)
+        DesignFile.made(key, plant, options, label, dynamics=stored, report_body=body).write(path)
+    return CachedDesign(key=key, dynamics=dict(dynamics), report=titled_report(label, options.controller, body),
+                        origin=label, computed=True)

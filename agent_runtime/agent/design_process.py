@@ -6,7 +6,8 @@ for pole placement, cvxpy for the static certificate: ``design.py`` imports
 each only where it is used), which would make every stepping process 60-140
 MB larger.  So the agent runs this module as a child process
 (``run_options.design_argv``), reads the numbers back
-(``protocol.pack_design`` on stdout) and the child exits, taking those
+(``protocol.pack_design`` on stdout: the closed loop and the report's body,
+which the agent titles with its own name) and the child exits, taking those
 libraries with it.  With ``--design-cache`` the agent runs it only if no
 agent with the same plant and options did (``design_cache.py``).
 
@@ -34,15 +35,15 @@ def main(argv: list[str] | None = None) -> int:
     add_run_arguments(ap, SCENARIO_OPTIONS)
     args = ap.parse_args(argv)
     try:
-        from agent_runtime.core.agent_designs import design_one
+        from agent_runtime.core.agent_designs import design_one_body
         from agent_runtime.core.scenario import load_scenario
 
         spec = load_scenario(args.scenario, controller=args.controller, t_final=args.t_final)
-        dyn, report = design_one(spec.agent(args.id))
+        dyn, body = design_one_body(spec.agent(args.id))
     except ConsensusError as err:
         print(str(err), file=sys.stderr)
         return ExitCode.INVALID  # the agent keeps this answer about its plant (design_cache.DesignRefused)
-    sys.stdout.buffer.write(protocol.pack_design(dyn.to_dict(), report, spec.digest))
+    sys.stdout.buffer.write(protocol.pack_design(dyn.to_dict(), body, spec.digest))
     sys.stdout.buffer.flush()
     return ExitCode.OK
 

@@ -2,7 +2,8 @@
 
 The design needs scipy (and python-control, cvxpy for some laws), which the
 stepping process must not import: it runs ``design_process.py`` as a child and
-reads the numbers back (``protocol.unpack_design``).  With a design cache
+reads the numbers back (``protocol.unpack_design``: the closed loop and the
+report's body, which this agent titles with its own name).  With a design cache
 (``RunOptions.design_cache``; ``consensus run`` gives ``<run>/designs``) agents
 with the same plant and design options compute it once.
 """
@@ -16,6 +17,7 @@ from agent_runtime.contract import protocol
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.run_options import RunOptions, design_argv
 from agent_runtime.core.control_law import LocalDynamics
+from agent_runtime.core.design import titled_report
 from agent_runtime.core.errors import ConsensusError, WireError
 from agent_runtime.core.scenario import ScenarioSpec
 from agent_runtime.system.processes import die_with_parent
@@ -26,7 +28,7 @@ DESIGN_TIMEOUT = 300.0  # s for the design process of one agent
 
 
 def run_design_process(opts: RunOptions, agent_id: int, digest: str) -> tuple[dict, str]:
-    """Run the design in a child process, keep only its numbers: (``LocalDynamics.to_dict()``, report)."""
+    """Run the design in a child process, keep only its numbers: (``LocalDynamics.to_dict()``, report body)."""
     try:
         proc = subprocess.run(design_argv(opts, agent_id), capture_output=True, timeout=DESIGN_TIMEOUT,
                               preexec_fn=die_with_parent)
@@ -46,10 +48,10 @@ def run_design_process(opts: RunOptions, agent_id: int, digest: str) -> tuple[di
 
 def own_design(opts: RunOptions, agent_id: int, spec: ScenarioSpec) -> tuple[LocalDynamics, str]:
     """This agent's closed loop and design report."""
-    if opts.design_cache is None:
-        dynamics, report = run_design_process(opts, agent_id, spec.digest)
-        return LocalDynamics.from_dict(dynamics), report
     agent = spec.agent(agent_id)
+    if opts.design_cache is None:
+        dynamics, body = run_design_process(opts, agent_id, spec.digest)
+        return LocalDynamics.from_dict(dynamics), titled_report(agent.plant.label, agent.controller, body)
     got = cached_design(opts.design_cache, agent.id, agent.plant, agent.options,
                         lambda: run_design_process(opts, agent_id, spec.digest), timeout=DESIGN_TIMEOUT)
     if got.computed:

@@ -552,14 +552,15 @@ def decode_event(payload: bytes, env: Envelope, *, key_sender: int) -> Event:
 # ---------------------------------------------------------------------------- the design of one agent
 
 
-def pack_design(dynamics: Mapping[str, Any], report: str, digest: str) -> bytes:
-    """Design worker -> agent (stdout of the child process)."""
-    return msgpack.packb({"v": SCHEMA_VERSION, "typ": "design", "dynamics": dict(dynamics), "report": report,
-                          "dig": digest})
+def pack_design(dynamics: Mapping[str, Any], report_body: str, digest: str) -> bytes:
+    """Design process -> agent (stdout of the child process): the closed loop and the report's body
+    (``design.report_body``: the agent titles it with its own name)."""
+    return msgpack.packb({"v": SCHEMA_VERSION, "typ": "design", "dynamics": dict(dynamics),
+                          "report_body": report_body, "dig": digest})
 
 
 def unpack_design(payload: bytes, digest: str) -> tuple[dict[str, Any], str]:
-    """The worker's (dynamics dict, report); refuses another schema or another scenario's design."""
+    """The design process's (dynamics dict, report body); refuses another schema or another scenario's design."""
     msg = _unpack(payload, 64 * 1024 * 1024)
     if msg.get("v") != SCHEMA_VERSION or msg.get("typ") != "design":
         raise _fail(Reject.SCHEMA, f"design payload {brief(msg.get('v'))}/{brief(msg.get('typ'))}, "
@@ -568,7 +569,7 @@ def unpack_design(payload: bytes, digest: str) -> tuple[dict[str, Any], str]:
         raise _fail(Reject.DIGEST, f"design of scenario {brief(msg.get('dig'))}, expected {digest!r}")
     if type(msg.get("dynamics")) is not dict:
         raise _fail(Reject.FIELD, "field 'dynamics' must be a map")
-    return msg["dynamics"], _str(msg, "report")
+    return msg["dynamics"], _str(msg, "report_body")
 
 
 # ---------------------------------------------------------------------------- result files (JSON)

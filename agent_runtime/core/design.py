@@ -77,8 +77,9 @@ __all__ = [
     "design_agent",
     "design_report",
     "lqr_gain",
+    "report_body",
     "report_header",
-    "relabel_report",
+    "titled_report",
 ]
 
 METHODS = ("lqr", "place", "given")
@@ -666,21 +667,23 @@ def report_header(label: str, controller: str) -> str:
     return f"{label}: {_TITLES.get(controller, controller)}"
 
 
-def relabel_report(report: str, controller: str, old_label: str, new_label: str) -> str | None:
-    """The report of another agent with the same plant and design, for ``new_label``.
+def titled_report(label: str, controller: str, body: str) -> str:
+    """A design report for agent ``label``: its header, then ``body`` (:func:`report_body`).
 
-    Everything but the header is computed from the matrices alone (a successful
-    design has no failed check to name the agent).  None if ``report`` does not
-    start with the header of ``old_label``.
+    The body is computed from the matrices alone (a successful design has no
+    failed check to name the agent), so agents with the same plant and design
+    options share it, each under its own header (``agent/design_cache.py``).
     """
-    head = report_header(old_label, controller)
-    if report != head and not report.startswith(head + "\n"):
-        return None
-    return report_header(new_label, controller) + report[len(head):]
+    return report_header(label, controller) + "\n" + body
 
 
 def design_report(plant: Plant, design: Design) -> str:
     """A readable multi-line report of one agent's checks and design."""
+    return titled_report(plant.label, design.controller, report_body(plant, design))
+
+
+def report_body(plant: Plant, design: Design) -> str:
+    """The report's lines after its header: the checks and the design, which name no agent."""
     A, B, C = plant.A, plant.B, plant.C
     zeros = transfer_zeros(plant)
     problems = check_assumptions(plant)
@@ -689,7 +692,6 @@ def design_report(plant: Plant, design: Design) -> str:
     res = max(float(np.linalg.norm(A @ design.X + B @ design.U)),
               float(np.linalg.norm(C @ design.X - np.eye(plant.m))))
     lines = [
-        report_header(plant.label, design.controller),
         f"  plant: n = {plant.n}, m = {plant.m}",
         "  checks: " + ("minimal (controllable and observable), no transmission zero at s = 0"
                         if not problems else "FAILED: " + "; ".join(problems)),
