@@ -309,8 +309,10 @@ def run_runtime(path: Path, run_id: str, n: int, n_steps: int, telemetry: bool, 
     row = {"run_id": run_id, "telemetry": telemetry, "agent_mode": mode,
            "effective_mode": effective_mode(n, mode),
            "loadavg_before": os.getloadavg()[0], "argv": argv, "timeout_s": timeout}
+    from agent_runtime.contract.run_folder import RunFolder
+
     error = None
-    folder = runs_dir / run_id
+    folder = RunFolder(runs_dir, run_id)
     pids: dict[int, int] = {}
     cpu = common.CpuWindows()
     seen_stepping: dict[int, float] = {}
@@ -322,7 +324,7 @@ def run_runtime(path: Path, run_id: str, n: int, n_steps: int, telemetry: bool, 
             if len(pids) < n:
                 _agent_pids(proc.pid, pids)
             for i, pid in pids.items():
-                if i not in seen_stepping and _stepping(folder / f"agent-{i}.json"):
+                if i not in seen_stepping and _stepping(folder.agent_result(i)):
                     seen_stepping[i] = time.monotonic()
                 cpu.sample(i, pid, i in seen_stepping)
             cpu.sample("launcher", proc.pid, bool(seen_stepping))
@@ -343,7 +345,7 @@ def run_runtime(path: Path, run_id: str, n: int, n_steps: int, telemetry: bool, 
     results = []
     for i in range(1, n + 1):
         try:
-            results.append(json.loads((folder / f"agent-{i}.json").read_text()))
+            results.append(json.loads(folder.agent_result(i).read_text()))
         except (OSError, ValueError):
             results.append(None)
     done = [r for r in results if r and r.get("status") == "done" and r.get("steps_per_second")]
@@ -397,13 +399,13 @@ def run_runtime(path: Path, run_id: str, n: int, n_steps: int, telemetry: bool, 
     })
     if telemetry:
         try:
-            mon = json.loads((folder / "monitor.json").read_text())
+            mon = json.loads(folder.monitor_summary.read_text())
             row["recording_complete"] = bool(mon.get("complete"))
         except (OSError, ValueError):
             row["recording_complete"] = None
-    shutil.rmtree(folder, ignore_errors=True)
+    shutil.rmtree(folder.path, ignore_errors=True)
     try:
-        (runs_dir / f"{run_id}.rrd").unlink()
+        folder.recording.unlink()
     except OSError:
         pass
     return row

@@ -40,6 +40,7 @@ NAME = "soak"
 ROOT = common.BENCH_DIR.parent
 sys.path.insert(0, str(ROOT))
 from agent_runtime.contract.protocol import AgentResult, AgentStatus  # noqa: E402
+from agent_runtime.contract.run_folder import RunFolder  # noqa: E402
 from agent_runtime.core.errors import ConsensusError  # noqa: E402
 from agent_runtime.core.scenario import load_scenario  # noqa: E402
 
@@ -104,7 +105,8 @@ def run_once(k: int, tag: str, scenario: Path, n: int, n_steps: int, telemetry: 
     rec: dict = {"index": k, "run_id": run_id, "scenario": name, "n": n, "n_steps": n_steps,
                  "telemetry": telemetry, "secure": not insecure, "loadavg_before": list(os.getloadavg()),
                  "timeout_s": timeout}
-    folder = runs_dir / run_id
+    run = RunFolder(runs_dir, run_id)
+    folder = run.path
     t_begin = time.monotonic()
     with common.WorkerPool() as pool:
         proc = pool.spawn(argv, name=f"consensus run {run_id}", cwd=str(ROOT))
@@ -123,7 +125,7 @@ def run_once(k: int, tag: str, scenario: Path, n: int, n_steps: int, telemetry: 
     rec["timed_out"] = timed_out
     rec["leftovers"] = leftovers([run_id, str(soak_dir)])
 
-    results = {i: _read(folder / f"agent-{i}.json") for i in range(1, n + 1)}
+    results = {i: _read(run.agent_result(i)) for i in range(1, n + 1)}
     good = [r for r in results.values() if isinstance(r, AgentResult)]
     done = [r for r in good if r.status == AgentStatus.DONE]
     sps = [r.steps_per_second for r in done if r.steps_per_second]
@@ -156,7 +158,7 @@ def run_once(k: int, tag: str, scenario: Path, n: int, n_steps: int, telemetry: 
             for i, r in results.items() if not (isinstance(r, AgentResult) and r.status == AgentStatus.DONE)][:12]
     if rec["ok"] and not keep:
         shutil.rmtree(folder, ignore_errors=True)
-        (runs_dir / f"{run_id}.rrd").unlink(missing_ok=True)
+        run.recording.unlink(missing_ok=True)
     else:
         rec["kept"] = str(folder)
     rec["cycle_s"] = time.monotonic() - t_begin  # the run plus the soak's own work around it
