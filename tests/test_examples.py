@@ -52,3 +52,10 @@ def test_run_report_reads_the_run_back(tmp_path):
     assert report.monitor is not None and report.monitor.complete
     np.testing.assert_array_equal(report.final_outputs(), api.simulate(spec).y[-1])
     assert "(identical)" in report.summary
+    # the verdict behind the summary, typed: the same text, every check passed, the reference bit for bit
+    from agent_runtime.launch.verdict import CheckKind
+
+    v = report.verdict
+    assert v is not None and v.ok and v.exit_code == report.exit_code and report.summary == v.render() + "\n"
+    assert [c.figures["deviation"] for c in v.checks if c.kind is CheckKind.REFERENCE] == [0.0]
+    assert report.folder == report.recording.parent / report.run_id

@@ -110,6 +110,19 @@ def test_a_disappearance_counts_only_for_a_token_seen_appearing():
     assert p.update(tok(keys.TokenKind.MONITOR, 0, "d"), False) is Change.MONITOR_LOST
 
 
+def test_a_done_token_that_vanished_still_says_the_agent_finished():
+    """The monitor asks ``finished`` when an agent's alive token goes: a done agent's end is no departure."""
+    p = Presence([1, 2], "d")
+    for kind in (keys.TokenKind.ALIVE, keys.TokenKind.READY, keys.TokenKind.DONE):
+        p.update(tok(kind, 1, "d" if kind == keys.TokenKind.ALIVE else None), True)
+    assert p.ready == {1} and p.done == {1} and p.finished == {1}
+    p.update(tok(keys.TokenKind.DONE, 1), False)
+    assert p.update(tok(keys.TokenKind.ALIVE, 1, "d"), False) is Change.GONE
+    assert p.done == set() and p.finished == {1} and p.alive == set() and p.gone == {1}
+    p.update(tok(keys.TokenKind.DONE, 2), False)  # a done token never seen appearing: nothing
+    assert p.finished == {1}
+
+
 # --------------------------------------------------------------------------- the monitor's ledger
 
 

@@ -75,10 +75,6 @@ class Presence:
             held.discard(tok.agent)
         return None
 
-    def seen(self, j: int) -> bool:
-        """Whether j's alive token (of this digest) ever appeared."""
-        return j in self.alive or j in self.gone
-
     def back(self, j: int) -> None:
         """A liveliness query found j alive after all (a forged or flapping token must not kill it)."""
         self.alive.add(j)

@@ -308,7 +308,7 @@ def judge(spec: ScenarioSpec, folder: RunFolder, record: RunRecord, *, wall: flo
         checks += component_checks(spec, comps, {i: r.final_y for i, r in finished.items()},
                                    {i: r.final_z for i, r in finished.items()})
     elif len(finished) == len(spec.agents):
-        worst = max((c.figures["error"] for c in checks if c.kind is CheckKind.AGENT), default=0.0)
+        worst = max((c.figures.get("error", 0.0) for c in checks if c.kind is CheckKind.AGENT), default=0.0)
         checks.append(_invariant_check(spec, finished, worst))
     if record.monitor is not None:
         checks += _recording_checks(folder, record.monitor, recording or "(viewer only)", live_viewer)
