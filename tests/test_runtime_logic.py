@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.agent.slots import Offer, StageSlots
 from agent_runtime.contract import keys, protocol
+from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.contract.protocol import Reject, StageMessage, TelemetryBatch
 from agent_runtime.contract.run_options import (AGENT_OPTIONS, MONITOR_OPTIONS, RunOptions, add_run_arguments,
                                                 agent_argv, from_args, monitor_argv)

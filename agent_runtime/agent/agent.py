@@ -11,7 +11,8 @@ every in-neighbour of the union graph.  The parts:
                    the watchdog that bounds every wait
 ``receive``        decode and check what arrives, put it in its slot, count refusals
 ``slots``          stage values by (sender, step, stage), each taken once
-``presence``       what the liveliness tokens say
+``presence``       what the liveliness tokens say (``contract/presence.py``, which the
+                   monitor and the launcher use too)
 ``barrier``        the start barrier
 ``departure``      waiting for a value, and the policy for a neighbour that cannot
                    deliver it: stop, or continue without it
@@ -42,13 +43,13 @@ from agent_runtime.agent.ending import finish_done, finish_leave
 from agent_runtime.agent.exchange import ZenohExchange
 from agent_runtime.agent.joining import Membership
 from agent_runtime.agent.link import Link
-from agent_runtime.contract.presence import Presence
 from agent_runtime.agent.receive import Receiver, Rejections
 from agent_runtime.agent.slots import StageSlots
 from agent_runtime.agent.state import Phase, Position
 from agent_runtime.agent.telemetry import Events, TelemetryBuffer
 from agent_runtime.contract import protocol
 from agent_runtime.contract.exit_codes import ExitCode
+from agent_runtime.contract.presence import Presence
 from agent_runtime.contract.protocol import AgentResult, AgentStatus, EventKind, FaultKind
 from agent_runtime.contract.run_options import RunOptions
 from agent_runtime.core.control_law import LocalDynamics

@@ -20,11 +20,11 @@ import time
 from collections import Counter
 from typing import TYPE_CHECKING, Protocol
 
-from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.agent.slots import Offer, StageSlots
 from agent_runtime.agent.state import Position
 from agent_runtime.agent.telemetry import Events
 from agent_runtime.contract import keys, protocol
+from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.contract.protocol import AbortMessage, EventKind, FaultKind, MemberMessage, Reject, StageMessage
 from agent_runtime.core.errors import AgentFault, WireError
 from agent_runtime.transport.inbox import Empty, Inbox, InboxKind

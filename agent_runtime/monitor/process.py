@@ -31,7 +31,7 @@ import numpy as np
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.contract.protocol import (Event, EventKind, FaultKind, MonitorStatus, MonitorSummary, Reject,
-                                            TelemetryBatch)
+                                             TelemetryBatch)
 from agent_runtime.contract.run_options import RunOptions
 from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.errors import AgentFault, ConsensusError, WireError
