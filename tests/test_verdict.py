@@ -138,6 +138,11 @@ def test_the_recording_check_fails_when_incomplete_when_it_refused_and_without_a
                         (K.RECORDING, "recording v.rrd"))
     assert "recording v.rrd is incomplete: rows per agent {'2': 20} of 51" in text
     assert "the monitor rejected 2 messages (2 run id)" in text and "recording v.rrd: INCOMPLETE" in text
+    stopped = MonitorSummary(run="v", complete=False, expected_rows=51, status=MonitorStatus.FAILED,
+                             error="monitor: start barrier timed out after 60 s: no telemetry hello from agents [3]")
+    text = assert_fails(verdict_of(write_run(tmp_path / "c", paper, monitor=stopped), paper),
+                        (K.RECORDING, "recording v.rrd"))
+    assert "the monitor stopped: monitor: start barrier timed out after 60 s" in text
     folder = write_run(tmp_path / "b", paper, monitor=None)
     text = assert_fails(verdict_of(folder, paper), (K.RECORDING, "recording v.rrd"))
     assert f"the monitor left no summary ({folder.monitor_summary}: no monitor summary" in text

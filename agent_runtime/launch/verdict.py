@@ -6,7 +6,8 @@ The checks, in the order the summary shows them:
 * ``MESSAGES``   each agent that finished refused nothing and saw no conflict;
 * ``COMPONENT``  open membership: each final component reached its own average, its sum kept;
 * ``INVARIANT``  otherwise: the invariant sum q_i z_i kept within what round-off explains;
-* ``RECORDING``  the monitor's recording holds every step exactly once, and it refused nothing;
+* ``RECORDING``  the monitor's recording holds every step exactly once, it refused nothing, and
+                 nothing stopped it (its summary's ``status`` and ``error``);
 * ``VIEWER``     the live viewers took the whole run;
 * ``REFERENCE``  the final states equal the in-process reference (the same kernel, replaying the
                  run's membership with open membership).
@@ -27,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from agent_runtime.contract.exit_codes import ExitCode
-from agent_runtime.contract.protocol import AgentResult, AgentStatus, MonitorSummary
+from agent_runtime.contract.protocol import AgentResult, AgentStatus, MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core import invariant
 from agent_runtime.core.errors import ConsensusError
@@ -247,6 +248,8 @@ def _recording_checks(folder: RunFolder, mon: MonitorSummary | str, where: str, 
                       shown=(f"{name}: the monitor left no summary: the recording may be missing or incomplete",),
                       failures=(f"{name}: the monitor left no summary ({mon}); see {folder.monitor_log}",))]
     failures = []
+    if mon.status is MonitorStatus.FAILED:  # what stopped it, in its own words (its summary, never its log)
+        failures.append(f"the monitor stopped: {mon.error or 'it gave no reason'} (see {folder.monitor_log})")
     if not mon.complete:
         short = {i: n for i, n in mon.rows.items() if n != mon.expected_rows}
         failures.append(f"{name} is incomplete: rows per agent {short or mon.rows} of {mon.expected_rows}"
