@@ -1,10 +1,17 @@
-"""Everything that crosses a process boundary, stated once.
+"""The messages and result files of a run, stated once.
 
-Between the processes of a run travel: stage messages and aborts (key
-``z/<i>``), telemetry batches (``telemetry/<i>``), events (``event/<i>``),
-the design of one agent (design worker -> agent, msgpack on stdout), and the
-result files the launcher reads (``AgentResult``, ``MonitorSummary``, JSON).
-Key expressions are built in ``keys.py``; this module holds the payloads.
+Between the processes of a run travel, on agent i's key ``z/<i>`` (a fixed
+binary layout, below): stage values (``StageMessage``), the barrier hello (a
+stage message of step ``HELLO_STEP``), aborts (``AbortMessage``), and with
+open membership the five ``MemberKind`` messages drop, join, offer, answer
+and wait (``MemberMessage``); on ``telemetry/<i>`` telemetry batches
+(``TelemetryBatch``) and on ``event/<i>`` typed events (``Event``), both
+msgpack maps; the design of one agent (design process -> agent, msgpack on
+stdout: ``pack_design``); and the result files the launcher reads
+(``AgentResult``, ``MonitorSummary``, JSON).  Key expressions are built in
+``keys.py``, the run folder's file names and its small files (the ready
+file, ``agents.json``) are in ``run_folder.py``, the design-cache files in
+``design_file.py``; this module holds the payloads.
 
 Every message carries the same header: the schema version, the run, the
 scenario digest, the sender id, the sender's *incarnation* (a random number
@@ -59,6 +66,7 @@ from typing import Any
 import msgpack
 
 from agent_runtime.core.errors import ConsensusError, WireError
+from agent_runtime.system.files import write_json_atomic
 
 SCHEMA_VERSION = 2
 HELLO_STEP = -1  # barrier messages: "I am here and can reach you"
@@ -154,6 +162,15 @@ class EventKind(enum.StrEnum):
     LEFT = "left"  # membership: an agent left the run
     JOINED = "joined"  # membership: an agent joined the run
     RECORDING = "recording"  # the monitor's verdict on its recording
+
+
+class MonitorStatus(enum.StrEnum):
+    """Where the monitor is, as its summary file says."""
+
+    RUNNING = "running"
+    COMPLETE = "complete"  # every step of every agent recorded exactly once, no conflict
+    INCOMPLETE = "incomplete"  # it ended with rows missing or conflicting (``rows``, ``conflicts`` say which)
+    FAILED = "failed"  # an error stopped it (``error`` says what: a viewer that cannot attach, a barrier timeout)
 
 
 class AgentStatus(enum.StrEnum):
@@ -535,14 +552,15 @@ def decode_event(payload: bytes, env: Envelope, *, key_sender: int) -> Event:
 # ---------------------------------------------------------------------------- the design of one agent
 
 
-def pack_design(dynamics: Mapping[str, Any], report: str, digest: str) -> bytes:
-    """Design worker -> agent (stdout of the child process)."""
-    return msgpack.packb({"v": SCHEMA_VERSION, "typ": "design", "dynamics": dict(dynamics), "report": report,
-                          "dig": digest})
+def pack_design(dynamics: Mapping[str, Any], report_body: str, digest: str) -> bytes:
+    """Design process -> agent (stdout of the child process): the closed loop and the report's body
+    (``design.report_body``: the agent titles it with its own name)."""
+    return msgpack.packb({"v": SCHEMA_VERSION, "typ": "design", "dynamics": dict(dynamics),
+                          "report_body": report_body, "dig": digest})
 
 
 def unpack_design(payload: bytes, digest: str) -> tuple[dict[str, Any], str]:
-    """The worker's (dynamics dict, report); refuses another schema or another scenario's design."""
+    """The design process's (dynamics dict, report body); refuses another schema or another scenario's design."""
     msg = _unpack(payload, 64 * 1024 * 1024)
     if msg.get("v") != SCHEMA_VERSION or msg.get("typ") != "design":
         raise _fail(Reject.SCHEMA, f"design payload {brief(msg.get('v'))}/{brief(msg.get('typ'))}, "
@@ -551,21 +569,14 @@ def unpack_design(payload: bytes, digest: str) -> tuple[dict[str, Any], str]:
         raise _fail(Reject.DIGEST, f"design of scenario {brief(msg.get('dig'))}, expected {digest!r}")
     if type(msg.get("dynamics")) is not dict:
         raise _fail(Reject.FIELD, "field 'dynamics' must be a map")
-    return msg["dynamics"], _str(msg, "report")
+    return msg["dynamics"], _str(msg, "report_body")
 
 
 # ---------------------------------------------------------------------------- result files (JSON)
 
 
-def _write_json(path: str | Path, payload: dict[str, Any]) -> None:
-    """Atomically: a reader never sees half a file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
-    os.replace(tmp, path)
-
-
-def _read_json(path: str | Path, what: str) -> dict[str, Any]:
+def read_json_file(path: str | Path, what: str) -> dict[str, Any]:
+    """A result file's JSON map, of this schema version; one ``ConsensusError`` naming the file otherwise."""
     try:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
@@ -617,11 +628,11 @@ class AgentResult:
 
     def write(self, path: str | Path | None) -> None:
         if path:
-            _write_json(path, {"v": SCHEMA_VERSION, **asdict(self)})
+            write_json_atomic(path, {"v": SCHEMA_VERSION, **asdict(self)})
 
     @classmethod
     def read(cls, path: str | Path) -> "AgentResult":
-        data = _read_json(path, "agent result")
+        data = read_json_file(path, "agent result")
         data.pop("v")
         res = _from_dict(cls, data, path, "agent result")
         try:
@@ -647,16 +658,30 @@ class MonitorSummary:
     rejected: dict[str, int] = field(default_factory=dict)  # Reject value -> count
     conflicts: list[str] = field(default_factory=list)
     viewer_error: str | None = None  # a live viewer sink that failed
-    status: str = "running"
+    status: MonitorStatus = MonitorStatus.RUNNING
+    error: str | None = None  # what stopped the monitor (status FAILED), in its own words
     membership: list[str] = field(default_factory=list)  # open membership: who left and joined, when
     components: list[dict] = field(default_factory=list)  # at the end: members, target, largest |e|
 
     def write(self, path: str | Path | None) -> None:
         if path:
-            _write_json(path, {"v": SCHEMA_VERSION, **asdict(self)})
+            write_json_atomic(path, {"v": SCHEMA_VERSION, **asdict(self)})
 
     @classmethod
     def read(cls, path: str | Path) -> "MonitorSummary":
-        data = _read_json(path, "monitor summary")
+        data = read_json_file(path, "monitor summary")
         data.pop("v")
-        return _from_dict(cls, data, path, "monitor summary")
+        summary = _from_dict(cls, data, path, "monitor summary")
+        problems = []
+        try:
+            summary.status = MonitorStatus(summary.status)
+        except ValueError:
+            problems.append(f"status {brief(summary.status)} is not one of {[str(s) for s in MonitorStatus]}")
+        for name in ("error", "viewer_error"):
+            if getattr(summary, name) is not None and not isinstance(getattr(summary, name), str):
+                problems.append(f"field {name!r} must be a text or null, found {brief(getattr(summary, name))}")
+        if not isinstance(summary.complete, bool):
+            problems.append(f"field 'complete' must be true or false, found {brief(summary.complete)}")
+        if problems:
+            raise ConsensusError(problems, header=f"{path}: malformed monitor summary")
+        return summary
