@@ -617,3 +617,82 @@ def test_clients_refuse_a_router_they_cannot_verify(bundle, tmp_path):
         zenoh.open(config(bundle.config_entries("agent-1", connect=[ep1]))).close()  # control
     finally:
         r.close()
+
+
+# --------------------------------------------------------------------------- every valid run id
+
+
+LONG_IDS = ["x" * 51, "a" * 63, "r-" * 31 + "ab", "_" + "9" * 63]  # 51 to 64 characters, all valid
+
+
+@pytest.mark.parametrize("run_id", LONG_IDS)
+def test_every_valid_run_id_yields_valid_certificates(tmp_path, run_id):
+    """The run id goes whole into each certificate's OU; the CN stays the role; the bundle opens again."""
+    from cryptography import x509
+
+    from agent_runtime.contract.keys import MAX_RUN_ID, check_run_id
+
+    assert check_run_id(run_id) == run_id and 51 <= len(run_id) <= MAX_RUN_ID
+    b = create_bundle(tmp_path / "b", run_id, IN)
+    loaded = load_bundle(b.directory)
+    assert loaded.run_id == run_id
+    ca = x509.load_pem_x509_certificate(b.ca.read_bytes())
+    for role in b.roles:
+        cert = x509.load_pem_x509_certificate(b.cert(role).read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert [a.value for a in cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)] == [role]
+        assert sec.run_id_of_certificate(cert) == run_id
+
+
+def test_a_certificate_of_another_run_is_named(bundle, tmp_path):
+    """Same CA, other run id in the manifest: load_bundle says which run the certificates were made for."""
+    d = tmp_path / "relabelled"
+    d.mkdir(mode=0o700)
+    for p in bundle.directory.iterdir():
+        (d / p.name).write_bytes(p.read_bytes())
+        os.chmod(d / p.name, stat.S_IMODE(p.stat().st_mode))
+    manifest = json.loads((d / "manifest.json").read_text())
+    (d / "manifest.json").write_text(json.dumps(manifest | {"run_id": "another-run"}))
+    with pytest.raises(SecurityError) as e:
+        load_bundle(d)
+    assert f"agent-1: {d / 'agent-1.pem'} was issued for run {RUN!r}, the manifest says 'another-run'" in str(e.value)
+
+
+def test_secure_init_takes_a_64_character_run_id(tmp_path):
+    scen = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+    run_id = "s" * 64
+    proc = subprocess.run([sys.executable, "-m", "agent_runtime.cli", "secure", "init", str(scen),
+                           str(tmp_path / "b"), "--run-id", run_id], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert load_bundle(tmp_path / "b").run_id == run_id
+
+
+def _paper_named(path: Path, name: str) -> Path:
+    text = (Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml").read_text()
+    assert '\nname = "paper"\n' in text
+    path.write_text(text.replace('\nname = "paper"\n', f'\nname = "{name}"\n'))
+    return path
+
+
+@pytest.mark.processes
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("how", ["a 64-character --run-id", "a 40-character scenario name, the default id"])
+def test_a_secure_run_with_a_long_run_id_completes(tmp_path, how):
+    """Real processes over mutual TLS: the certificates of a long run id work on the wire, not only on disk."""
+    name = "a-scenario-name-of-forty-characters-abc"
+    assert len(name) >= 38
+    scen = _paper_named(tmp_path / "long.toml", name)
+    runs = tmp_path / "runs"
+    args = ["run", str(scen), "--t-final", "0.5", "--runs-dir", str(runs)]
+    if how.startswith("a 64"):
+        args += ["--run-id", "L" * 64]
+    proc = subprocess.run([sys.executable, "-m", "agent_runtime.cli", *args], capture_output=True, text=True,
+                          timeout=200, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr and "mutual TLS + access control" in proc.stderr
+    (folder,) = [p for p in runs.iterdir() if p.is_dir()]
+    run_id = folder.name
+    assert (runs / f"{run_id}.rrd").is_file()
+    assert run_id == "L" * 64 if how.startswith("a 64") else (run_id.startswith(name) and len(run_id) > 51)
+    assert load_bundle(folder / "secure").run_id == run_id
+    assert "(identical)" in proc.stdout and "recording" in proc.stdout and "complete" in proc.stdout

@@ -64,7 +64,7 @@ from dataclasses import dataclass, field
 from ipaddress import ip_address
 from pathlib import Path
 
-from agent_runtime.contract.keys import PREFIX, check_run_id
+from agent_runtime.contract.keys import MAX_RUN_ID, PREFIX, check_run_id
 from agent_runtime.core.errors import ConsensusError, raise_if
 
 ROUTER, MONITOR, LAUNCHER = "router", "monitor", "launcher"
@@ -367,15 +367,42 @@ def _san(hosts: Sequence[str]):
     return x509.SubjectAlternativeName(names)
 
 
+CA_COMMON_NAME = "consensus CA"
+ORGANIZATION = "consensus run"
+
+
+def _subject(common_name: str, run_id: str):
+    """CN = the role (what the router's policy matches), O = the project, OU = the run id, whole.
+
+    An X.509 attribute holds at most 64 characters (RFC 5280 upper bounds), and so does a run id
+    (``keys.MAX_RUN_ID``): the run id gets an attribute of its own, never a prefix that could
+    push it over the bound or a truncation that could make two runs look alike.
+    """
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    assert len(run_id) <= MAX_RUN_ID <= 64 and len(common_name) <= 64, (common_name, run_id)
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name),
+                      x509.NameAttribute(NameOID.ORGANIZATION_NAME, ORGANIZATION),
+                      x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, run_id)])
+
+
+def run_id_of_certificate(cert) -> str | None:
+    """The run id a certificate of a bundle was issued for (its OU), or None."""
+    from cryptography.x509.oid import NameOID
+
+    ous = cert.subject.get_attributes_for_oid(NameOID.ORGANIZATIONAL_UNIT_NAME)
+    return ous[0].value if len(ous) == 1 else None
+
+
 def _issue(subject_cn: str, key, issuer_cert, issuer_key, *, days: int, ca: bool = False,
            hosts: Sequence[str] = (), server: bool = False, run_id: str = ""):
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    from cryptography.x509.oid import ExtendedKeyUsageOID
 
     now = _dt.datetime.now(_dt.UTC)
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, subject_cn),
-                      x509.NameAttribute(NameOID.ORGANIZATION_NAME, f"consensus run {run_id}")])
+    name = _subject(subject_cn, run_id)
     b = (x509.CertificateBuilder()
          .subject_name(name)
          .issuer_name(name if issuer_cert is None else issuer_cert.subject)
@@ -468,7 +495,7 @@ def create_bundle(directory: Path, run_id: str, in_neighbours: Mapping[int, Sequ
             p.unlink(missing_ok=True)
 
     ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_cert = _issue(f"consensus CA {run_id}", ca_key, None, None, days=days, ca=True, run_id=run_id)
+    ca_cert = _issue(CA_COMMON_NAME, ca_key, None, None, days=days, ca=True, run_id=run_id)
     _write_public(bundle.ca, _pem_cert(ca_cert).decode())
     for role in roles:
         key = ec.generate_private_key(ec.SECP256R1())
@@ -577,6 +604,8 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
             cns = [a.value for a in cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)]
             if cns != [role]:
                 problems.append(f"{role}: {cert_path} has common name {cns}, expected [{role!r}]")
+            if isinstance(run_id, str) and (found := run_id_of_certificate(cert)) != run_id:
+                problems.append(f"{role}: {cert_path} was issued for run {found!r}, the manifest says {run_id!r}")
             if cert.not_valid_after_utc < now:
                 problems.append(f"{role}: {cert_path} expired on {cert.not_valid_after_utc:%Y-%m-%d}")
             if ca_cert is not None:
