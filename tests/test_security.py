@@ -696,3 +696,57 @@ def test_a_secure_run_with_a_long_run_id_completes(tmp_path, how):
     assert run_id == "L" * 64 if how.startswith("a 64") else (run_id.startswith(name) and len(run_id) > 51)
     assert load_bundle(folder / "secure").run_id == run_id
     assert "(identical)" in proc.stdout and "recording" in proc.stdout and "complete" in proc.stdout
+
+
+# --------------------------------------------------------------------------- secure init --host
+
+
+BAD_HOSTS = {"": "is empty", "*": "holds '*'", "a b": "holds a space", "../../x": "holds '/'",
+             "a\nb": "holds a space or a control character", "h" * 300: "has a label of 300 characters",
+             "a." * 130 + "com": "has 263 characters, a DNS name at most 253", "x" * 64 + ".com": "label of 64",
+             "0.0.0.0": "the unspecified address", "::": "the unspecified address", "224.0.0.1": "multicast",
+             "a..b": "an empty label", "router.": "ends with '.'", "-a.example": "starts or ends with '-'",
+             "1.2.3": "neither an IP address nor a DNS name", "fe80::1%eth0": "zone index"}
+
+
+def secure_init_cli(tmp_path: Path, *hosts: str) -> subprocess.CompletedProcess:
+    scen = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+    return subprocess.run([sys.executable, "-m", "agent_runtime.cli", "secure", "init", str(scen),
+                           str(tmp_path / "b"), *(f"--host={h}" for h in hosts)],
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("host", list(BAD_HOSTS), ids=[repr(h)[:20] for h in BAD_HOSTS])
+def test_a_bad_host_is_one_line_exit_2_and_writes_nothing(tmp_path, host):
+    proc = secure_init_cli(tmp_path, "127.0.0.1", host)
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --host: 1 bad router host") and "Traceback" not in proc.stderr
+    assert BAD_HOSTS[host] in lines[0], lines[0]
+    assert not (tmp_path / "b").exists()
+
+
+def test_every_bad_host_is_named_in_one_line(tmp_path):
+    proc = secure_init_cli(tmp_path, *BAD_HOSTS, "localhost")
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert f"{len(BAD_HOSTS)} bad router hosts" in lines[0]
+    for why in BAD_HOSTS.values():
+        assert why in lines[0], why
+    assert "localhost" not in lines[0]
+
+
+def test_good_hosts_go_into_the_certificate_and_the_endpoint(tmp_path):
+    """An internationalised name as its A-label (no traceback), IPv6 in brackets, duplicates once."""
+    from cryptography import x509
+
+    proc = secure_init_cli(tmp_path, "bücher.example", "::1", "192.0.2.10", "bücher.example", "Router-1.lan")
+    assert proc.returncode == 0, proc.stderr
+    b = load_bundle(tmp_path / "b")
+    assert b.router_endpoints == ("tls/xn--bcher-kva.example:7447",)
+    cert = x509.load_pem_x509_certificate(b.cert(ROUTER).read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert san.get_values_for_type(x509.DNSName) == ["xn--bcher-kva.example", "Router-1.lan"]
+    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["::1", "192.0.2.10"]
+    assert sec.check_hosts(["::1"]) == ("::1",)
+    assert create_bundle(tmp_path / "v6", RUN, IN, hosts=["::1"]).router_endpoints == ("tls/[::1]:7447",)

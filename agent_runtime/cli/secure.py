@@ -7,12 +7,18 @@ from agent_runtime.cli.common import default_run_id, run_id_arg, run_id_of
 
 
 def cmd_secure_init(args) -> int:
-    from agent_runtime.transport.security import secure_init
+    from agent_runtime.core.errors import ConsensusError
+    from agent_runtime.transport.security import SecurityError, check_hosts, secure_init
 
     run_id = run_id_of(args, default_run_id(args))
-    bundle = secure_init(args.scenario, Path(args.directory), run_id=run_id, hosts=tuple(args.host or ("127.0.0.1", "localhost")))
+    try:  # first, before the scenario is designed: one line naming every bad host
+        hosts = check_hosts(args.host or ("127.0.0.1", "localhost"))
+    except SecurityError as exc:
+        raise ConsensusError(f"--host: {exc}") from None
+    bundle = secure_init(args.scenario, Path(args.directory), run_id=run_id, hosts=hosts)
     print(f"wrote a secure bundle for run {run_id!r} to {bundle.directory}: a CA, one certificate and one zenoh "
           f"config per process ({', '.join(bundle.roles)}); key files are readable by you only.")
+    print(f"  router endpoint: {', '.join(bundle.router_endpoints)}; certificate names: {', '.join(hosts)}")
     print(f"  use it with: consensus router --secure {bundle.directory} --listen tls/0.0.0.0:7447")
     print(f"               consensus agent {args.scenario} --id I --run-id {run_id} --secure DIR "
           "--connect tls/<router host>:7447")
@@ -32,5 +38,7 @@ def register(command, common) -> None:
     p.add_argument("directory", help="an empty or new directory for the bundle")
     run_id_arg(p, "default: the scenario file's stem; the policy names it")
     p.add_argument("--host", action="append", default=None, metavar="HOST",
-                   help="a name or address the router is reached at, repeatable (default: 127.0.0.1 and localhost)")
+                   help="a name or address the router is reached at, repeatable (default: 127.0.0.1 and "
+                        "localhost): an IP address clients can connect to or a DNS name (an internationalised one "
+                        "is IDNA-encoded); the first is the endpoint clients connect to")
     p.set_defaults(func=cmd_secure_init)

@@ -355,6 +355,97 @@ def _write_public(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+# --------------------------------------------------------------------------- router hosts
+
+MAX_DNS_NAME = 253  # characters of a DNS name in its ASCII form (RFC 1035, without the root's dot)
+MAX_DNS_LABEL = 63
+_LDH = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-")
+
+
+def _shown(host: str) -> str:
+    return repr(host) if len(host) <= 40 else f"{host[:24]!r}... ({len(host)} characters)"
+
+
+def _host_problem(host: object) -> tuple[str | None, str | None]:
+    """(the host as it goes into a certificate and an endpoint, None) or (None, what is wrong with it)."""
+    from encodings import idna
+
+    if not isinstance(host, str):
+        return None, f"{type(host).__name__} {host!r:.40} is not a string"
+    if not host:
+        return None, "'' is empty"
+    if any(c.isspace() or not c.isprintable() for c in host):
+        return None, f"{_shown(host)} holds a space or a control character"
+    try:
+        addr = ip_address(host)
+    except ValueError:
+        addr = None
+    if addr is not None:
+        if getattr(addr, "scope_id", None):
+            return None, f"{_shown(host)} has a zone index, which a certificate cannot hold"
+        mapped = getattr(addr, "ipv4_mapped", None) or addr
+        if mapped.is_unspecified or str(mapped) == "255.255.255.255" or mapped.is_multicast:
+            return None, f"{_shown(host)} is not an address a client can connect to (it is " + \
+                ("the unspecified address: listen there with --listen, give the router's real address here)"
+                 if mapped.is_unspecified else "a broadcast or multicast address)")
+        return str(addr), None
+    if len(host) > 4 * MAX_DNS_NAME:
+        return None, f"{_shown(host)} has more than {MAX_DNS_NAME} characters"
+    ascii_bad = {c for c in host if c.isascii()} - _LDH - {"."}
+    if ascii_bad:
+        return None, (f"{_shown(host)} holds {''.join(sorted(ascii_bad))!r} (a DNS name is letters, digits and '-' "
+                      "in labels separated by '.')")
+    if host.endswith("."):
+        return None, f"{_shown(host)} ends with '.' (write the name without the root's dot)"
+    labels = []
+    for label in host.split("."):
+        if not label:
+            return None, f"{_shown(host)} has an empty label"
+        if not label.isascii():
+            try:  # an internationalised name goes in as its A-label (IDNA 2003, the standard library's codec)
+                label = idna.ToASCII(label).decode("ascii")
+            except UnicodeError as exc:
+                return None, f"{_shown(host)} cannot be IDNA-encoded ({exc})"
+        if len(label) > MAX_DNS_LABEL:
+            return None, f"{_shown(host)} has a label of {len(label)} characters, at most {MAX_DNS_LABEL} are allowed"
+        if not set(label) <= _LDH:  # an IDNA mapping gave something a DNS name cannot hold
+            return None, f"{_shown(host)} holds {''.join(sorted(set(label) - _LDH))!r} once IDNA-encoded"
+        if label.startswith("-") or label.endswith("-"):
+            return None, f"{_shown(host)} has a label that starts or ends with '-'"
+        labels.append(label)
+    name = ".".join(labels)
+    if len(name) > MAX_DNS_NAME:
+        return None, f"{_shown(host)} has {len(name)} characters, a DNS name at most {MAX_DNS_NAME}"
+    if labels[-1].isdigit():
+        return None, f"{_shown(host)} is neither an IP address nor a DNS name (its last label is a number)"
+    return name, None
+
+
+def check_hosts(hosts: Iterable[str]) -> tuple[str, ...]:
+    """The router's hosts as they go into its certificate and the endpoints, or one error naming every bad one.
+
+    Each host is an IP address a client can connect to (not ``0.0.0.0``, ``::``, a broadcast or a
+    multicast address; no zone index) or a DNS name: labels of letters, digits and ``-`` (at most 63
+    characters each, 253 in all); an internationalised name is IDNA-encoded (``bücher.example`` ->
+    ``xn--bcher-kva.example``).  Duplicates are dropped, the order kept (the first is the endpoint).
+    """
+    hosts = list(hosts)
+    good: list[str] = []
+    bad: list[str] = []
+    for h in hosts:
+        name, problem = _host_problem(h)
+        if problem is not None:
+            bad.append(problem)
+        elif name not in good:
+            good.append(name)
+    if bad:
+        raise SecurityError(f"{len(bad)} bad router host{'s' if len(bad) > 1 else ''} (each must be an IP "
+                            f"address or a DNS name): " + "; ".join(bad))
+    if not good:
+        raise SecurityError("no router host: the router certificate needs at least one host name or address")
+    return tuple(good)
+
+
 def _san(hosts: Sequence[str]):
     from cryptography import x509
 
@@ -462,8 +553,11 @@ def create_bundle(directory: Path, run_id: str, in_neighbours: Mapping[int, Sequ
         check_run_id(run_id)
     except ValueError as exc:
         problems.append(str(exc))
-    if not hosts:
-        problems.append("hosts is empty: the router certificate needs at least one host name or address")
+    try:
+        hosts = check_hosts(hosts)
+    except SecurityError as exc:
+        problems.append(str(exc))
+        hosts = ()
     if days < 1:
         problems.append(f"days must be at least 1, got {days}")
     endpoints = tuple(router_endpoints) if router_endpoints is not None else (
