@@ -25,8 +25,9 @@ import numpy as np
 from agent_runtime.contract import keys
 from agent_runtime.contract.protocol import AgentResult, MonitorSummary
 from agent_runtime.contract.run_options import RunOptions
-from agent_runtime.core.errors import ConsensusError
+from agent_runtime.core.errors import ConsensusError, raise_if
 from agent_runtime.core.scenario import ScenarioSpec, load_scenario, save_scenario, scenario_from_dict
+from agent_runtime.system.outputs import Output, output_problems
 
 __all__ = ["RunReport", "design", "read_recording", "run", "scenario", "simulate"]
 
@@ -118,9 +119,11 @@ def run(spec: ScenarioSpec | Mapping[str, Any] | str | Path, *, runs_dir: str | 
     except ValueError as exc:
         raise ConsensusError(str(exc)) from None
     folder = Path(runs_dir) / run_id
+    rrd = str(out) if out else (str(Path(runs_dir) / f"{run_id}.rrd") if "save" in viewers else None)
+    # tried before any process starts (a monitor that cannot write its file would die after the start)
+    raise_if(output_problems([Output(folder, "runs_dir", folder=True), Output(rrd, "out")]), ConsensusError)
     folder.mkdir(parents=True, exist_ok=True)
     path = save_scenario(spec, folder / "scenario.json")
-    rrd = str(out) if out else (str(Path(runs_dir) / f"{run_id}.rrd") if "save" in viewers else None)
     viewer_args: list[str] = []
     for v in viewers:
         viewer_args += ["--viewer", v]

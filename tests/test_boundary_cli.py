@@ -47,14 +47,52 @@ def test_out_never_overwrites_silently_never_the_scenario_and_is_checked_first(t
     assert "exists; pass --force" in refused("run", str(scen), "--out", str(existing), "--runs-dir", str(runs),
                                              cwd=tmp_path)
     assert existing.read_bytes() == b"precious"
-    assert "is the scenario file itself" in refused("run", str(scen), "--out", str(scen), "--force",
-                                                    "--runs-dir", str(runs), cwd=tmp_path)
+    assert "found the scenario file itself" in refused("run", str(scen), "--out", str(scen), "--force",
+                                                       "--runs-dir", str(runs), cwd=tmp_path)
     assert scen.read_bytes() == before
-    assert "is a directory" in refused("run", str(scen), "--out", str(tmp_path), "--runs-dir", str(runs),
-                                       cwd=tmp_path)
+    assert "found a directory" in refused("run", str(scen), "--out", str(tmp_path), "--runs-dir", str(runs),
+                                          cwd=tmp_path)
     assert "not writable" in refused("run", str(scen), "--out", "/proc/self/x.rrd", "--runs-dir", str(runs),
                                      cwd=tmp_path)
     assert not runs.exists(), "nothing started"
+
+
+# /proc and /sys refuse new files whatever the permission bits say, and root passes every os.access check:
+# only trying to create a file there tells (the issue: the monitor died 22 s after the start)
+UNWRITABLE = ["/proc/x.rrd", "/sys/x.rrd", "/proc/new-folder/x.rrd", "/sys/kernel/x.rrd"]
+
+
+@pytest.mark.parametrize("out", UNWRITABLE)
+def test_an_out_where_no_file_can_be_created_is_refused_before_any_process_starts(tmp_path, out):
+    scen = paper_variant(tmp_path / "s.toml", t_final="1.0")
+    runs = tmp_path / "runs"
+    err = refused("run", str(scen), "--out", out, "--runs-dir", str(runs), cwd=tmp_path)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: --out {out}: ") and \
+        ("is not writable" in lines[0] or "cannot create its folder" in lines[0]), err
+    assert not runs.exists(), "nothing started, no run folder made"
+    assert not Path(out).exists() and not Path("/proc/new-folder").exists()
+    err = refused("monitor", str(scen), "--out", out, cwd=tmp_path)  # by hand: refused at once too
+    assert err.startswith(f"error: --out {out}: ") and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("flag, value", [("--runs-dir", "/proc/runs"), ("--runs-dir", "/sys"),
+                                         ("--design-cache", "/proc/designs"), ("--design-cache", "/sys/designs")])
+def test_every_folder_a_run_writes_is_tried_first(tmp_path, flag, value):
+    scen = paper_variant(tmp_path / "s.toml", t_final="1.0")
+    args = ["run", str(scen), flag, value, "--out", str(tmp_path / "x.rrd")]
+    if flag != "--runs-dir":
+        args += ["--runs-dir", str(tmp_path / "runs")]
+    err = refused(*args, cwd=tmp_path)
+    assert err.startswith(f"error: {flag} {value}") and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "x.rrd").exists()
+
+
+def test_an_agent_or_monitor_started_by_hand_tries_its_files_first(tmp_path):
+    for command, flag in ((["agent", str(PAPER), "--id", "1"], "--result"), (["monitor", str(PAPER)], "--summary"),
+                          (["agent", str(PAPER), "--id", "1"], "--design-cache")):
+        err = refused(*command, flag, "/proc/x", cwd=tmp_path)
+        assert err.startswith(f"error: {flag} /proc/x: ") and len(err.strip().splitlines()) == 1, err
 
 
 def test_a_run_too_large_is_refused_with_its_figures_before_allocating(tmp_path):

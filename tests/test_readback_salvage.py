@@ -277,6 +277,46 @@ def test_an_unwritable_output_is_one_line_and_checked_first(tmp_path: Path, case
         assert "in-process reference" not in proc.stdout  # refused before simulating
 
 
+@pytest.mark.parametrize("out", ["/proc/x.out", "/sys/x.out", "/proc/new-folder/x.out"])
+@pytest.mark.parametrize("option", ["--csv", "--parquet", "plot -o", "simulate --csv", "screenshot -o"])
+def test_an_output_where_no_file_can_be_created_is_one_line_exit_2(full, out: str, option: str) -> None:
+    """Tried for real (create and remove a file), so root is refused too; a real recording, so only the output
+    can be wrong (the issue: `export --csv /proc/x.csv` was a FileNotFoundError traceback)."""
+    path, _ = full
+    if option == "plot -o":
+        proc = consensus("plot", str(path), "-o", out.replace(".out", ".png"))
+    elif option == "screenshot -o":
+        proc = consensus("screenshot", str(path), "-o", out.replace(".out", ".png"))
+    elif option == "simulate --csv":
+        proc = consensus("simulate", str(PAPER), "--t-final", "0.1", "--csv", out)
+    else:
+        proc = consensus("export", str(path), option, out)
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "/x." in lines[0], proc.stderr
+    assert "is not writable" in lines[0] or "cannot create its folder /proc/new-folder" in lines[0], lines[0]
+    assert "wrote" not in proc.stdout and "in-process reference" not in proc.stdout
+
+
+def test_the_output_probe_leaves_nothing_behind_and_never_truncates(tmp_path: Path) -> None:
+    from agent_runtime.system.outputs import Output, output_problems
+
+    kept = tmp_path / "kept.csv"
+    kept.write_text("precious")
+    deep = tmp_path / "a" / "b" / "c.csv"
+    assert output_problems([Output(kept, "--csv"), Output(deep, "--parquet"),
+                            Output(tmp_path / "runs" / "r1", "--runs-dir", folder=True)]) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["kept.csv"], "the folders it made are removed"
+    assert kept.read_text() == "precious"
+    assert output_problems([Output(kept, "--out", keep="pass --force to overwrite it")]) == \
+        [f"--out {kept}: exists; pass --force to overwrite it"]
+    (problem,) = output_problems([Output("/dev/null", "--csv")])
+    assert problem == "--csv /dev/null: expected a regular file to write, found a character device"
+    (problem,) = output_problems([Output(kept, "--runs-dir", folder=True)])
+    assert problem == f"--runs-dir {kept}: expected a folder, found a file"
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder")
 def test_a_read_only_folder_is_refused(tmp_path: Path) -> None:
     ro = tmp_path / "ro"
@@ -286,7 +326,7 @@ def test_a_read_only_folder_is_refused(tmp_path: Path) -> None:
         proc = consensus("export", str(tmp_path / "missing.rrd"), "--csv", str(ro / "x.csv"))
     finally:
         ro.chmod(0o700)
-    assert proc.returncode == 2 and "without write permission" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and "is not writable" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_export_refuses_to_overwrite_its_input_and_to_write_one_file_twice(full, tmp_path: Path) -> None:

@@ -58,11 +58,12 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-from agent_runtime.core.errors import ConsensusError
+from agent_runtime.core.errors import ConsensusError, raise_if
+from agent_runtime.system.outputs import Output, output_problems
 
 from .entities import (ABSTRACTION, ERROR, EVENTS, GRAPH, INPUT, NET_MAX_ERROR, NET_SUM_DRIFT, OUTPUTS, REPORTS, RUN,
                        SIMULATION, SWITCHES, TIMELINE, TRACKING)
-from .table import COLUMNS, Table, check_output_path, empty_table, logs_simulation_function, write_csv, write_parquet
+from .table import COLUMNS, Table, empty_table, logs_simulation_function, write_csv, write_parquet
 
 TRAJECTORY_COLUMNS = COLUMNS  # the one schema, see viewer.table
 _SCALARS = "Scalars:scalars"
@@ -732,23 +733,12 @@ class ExportResult:
 
 
 def check_outputs(recordings: list[str | Path], outputs: list[tuple[str | Path, str]]) -> None:
-    """Every output writable, none twice, none a recording that is to be read (before anything is read)."""
-    problems: list[str] = []
-    seen: dict[Path, str] = {}
-    inputs = {Path(r).resolve() for r in recordings}
-    for out, what in outputs:
-        try:
-            p = check_output_path(out, what).resolve()
-        except ConsensusError as err:
-            problems.extend(err.problems)
-            continue
-        if p in inputs:
-            problems.append(f"{what} {out}: expected a new file, found the recording that is to be read")
-        if p in seen:
-            problems.append(f"{what} {out}: the same file as {seen[p]}")
-        seen[p] = what
-    if problems:
-        raise ConsensusError(problems)
+    """Every output really writable (``system.outputs``), none twice, none a recording that is to be read.
+
+    Checked before anything is read; every problem at once.
+    """
+    raise_if(output_problems([Output(out, what) for out, what in outputs],
+                             inputs={r: "the recording that is to be read" for r in recordings}), ConsensusError)
 
 
 def export(recording: str | Path, *, csv: str | Path | None = None,
@@ -767,10 +757,13 @@ def export(recording: str | Path, *, csv: str | Path | None = None,
     if result.damaged and result.n_rows == 0:
         raise DamagedRecordingError(f"{result.warning}: nothing written")
     written = []
-    if csv:
-        written.append(write_csv(result.table, csv))
-    if parquet:
-        written.append(write_parquet(result.table, parquet))
+    for out, what, write in ((csv, "--csv", write_csv), (parquet, "--parquet", write_parquet)):
+        if not out:
+            continue
+        try:
+            written.append(write(result.table, out))
+        except OSError as exc:  # tried before, so only what changed since (a full disk): one line all the same
+            raise ConsensusError(f"{what} {out}: writing it failed ({exc.strerror or exc})") from None
     return ExportResult(readback=result, written=tuple(written))
 
 

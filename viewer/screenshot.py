@@ -24,7 +24,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from agent_runtime.core.errors import ConsensusError, ViewerError, ViewerUnavailable
+from agent_runtime.core.errors import ConsensusError, ViewerError, ViewerUnavailable, raise_if
+from agent_runtime.system.outputs import Output, output_problems
 from agent_runtime.system.processes import free_port
 
 #: Seconds for the viewer to start and answer its first request (llvmpipe on 2 busy cores is slow).
@@ -193,8 +194,10 @@ def screenshot(recording: str | Path, out_png: str | Path, *, window_size: tuple
     :class:`ViewerError` when it fails or a view reports a problem.
     """
     rec = Path(recording)
-    if not rec.is_file():
-        raise ConsensusError(f"no such recording: {rec}")
+    problems = [] if rec.is_file() else [f"no such recording: {rec}"]
+    problems += output_problems([Output(out_png, "screenshot")], inputs={rec: "the recording that is to be shown"})
+    raise_if(problems, ConsensusError)  # before the viewer starts: it would fail after its slow start
+    out_png = Path(out_png).resolve()  # the viewer process writes it
     with HeadlessViewer(window_size=window_size) as viewer:
         viewer.call("open", str(rec))
         deadline = time.monotonic() + timeout

@@ -147,32 +147,6 @@ def reference_table(result: NetworkResult, dynamics: Mapping[int, LocalDynamics]
 # --------------------------------------------------------------------------- output files
 
 
-def check_output_path(path: str | Path, what: str) -> Path:
-    """Fail now, with one line, if ``path`` cannot be written as a file (nothing is created).
-
-    ``what`` names the option, e.g. ``"--csv"``.  Missing parent folders are
-    fine (the writers create them) as long as the nearest existing one is a
-    writable folder.
-    """
-    p = Path(path)
-    if str(path) == "":
-        raise ConsensusError(f"{what}: expected a file name, found an empty string")
-    if p.is_dir():
-        raise ConsensusError(f"{what} {p}: expected a file to write, found a directory")
-    if p.exists():
-        if not os.access(p, os.W_OK):
-            raise ConsensusError(f"{what} {p}: expected a writable file, found one without write permission")
-        return p
-    parent = p.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if not parent.is_dir():
-        raise ConsensusError(f"{what} {p}: expected {parent} to be a folder, found a file")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ConsensusError(f"{what} {p}: expected a writable folder, found {parent} without write permission")
-    return p
-
-
 def _part_file(out: Path) -> Path:
     """A temporary file beside ``out``: a failed write never leaves half a table behind."""
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -246,7 +220,6 @@ __all__ = [
     "sort_table",
     "check_table",
     "reference_table",
-    "check_output_path",
     "write_csv",
     "write_parquet",
     "read_csv",

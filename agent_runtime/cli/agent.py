@@ -5,9 +5,11 @@ import logging
 import os
 import sys
 
-from agent_runtime.cli.common import default_run_id, run_id_arg, run_id_of, run_options, scenario_args, warn_insecure
+from agent_runtime.cli.common import (check_writable, default_run_id, run_id_arg, run_id_of, run_options, scenario_args,
+                                      warn_insecure)
 from agent_runtime.contract.run_options import AGENT_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
+from agent_runtime.system.outputs import Output
 
 
 def cmd_agent(args) -> int:
@@ -20,6 +22,8 @@ def cmd_agent(args) -> int:
     from agent_runtime.agent.main import run_agent
 
     run_id = run_id_of(args, default_run_id(args))
+    check_writable([Output(args.result, "--result"), Output(args.design_cache, "--design-cache", folder=True)],
+                   args.scenario)
     warn_insecure(args, f"agent {args.id}")
     code = run_agent(AgentConfig(run=run_options(args, run_id), agent_id=args.id, result=args.result))
     # The session is closed and the result written: leave at once. A normal interpreter exit

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 from pathlib import Path
 
 from agent_runtime.contract import keys
@@ -53,28 +52,16 @@ def warn_insecure(args, who: str) -> None:
             "messages (use --secure DIR from `consensus secure init`)", who)
 
 
-def check_out(out: str | None, scenario: str, force: bool) -> None:
-    """``--out`` is checked before anything starts: never the scenario, never a silent overwrite."""
-    if not out:
-        return
-    p = Path(out)
-    problems = []
-    if p.exists() and p.is_dir():
-        problems.append(f"--out {out}: is a directory, expected a .rrd file path")
-    elif p.exists() and Path(scenario).exists() and p.resolve() == Path(scenario).resolve():
-        problems.append(f"--out {out}: is the scenario file itself")
-    elif p.exists() and not force:
-        problems.append(f"--out {out}: exists; pass --force to overwrite it")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not problems:
-        if not parent.exists():
-            try:
-                parent.mkdir(parents=True, exist_ok=True)
-            except OSError as exc:
-                problems.append(f"--out {out}: cannot create its folder {parent} ({exc.strerror})")
-        if parent.exists() and not (parent.is_dir() and os.access(parent, os.W_OK | os.X_OK)):
-            problems.append(f"--out {out}: its folder {parent} is not writable")
-    raise_if(problems, ConsensusError)
+def check_writable(outputs, scenario: str | None = None) -> None:
+    """Every path the command will write, really tried before anything starts (``system.outputs``).
+
+    ``outputs`` are ``system.outputs.Output``; the scenario is never one of them.  Every problem at
+    once, one line each, exit code 2.
+    """
+    from agent_runtime.system.outputs import output_problems
+
+    inputs = {scenario: "the scenario file itself"} if scenario else None
+    raise_if(output_problems(outputs, inputs=inputs), ConsensusError)
 
 
 def linger_text(seconds: float) -> str:

@@ -6,10 +6,11 @@ import logging
 import sys
 from pathlib import Path
 
-from agent_runtime.cli.common import (default_run_id, linger_text, load, run_id_arg, run_id_of, run_options,
-                                      scenario_args, serving_text, warn_insecure)
+from agent_runtime.cli.common import (check_writable, default_run_id, linger_text, load, run_id_arg, run_id_of,
+                                      run_options, scenario_args, serving_text, warn_insecure)
 from agent_runtime.contract.run_options import MONITOR_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
+from agent_runtime.system.outputs import Output
 from viewer.sinks import add_viewer_arguments
 
 
@@ -22,6 +23,7 @@ def cmd_monitor(args) -> int:
     spec = load(args)
     run_id = run_id_of(args, default_run_id(args))
     sinks = sinks_from_args(args, run_id)
+    check_writable([Output(sinks.save, "--out"), Output(args.summary, "--summary")], args.scenario)
     check_sinks(sinks)  # a viewer that cannot work is one line and exit 2, before anything starts
     warn_insecure(args, "monitor")
     opts = run_options(args, run_id)

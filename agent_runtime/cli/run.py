@@ -4,11 +4,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from agent_runtime.cli.common import (check_out, linger_text, load, run_id_arg, run_id_of, run_options, scenario_args,
-                                      serving_text)
+from agent_runtime.cli.common import (check_writable, linger_text, load, run_id_arg, run_id_of, run_options,
+                                      scenario_args, serving_text)
 from agent_runtime.contract.run_options import AGENT_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
 from agent_runtime.core.errors import ConsensusError
+from agent_runtime.system.outputs import Output
 from viewer.sinks import add_viewer_arguments
 
 
@@ -25,8 +26,10 @@ def cmd_run(args) -> int:
     if out_dir.resolve().parent != runs_dir.resolve():
         raise ConsensusError(f"--run-id {run_id}: its folder {out_dir} would not be inside --runs-dir {runs_dir}")
     sinks = sinks_from_args(args, run_id, default_dir=runs_dir)
-    if sinks.save:
-        check_out(sinks.save, args.scenario, args.force)
+    # every path the run writes, tried now: a monitor that cannot write its file would die after the start
+    check_writable([Output(out_dir, "--runs-dir", folder=True),
+                    Output(sinks.save, "--out", keep=None if args.force else "pass --force to overwrite it"),
+                    Output(args.design_cache, "--design-cache", folder=True)], args.scenario)
     if args.agent_mode == "peer" and not args.insecure:
         raise ConsensusError("--agent-mode peer needs --insecure: in secure mode every process is a client of the "
                              "router, which enforces the access-control policy (peers could link around it)")

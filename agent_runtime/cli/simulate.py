@@ -13,10 +13,12 @@ def cmd_simulate(args) -> int:
     from agent_runtime.core.network import simulate
 
     fast = getattr(args, "fast", False)  # callers that build their own Namespace may omit it
-    if args.csv:
-        from viewer.table import check_output_path
+    if args.csv is not None:  # before the simulation, not after
+        from agent_runtime.core.errors import ConsensusError, raise_if
+        from agent_runtime.system.outputs import Output, output_problems
 
-        check_output_path(args.csv, "--csv")  # before the simulation, not after
+        raise_if(output_problems([Output(args.csv, "--csv")], inputs={args.scenario: "the scenario file itself"}),
+                 ConsensusError)
     spec = load(args)
     dyn = dynamics_of(spec)
     res = (simulate_fast if fast else simulate)(spec, dyn)
