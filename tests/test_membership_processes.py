@@ -101,7 +101,7 @@ def replay_matches(spec, folder: Path, ids) -> None:
 
 def test_a_crash_leaves_five_that_reach_their_own_average(tmp_path):
     spec, run, folder = launch_ring_running(tmp_path, "crash")
-    pid = json.loads((folder / "agents.json").read_text())["4"]
+    pid = json.loads((folder / "agents.json").read_text())["agents"]["4"]["pid"]
     os.kill(pid, signal.SIGKILL)
     code, out = finish(run)
     assert code == 0, out

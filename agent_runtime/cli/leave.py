@@ -1,7 +1,6 @@
 """``consensus leave RUN_ID --id I``: one agent of a running run leaves (open membership)."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from agent_runtime.cli.common import run_id_of
@@ -9,26 +8,25 @@ from agent_runtime.core.errors import ConsensusError
 
 
 def cmd_leave(args) -> int:
-    """SIGTERM to one agent of a run `consensus run` started: with open membership it announces its last step."""
-    import json
+    """SIGTERM to one agent of a run `consensus run` started: with open membership it announces its last step.
+
+    Only to the process recorded for that agent, if it still is that process (``launch/agents_file.py``):
+    a pid left over from an ended run may belong to anything by now.
+    """
     import signal
 
-    from agent_runtime.launch.launcher import AGENTS_FILE
+    from agent_runtime.launch.agents_file import check_entry, read_agents_file
+    from agent_runtime.system.processes import signal_process
 
     run_id = run_id_of(args, "")
-    path = Path(args.runs_dir) / run_id / AGENTS_FILE
-    try:
-        pids = json.loads(path.read_text())
-    except (OSError, ValueError):
-        raise ConsensusError(f"{path}: no agents file: is {run_id!r} a run of `consensus run` in {args.runs_dir}?") from None
-    pid = pids.get(str(args.id))
-    if pid is None:
-        raise ConsensusError(f"run {run_id!r} has no agent {args.id}; its agents are {sorted(map(int, pids))}")
-    try:
-        os.kill(int(pid), signal.SIGTERM)
-    except ProcessLookupError:
-        raise ConsensusError(f"agent {args.id} of run {run_id!r} (pid {pid}) is not running") from None
-    print(f"asked agent {args.id} of run {run_id!r} to leave (SIGTERM to pid {pid}); with on_departure = "
+    agents = read_agents_file(Path(args.runs_dir) / run_id, run_id)
+    ident = agents.get(args.id)
+    if ident is None:
+        raise ConsensusError(f"run {run_id!r} has no agent {args.id}; its agents are {sorted(agents)}")
+    why = check_entry(ident, args.id, run_id) or signal_process(ident, signal.SIGTERM)
+    if why is not None:
+        raise ConsensusError(f"agent {args.id} of run {run_id!r}: {why}; nothing was signalled")
+    print(f"asked agent {args.id} of run {run_id!r} to leave (SIGTERM to pid {ident.pid}); with on_departure = "
           '"continue" it announces its last step and the others go on without it')
     return 0
 
@@ -39,6 +37,8 @@ def register(command, common) -> None:
                 description="Send SIGTERM to agent ID of a run started by `consensus run`. With on_departure = "
                             "\"continue\" the agent announces its last step, its neighbours subtract its flow and "
                             "the run goes on among the survivors (docs/membership.md); with \"stop\" the run stops. "
+                            "Only the process recorded for that agent gets the signal, if it still is that process "
+                            "(same pid, start time and command line); the record goes when the run ends. "
                             "An agent started by hand leaves the same way on Ctrl-C or SIGTERM.")
     p.add_argument("run_id", metavar="RUN_ID", help="the run's id (its folder under --runs-dir)")
     p.add_argument("--id", type=int, required=True, help="the agent that leaves")

@@ -19,7 +19,6 @@ SIGTERM, then SIGKILL, on Ctrl-C: no orphan survives.
 """
 from __future__ import annotations
 
-import json
 import logging
 import secrets
 import signal
@@ -39,13 +38,13 @@ from agent_runtime.core import invariant
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.membership import Plan, component_targets, final_components, plan_from_records
 from agent_runtime.core.scenario import ScenarioSpec
+from agent_runtime.launch.agents_file import remove_agents_file, write_agents_file
 from agent_runtime.system.processes import die_with_parent, free_port
 from agent_runtime.transport.zenoh_session import open_session
 
 log = logging.getLogger("consensus.run")
 
-SUMMARY_FILE = "summary.txt"
-AGENTS_FILE = "agents.json"  # agent id -> pid, for `consensus leave`  # the summary as printed, kept in the run's folder
+SUMMARY_FILE = "summary.txt"  # the summary as printed, kept in the run's folder
 DESIGNS_DIR = "designs"  # the agents' shared designs, in the run's folder (unless --design-cache names one)
 MONITOR_GRACE = 30.0  # s the monitor may take to close its recording after the agents left
 MONITOR_READY_TIMEOUT = 90.0  # s the monitor may take to attach its live viewers (a spawned viewer starts slowly)
@@ -242,8 +241,8 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
             cmd = agent_argv(child_run, a.id, result=str(opts.out_dir / f"agent-{a.id}.json"))
             procs[f"agent {a.id}"] = spawn(cmd + list(opts.extra_agent_args.get(a.id, ())),
                                            opts.out_dir / f"agent-{a.id}.log")
-        (opts.out_dir / AGENTS_FILE).write_text(json.dumps({str(a.id): procs[f"agent {a.id}"].pid
-                                                            for a in spec.agents}))
+        write_agents_file(opts.out_dir, run.run_id, {a.id: (procs[f"agent {a.id}"].pid, procs[f"agent {a.id}"].args)
+                                                     for a in spec.agents})
         security = "plain TCP (--insecure: no authentication)" if bundle is None else "mutual TLS + access control"
         print(f"run {run.run_id}: {len(spec.agents)} agent processes + "
               f"{'monitor' if 'monitor' in procs else 'no monitor'}, {spec.n_steps} RK4 steps of h = {spec.h:g} "
@@ -257,6 +256,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
         code = 130
     finally:
         stop_all(procs)
+        remove_agents_file(opts.out_dir)  # its pids mean nothing now: `consensus leave` must not signal them
         if own is not None:
             try:
                 own.close()

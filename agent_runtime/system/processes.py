@@ -1,4 +1,5 @@
-"""Small process-level helpers: free TCP ports on the loopback interface, children that die with us.
+"""Small process-level helpers: free TCP ports on the loopback interface, children that die with us,
+and who a process is (so that a signal meant for one of our children never reaches a stranger).
 
 Their own module so that every part of the project (the launcher, an agent,
 the viewer's screenshot, the tests) can use them without importing the launcher.
@@ -6,8 +7,11 @@ the viewer's screenshot, the tests) can use them without importing the launcher.
 from __future__ import annotations
 
 import ctypes
+import os
 import signal
 import socket
+from dataclasses import dataclass
+from pathlib import Path
 
 
 def free_port() -> int:
@@ -29,4 +33,95 @@ def die_with_parent() -> None:
         pass
 
 
-__all__ = ["die_with_parent", "free_port"]
+@dataclass(frozen=True)
+class ProcessIdentity:
+    """Who a process is, beyond its pid (which the kernel hands to a new process once it ends).
+
+    ``start`` is its start time in clock ticks after boot (field 22 of ``/proc/<pid>/stat``) and
+    ``boot`` the kernel's boot id: together with the pid they name one process for ever (a pid is
+    reused only after its process ended, which changes ``start``; the tick count restarts at a
+    reboot, which changes ``boot``).  ``argv`` is its command line, what it was started as.
+    """
+
+    pid: int
+    start: int
+    boot: str
+    argv: tuple[str, ...]
+
+    def with_argv(self, argv) -> ProcessIdentity:
+        """The same process, with the command line it was started with (what ``/proc`` shows once exec is done)."""
+        return ProcessIdentity(self.pid, self.start, self.boot, tuple(argv))
+
+    def to_json(self) -> dict:
+        return {"pid": self.pid, "start": self.start, "boot": self.boot, "argv": list(self.argv)}
+
+    @classmethod
+    def from_json(cls, data: object) -> ProcessIdentity:
+        """From ``to_json``; ``ValueError`` for anything else (the file is read, never trusted)."""
+        if not (isinstance(data, dict) and isinstance(data.get("pid"), int) and isinstance(data.get("start"), int)
+                and isinstance(data.get("boot"), str) and isinstance(data.get("argv"), list)
+                and all(isinstance(a, str) for a in data["argv"]) and data["pid"] > 0):
+            raise ValueError(f"not a process identity: {str(data)[:120]}")
+        return cls(data["pid"], data["start"], data["boot"], tuple(data["argv"]))
+
+
+def _boot_id() -> str:
+    return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+
+
+def process_identity(pid: int) -> ProcessIdentity | None:
+    """The identity of the process that has ``pid`` now, or None when there is none (Linux ``/proc``)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_bytes()
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes()
+        boot = _boot_id()
+    except OSError:
+        return None
+    # the command name (field 2) is in parentheses and may hold anything: count fields after the last ')'
+    fields = stat[stat.rindex(b")") + 2:].split()
+    if fields[0] in (b"Z", b"X"):  # it ended (a zombie waits for its parent): nothing to signal
+        return None
+    # Empty for a kernel thread, and for a moment during exec (seen here: just after Popen returned):
+    # the launcher records the command line it started instead (``with_argv``).
+    args = tuple(a.decode(errors="replace") for a in argv.split(b"\0")[:-1])
+    return ProcessIdentity(pid, int(fields[19]), boot, args)
+
+
+def signal_process(expected: ProcessIdentity, sig: int) -> str | None:
+    """Send ``sig`` to the process ``expected`` names if it is still that process; else say why not (nothing sent).
+
+    The process is pinned first (a pidfd, where the kernel has them), then its identity is compared
+    in full, then the signal goes through the pinned handle: a pid reused in between cannot get it.
+    """
+    fd = None
+    try:
+        fd = os.pidfd_open(expected.pid)
+    except ProcessLookupError:
+        return f"pid {expected.pid} is not running"
+    except (AttributeError, OSError):
+        fd = None  # no pidfds here: compare, then signal by pid (a window of microseconds)
+    try:
+        now = process_identity(expected.pid)
+        if now is None:
+            return f"pid {expected.pid} is not running"
+        if (now.boot, now.start) != (expected.boot, expected.start):
+            return (f"pid {expected.pid} is another process now (it started at tick {now.start}"
+                    f"{'' if now.boot == expected.boot else ' of another boot'}, the recorded one at tick "
+                    f"{expected.start}): the recorded process has ended")
+        if now.argv != expected.argv:
+            shown = " ".join(now.argv)
+            return (f"pid {expected.pid} runs {shown[:80]!r}{'...' if len(shown) > 80 else ''}, not the recorded "
+                    "command line")
+        if fd is not None:
+            signal.pidfd_send_signal(fd, sig)
+        else:
+            os.kill(expected.pid, sig)
+        return None
+    except ProcessLookupError:
+        return f"pid {expected.pid} is not running"
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+__all__ = ["ProcessIdentity", "die_with_parent", "free_port", "process_identity", "signal_process"]
