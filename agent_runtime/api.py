@@ -34,7 +34,8 @@ __all__ = ["RunReport", "design", "read_recording", "run", "scenario", "simulate
 
 def scenario(source: ScenarioSpec | Mapping[str, Any] | str | Path, *, controller: str | None = None,
              t_final: float | None = None) -> ScenarioSpec:
-    """A checked scenario from a file (TOML or JSON), a dict of the file's tables, or a spec.
+    """A checked scenario from a file (TOML or JSON), a bundled scenario's name (``"paper"``: a file of that
+    name wins), a dict of the file's tables, or a spec.
 
     Every problem is reported at once in one ``ScenarioError``, exactly as for a file.
     """
@@ -51,7 +52,9 @@ def scenario(source: ScenarioSpec | Mapping[str, Any] | str | Path, *, controlle
         if t_final is not None:
             raw["t_final"] = t_final
         return scenario_from_dict(raw, source=str(raw.get("name", "<scenario>")))
-    return load_scenario(source, controller=controller, t_final=t_final)
+    from agent_runtime.core.bundled import resolve_scenario
+
+    return load_scenario(resolve_scenario(str(source)), controller=controller, t_final=t_final)
 
 
 def design(spec: ScenarioSpec):

@@ -136,3 +136,18 @@ def test_unbalanced_scenario_reaches_the_predicted_limit_not_the_average() -> No
     dyn = {i: d for i, (d, _) in design_network(spec).items()}
     res = simulate(spec, dyn)
     assert np.abs(res.y[-1, :, 0] - limit).max() < 1e-4
+
+
+def test_a_bare_name_means_the_bundled_scenario_unless_a_file_has_that_name(tmp_path, monkeypatch) -> None:
+    from agent_runtime.core.bundled import bundled_dir, bundled_scenarios, resolve_scenario
+
+    assert bundled_dir().resolve() == SCENARIOS.resolve()  # the checkout's scenarios/ are the package's
+    assert sorted(bundled_scenarios()) == sorted(p.stem for p in SCENARIOS.glob("*.toml"))
+    monkeypatch.chdir(tmp_path)
+    assert Path(resolve_scenario("paper")).resolve() == (SCENARIOS / "paper.toml").resolve()
+    assert Path(resolve_scenario("paper.toml")).resolve() == (SCENARIOS / "paper.toml").resolve()
+    (tmp_path / "paper").write_text("not a bundled one")
+    assert resolve_scenario("paper") == "paper"  # a real path always wins
+    assert resolve_scenario("sub/paper") == "sub/paper" and resolve_scenario("nope") == "nope"
+    with pytest.raises(ScenarioError, match="no bundled scenario has that name either"):
+        load_scenario("nope")

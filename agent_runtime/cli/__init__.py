@@ -1,6 +1,7 @@
 """The ``consensus`` command: one entry point, one subcommand per job.
 
     consensus run SCENARIO          all agents as processes + the monitor (the main job)
+    consensus scenarios             the bundled scenarios (SCENARIO may be one's name: consensus run paper)
     consensus design SCENARIO       check the scenario, design every agent, print the reports
     consensus simulate SCENARIO     the in-process reference simulation (no Zenoh)
     consensus agent SCENARIO --id I one agent process (start one per terminal or machine)
@@ -24,11 +25,14 @@ import argparse
 import logging
 import sys
 
-from agent_runtime.cli import agent, design, export, leave, monitor, plot, router, run, screenshot, secure, simulate
+from agent_runtime.cli import (agent, design, export, leave, monitor, plot, router, run, scenarios, screenshot, secure,
+                               simulate)
 from agent_runtime.core.errors import AgentFault, ConsensusError
 
 EPILOG = """examples:
   consensus run scenarios/paper.toml                      # 4 agent processes, writes runs/<run-id>.rrd
+  consensus run paper                                     # the same bundled scenario, from any directory
+  consensus scenarios                                     # the bundled scenarios, one line each
   consensus run scenarios/paper.toml --controller output  # the observer-based law ctr:output
   consensus run scenarios/paper.toml --realtime --viewer serve   # watch it live: open the URL it prints
   consensus design scenarios/paper.toml                   # the per-agent design reports
@@ -53,7 +57,7 @@ def _common() -> argparse.ArgumentParser:
 
 
 #: the subcommands, in the order ``--help`` lists them; each module has ``register`` and its ``cmd_*``
-COMMANDS = (run, design, simulate, agent, monitor, router, leave, secure, export, plot, screenshot)
+COMMANDS = (run, scenarios, design, simulate, agent, monitor, router, leave, secure, export, plot, screenshot)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,8 +11,19 @@ from agent_runtime.contract.zenoh_options import options_from_args
 from agent_runtime.core.errors import ConsensusError, raise_if
 
 
+SCENARIO_HELP = ("a scenario TOML file, e.g. scenarios/paper.toml, or the name of a bundled scenario, e.g. paper "
+                 "(`consensus scenarios` lists them); a file of that name, when there is one, always wins")
+
+
+def scenario_arg(p: argparse.ArgumentParser) -> None:
+    """The SCENARIO argument: a path, or a bundled scenario's name (resolved once, here, to its path)."""
+    from agent_runtime.core.bundled import resolve_scenario
+
+    p.add_argument("scenario", type=resolve_scenario, help=SCENARIO_HELP)
+
+
 def scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("scenario", help="a scenario TOML file, e.g. scenarios/paper.toml")
+    scenario_arg(p)
     add_run_arguments(p, SCENARIO_OPTIONS, group="scenario overrides")
 
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from agent_runtime.cli.common import default_run_id, run_id_arg, run_id_of
+from agent_runtime.cli.common import default_run_id, run_id_arg, run_id_of, scenario_arg
 
 
 def cmd_secure_init(args) -> int:
@@ -34,7 +34,7 @@ def register(command, common) -> None:
                                       "per process (router, monitor, launcher, each agent; the identity in the common "
                                       "name), and one zenoh config per process with mutual TLS and the run's "
                                       "default-deny access-control policy. Copy the bundle to every machine.")
-    p.add_argument("scenario", help="a scenario TOML file")
+    scenario_arg(p)
     p.add_argument("directory", help="an empty or new directory for the bundle")
     run_id_arg(p, "default: the scenario file's stem; the policy names it")
     p.add_argument("--host", action="append", default=None, metavar="HOST",

@@ -200,7 +200,10 @@ def load_scenario(path: str | Path, *, controller: str | None = None,
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read the scenario file ({exc.strerror or exc})") from None
+        from agent_runtime.core.bundled import missing_hint
+
+        hint = missing_hint(str(path)) if isinstance(exc, FileNotFoundError) else ""
+        raise ScenarioError(f"{path}: cannot read the scenario file ({exc.strerror or exc}){hint}") from None
     except UnicodeDecodeError as exc:
         raise ScenarioError(f"{path}: not a UTF-8 text file, as TOML requires ({exc})") from None
     if path.suffix.lower() == ".json":  # the same tables as JSON (what the Python API writes)
