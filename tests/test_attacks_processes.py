@@ -287,6 +287,42 @@ def test_forged_events_and_telemetry_are_refused_counted_and_fail_the_recording(
     assert not any("agent 3 died" in e for e in summary.events)
 
 
+def test_a_monitor_that_rejected_anything_exits_1_and_says_why(tmp_run):
+    """By hand, plain TCP: junk and foreign messages on the monitor's keys change no row, and still fail it.
+
+    Every real step arrives once and nothing conflicts (the rows are complete), but someone else spoke on
+    the run's keys: the recording is not clean, the monitor exits 1 and its summary and last line say why.
+    """
+    run = tmp_run("rejectmon", monitor=True)
+    run.start_all()
+    run.wait_running()
+    session = run.attacker()
+    try:
+        session.put(keys.telemetry_key(run.run_id, 2), os.urandom(64))  # junk
+        other = protocol.Writer(protocol.Envelope(run.run_id, "0" * len(run.spec.digest)), protocol.Origin.new(2))
+        h = run.spec.h
+        session.put(keys.telemetry_key(run.run_id, 2),  # well formed, another scenario's digest
+                    other.telemetry(100, [k * h for k in range(100, 110)], [9.0] * 10, [9.0] * 10, [0.0] * 10,
+                                    None, None))
+        stranger = protocol.Writer(protocol.Envelope("another-run", run.spec.digest), protocol.Origin.new(3))
+        session.put(keys.event_key(run.run_id, 3), stranger.event(EventKind.DONE, 10, 0.1, "agent 3 done"))
+        codes = run.wait_agents()
+        mcode = run.procs.wait("monitor", 60)
+    finally:
+        session.close()
+    assert codes == {i: 0 for i in IDS}
+    run.assert_identical_to_reference()
+    summary = MonitorSummary.read(run.tmp / "monitor.json")
+    assert summary.rows == {str(i): run.spec.n_steps + 1 for i in IDS} and summary.complete, summary
+    assert summary.rejected == {str(Reject.MALFORMED): 1, str(Reject.DIGEST): 1, str(Reject.RUN): 1}, summary.rejected
+    assert not summary.clean and summary.status == "rejected" and not summary.conflicts
+    assert mcode == 1, run.procs.log("monitor")[-2000:]
+    last = run.procs.log("monitor").strip().splitlines()[-1]
+    assert "recording NOT CLEAN: every step is in, but it rejected 3 messages" in last, last
+    for reason in (Reject.MALFORMED, Reject.DIGEST, Reject.RUN):
+        assert f"1 {reason}" in last, last
+
+
 # --------------------------------------------------------------------------- floods and junk
 
 

@@ -83,14 +83,14 @@ def _monitor(args, spec, run_id, sinks, opts, role_entries, mlog, server) -> int
         print(f"monitor: stopped; the recording holds what arrived -> {sinks.save or 'the viewer'}", file=sys.stderr)
         return 130
     where = sinks.save or "the viewer"
-    print(f"monitor: recording {'complete' if summary.complete else 'INCOMPLETE'} -> {where}; rows per agent "
+    print(f"monitor: recording {summary.verdict()} -> {where}; rows per agent "
           f"{summary.rows}" + (f"; conflicts {summary.conflicts}" if summary.conflicts else "")
           + (f"; viewer: {summary.viewer_error}" if summary.viewer_error else ""), file=sys.stderr)
     if server is not None and sinks.serve_linger > 0:
         print(f"monitor: serving the run at {server.web_url} {linger_text(sinks.serve_linger)}", file=sys.stderr,
               flush=True)
         print(f"monitor: viewer server {server.linger(sinks.serve_linger)}", file=sys.stderr)
-    return 0 if summary.complete and not summary.viewer_error else 1
+    return 0 if summary.clean and not summary.viewer_error else 1  # a refused message fails it, as under `run`
 
 
 def _write_ready(path: str, urls: dict[str, str]) -> None:
@@ -107,7 +107,7 @@ def register(command, common) -> None:
     p = command("monitor", help="the monitor: a run's telemetry -> Rerun recording",
                 description="Record a run: every step of every agent exactly once, the target, the errors, the "
                             "drift of the invariant sum, the graph and the events. Exit code 0 when the recording "
-                            "is complete.")
+                            "is complete and nothing was rejected; 1 otherwise (it says why).")
     scenario_args(p)
     run_id_arg(p, "default: the scenario file's stem")
     p.add_argument("--summary", metavar="FILE", help="write a JSON summary (rows per agent, completeness)")

@@ -619,6 +619,18 @@ class AgentResult:
         if path:
             _write_json(path, {"v": SCHEMA_VERSION, **asdict(self)})
 
+    def verdict(self) -> str:
+        """One phrase: complete, or what is wrong (rows missing, conflicts, messages refused)."""
+        if not self.complete:
+            short = {i: n for i, n in self.rows.items() if n != self.expected_rows}
+            return (f"INCOMPLETE (rows per agent {short or self.rows} of {self.expected_rows}"
+                    + (f"; {len(self.conflicts)} conflicts" if self.conflicts else "") + ")")
+        if self.rejected:
+            reasons = ", ".join(f"{n} {r}" for r, n in sorted(self.rejected.items()))
+            return (f"NOT CLEAN: every step is in, but it rejected {sum(self.rejected.values())} messages "
+                    f"({reasons}): a forgery, a second process with an agent's id, or a misconfigured process")
+        return "complete"
+
     @classmethod
     def read(cls, path: str | Path) -> "AgentResult":
         data = _read_json(path, "agent result")
@@ -637,7 +649,8 @@ class MonitorSummary:
     """What the monitor leaves behind: is the recording complete, and what did it refuse."""
 
     run: str
-    complete: bool = False
+    complete: bool = False  # every step of every agent exactly once, and no conflict
+    clean: bool = False  # complete, and nothing was rejected: the recording holds what the agents sent, only that
     rows: dict[str, int] = field(default_factory=dict)  # agent id -> distinct steps recorded
     expected_rows: int = 0
     target: list[float] = field(default_factory=list)
@@ -647,13 +660,25 @@ class MonitorSummary:
     rejected: dict[str, int] = field(default_factory=dict)  # Reject value -> count
     conflicts: list[str] = field(default_factory=list)
     viewer_error: str | None = None  # a live viewer sink that failed
-    status: str = "running"
+    status: str = "running"  # "complete" (and clean), "rejected" (complete, but refused messages), "incomplete"
     membership: list[str] = field(default_factory=list)  # open membership: who left and joined, when
     components: list[dict] = field(default_factory=list)  # at the end: members, target, largest |e|
 
     def write(self, path: str | Path | None) -> None:
         if path:
             _write_json(path, {"v": SCHEMA_VERSION, **asdict(self)})
+
+    def verdict(self) -> str:
+        """One phrase: complete, or what is wrong (rows missing, conflicts, messages refused)."""
+        if not self.complete:
+            short = {i: n for i, n in self.rows.items() if n != self.expected_rows}
+            return (f"INCOMPLETE (rows per agent {short or self.rows} of {self.expected_rows}"
+                    + (f"; {len(self.conflicts)} conflicts" if self.conflicts else "") + ")")
+        if self.rejected:
+            reasons = ", ".join(f"{n} {r}" for r, n in sorted(self.rejected.items()))
+            return (f"NOT CLEAN: every step is in, but it rejected {sum(self.rejected.values())} messages "
+                    f"({reasons}): a forgery, a second process with an agent's id, or a misconfigured process")
+        return "complete"
 
     @classmethod
     def read(cls, path: str | Path) -> "MonitorSummary":

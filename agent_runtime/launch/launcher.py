@@ -430,7 +430,8 @@ def _recording_line(opts: LaunchOptions, failures: list[str]) -> str:
     except ConsensusError as err:
         failures.append(f"recording {where}: the monitor left no summary ({err}); see {opts.out_dir / 'monitor.log'}")
         return f"recording {where}: the monitor left no summary: the recording may be missing or incomplete"
-    state = "complete" if mon.complete else "INCOMPLETE"
+    state = "INCOMPLETE" if not mon.complete else ("complete but NOT CLEAN (it rejected messages)" if mon.rejected
+                                                   else "complete")
     if not mon.complete:
         expected = mon.expected_rows
         short = {i: n for i, n in mon.rows.items() if n != expected}

@@ -13,7 +13,10 @@ What it believes (see :class:`TelemetryLedger`): exactly one row per
 (agent, step).  A batch that overlaps rows already recorded is a duplicate
 when identical and a conflict when not; a batch from a second incarnation of
 an agent id, or with a sequence number that does not increase, is refused.
-"Complete" means every step of every agent, exactly once, and no conflict.
+"Complete" means every step of every agent, exactly once, and no conflict;
+"clean" that nothing was rejected as well (a refused message means someone
+else spoke on the run's keys: the monitor then exits 1, by hand as under
+``consensus run``).
 The monitor stops when the recording is complete, or when every agent that
 is not complete has finished, failed or left and nothing arrived for a
 while; it never waits for a message forever.
@@ -349,6 +352,7 @@ class Monitor:
             rejected[reason] = rejected.get(reason, 0) + n
         s.rejected = rejected
         s.complete = self.ledger.complete and not s.conflicts
+        s.clean = s.complete and not s.rejected  # anything refused: someone else spoke on the run's keys
         s.membership = list(self.ledger.membership_log)
         if self.ledger.open:
             last = min(self.spec.n_steps, max(self.ledger.done_upto - 1, 0))
@@ -357,11 +361,13 @@ class Monitor:
                              "max_abs_error": max(float(np.abs(self.ledger.y[last, self.ledger.index[i]]
                                                                - targets[i]).max()) for i in comp)}
                             for comp in self.ledger.components_at(last)]
-        s.status = "complete" if s.complete else "incomplete"
+        s.status = "complete" if s.clean else ("rejected" if s.complete else "incomplete")
         if self.sink is not None:
             t_end = self.spec.n_steps * self.spec.h
-            if s.complete:
+            if s.clean:
                 self.sink.log_event(t_end, "info", "run complete: every step of every agent recorded exactly once")
+            elif s.complete:
+                self.sink.log_event(t_end, "warning", f"recording {s.verdict()}")
             else:
                 why = f"conflicts: {s.conflicts}" if s.conflicts else f"rows per agent {rows}"
                 self.sink.log_event(t_end, "warning", f"recording incomplete: {why}")
