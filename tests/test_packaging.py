@@ -9,6 +9,7 @@ Every command runs from a folder that holds no scenario, so only the installed p
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -27,7 +28,12 @@ pytestmark = [pytest.mark.processes, pytest.mark.timeout(600)]
 def installed(tmp_path_factory):
     """(the new environment's bin folder, a folder with nothing in it) after `pip install <wheel>`."""
     tmp = tmp_path_factory.mktemp("wheel")
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(ROOT), "-w", str(tmp)],
+    # A copy of the checkout (links kept): the build writes build/ beside the sources, not into this checkout,
+    # and nothing left there by an earlier build can slip into the wheel.
+    src = tmp / "src"
+    shutil.copytree(ROOT, src, symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", "build", "runs", "*.egg-info", "__pycache__", ".pytest_cache", ".hypothesis", "*.rrd"))
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(src), "-w", str(tmp)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     (wheel,) = tmp.glob("consensus_runtime-*.whl")
