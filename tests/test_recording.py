@@ -263,6 +263,32 @@ def test_simulation_function_on_a_log_scale_and_the_drift_in_the_run_report(run_
     assert f"drift of the invariant Σ w_i z_i: at most {drift:.2e}" in report
 
 
+@pytest.mark.parametrize("m", [1, 2])
+def test_the_target_lines_share_one_legend_entry(tmp_path: Path, m: int) -> None:
+    """Open membership: one target line per agent, all of one name (the viewer merges equal names into one
+    legend entry), so six agents give one "target" entry, not six covering the curves; channels stay apart."""
+    from viewer.recording import TARGET, TARGET_NAME, channel_names
+
+    path = tmp_path / "targets.rrd"
+    agents = [AgentInfo(i, f"agent {i}", m, "state", "r") for i in range(1, 7)]
+    rec = Recording(run_id="targets", scenario_name="six", agents=agents, average=np.zeros(m),
+                    average_label="Ave(y(0))", sinks=ViewerSinks(save=str(path), spawn=False, connect=None,
+                                                                 serve=False), strict=True)
+    t = np.arange(3) * 0.01
+    for a in agents:
+        y = np.full((3, m), float(a.id))
+        rec.log_steps(a.id, t, y, y, y, None, None, target=np.full((3, m), 0.5 * (a.id > 3)))
+    rec.close()
+    data = readback._load(path)
+    names = [readback._static_value(data[f"{TARGET}/agent_{i}"], "SeriesLines:names") for i in range(1, 7)]
+    expected = channel_names(TARGET_NAME, "y", m)
+    assert all((n if isinstance(n, list) else [n]) == expected for n in names), names
+    assert len({tuple(n if isinstance(n, list) else [n]) for n in names}) == 1
+    for i in range(1, 7):  # the values stay each agent's own
+        _, v = readback._scalars(data[f"{TARGET}/agent_{i}"])
+        np.testing.assert_array_equal(v, np.full((3, m), 0.5 * (i > 3)))
+
+
 def test_events_present(run_state: tuple[Path, dict]) -> None:
     path, _ = run_state
     events = readback.read_events(path)

@@ -106,6 +106,8 @@ def test_paper_recording_holds_every_step_the_graph_and_the_layout(paper_run):
     assert g2_edges == [(1, 4), (2, 1), (3, 2), (4, 3)], "G2: agent 4 hears 1, 3 hears 4, 2 hears 3, 1 hears 2"
     events = [text for _, _, text in read_events(str(rrd))]
     assert sum("switch at step" in t for t in events) == 6
+    assert "switch at step 3000: G2 -> G1" in events, "a switch scheduled at t_final is logged as a switch"
+    assert not [e for e in counts if e.startswith("/outputs/target")], "closed membership: the average is the target"
     assert sum("done at step 3000" in t for t in events) == 4
     assert has_blueprint(str(rrd))
 

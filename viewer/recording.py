@@ -92,6 +92,11 @@ def channel_colors(agent_id: int, m: int) -> list[tuple[int, int, int]]:
     return [_shade(base, f) for f in np.linspace(-0.35, 0.45, m)]
 
 
+#: the legend name of every agent's target line: one name, so the legend holds one entry for all of them
+#: (the viewer merges series of the same name), not one per agent covering the curves
+TARGET_NAME = "target: the average of its component"
+
+
 def channel_names(name: str, symbol: str, m: int) -> list[str]:
     """Legend names: ``agent 1`` for SISO, ``agent 1 · y2`` for channel 2 of a MIMO agent."""
     if m == 1:
@@ -545,7 +550,7 @@ class Recording:
                 if agent_id not in self._target_styled:
                     self._target_styled.add(agent_id)
                     self._rec.log(agent_entity(TARGET, agent_id), rr.SeriesLines(
-                        colors=[AVERAGE_COLOR] * a.m, widths=1.5, names=channel_names(f"target of {a.name}", "y", a.m)),
+                        colors=[AVERAGE_COLOR] * a.m, widths=1.5, names=channel_names(TARGET_NAME, "y", a.m)),
                         static=True)
                 self._send(agent_entity(TARGET, agent_id), t_ns, T)
             if Vv is not None:

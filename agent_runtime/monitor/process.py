@@ -267,7 +267,8 @@ class Monitor:
         if rows is None:
             return
         for i, (steps, targets) in sorted(rows.agents.items()):
-            self._log_rows(i, steps, targets)
+            # closed membership: every target is the run's average, already its own line
+            self._log_rows(i, steps, targets if self.ledger.open else None)
         if self.ledger.open:
             self._log_membership(rows.t)
         self.sink.log_network(rows.t, rows.max_abs_error, rows.drift)
