@@ -750,3 +750,14 @@ def test_good_hosts_go_into_the_certificate_and_the_endpoint(tmp_path):
     assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["::1", "192.0.2.10"]
     assert sec.check_hosts(["::1"]) == ("::1",)
     assert create_bundle(tmp_path / "v6", RUN, IN, hosts=["::1"]).router_endpoints == ("tls/[::1]:7447",)
+
+
+@pytest.mark.parametrize("where", ["/proc/bundle", "/sys/bundle"])
+def test_secure_init_into_a_folder_no_file_can_go_to_is_one_line(where):
+    """Tried first (as root too): it used to be a FileNotFoundError traceback from mkdir."""
+    scen = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+    proc = subprocess.run([sys.executable, "-m", "agent_runtime.cli", "secure", "init", str(scen), where],
+                          capture_output=True, text=True, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith(f"error: bundle directory {where}: cannot create its folder {where}"), lines[0]

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from agent_runtime.cli.common import default_run_id, run_id_arg, run_id_of, scenario_arg
+from agent_runtime.cli.common import check_writable, default_run_id, run_id_arg, run_id_of, scenario_arg
+from agent_runtime.system.outputs import Output
 
 
 def cmd_secure_init(args) -> int:
@@ -11,6 +12,7 @@ def cmd_secure_init(args) -> int:
     from agent_runtime.transport.security import SecurityError, check_hosts, secure_init
 
     run_id = run_id_of(args, default_run_id(args))
+    check_writable([Output(args.directory, "bundle directory", folder=True)], args.scenario)
     try:  # first, before the scenario is designed: one line naming every bad host
         hosts = check_hosts(args.host or ("127.0.0.1", "localhost"))
     except SecurityError as exc:

@@ -1,7 +1,7 @@
 """``consensus simulate SCENARIO``: the in-process reference simulation (no Zenoh)."""
 from __future__ import annotations
 
-from agent_runtime.cli.common import load, scenario_args
+from agent_runtime.cli.common import check_writable, load, scenario_args
 
 
 def cmd_simulate(args) -> int:
@@ -14,11 +14,9 @@ def cmd_simulate(args) -> int:
 
     fast = getattr(args, "fast", False)  # callers that build their own Namespace may omit it
     if args.csv is not None:  # before the simulation, not after
-        from agent_runtime.core.errors import ConsensusError, raise_if
-        from agent_runtime.system.outputs import Output, output_problems
+        from agent_runtime.system.outputs import Output
 
-        raise_if(output_problems([Output(args.csv, "--csv")], inputs={args.scenario: "the scenario file itself"}),
-                 ConsensusError)
+        check_writable([Output(args.csv, "--csv")], args.scenario)
     spec = load(args)
     dyn = dynamics_of(spec)
     res = (simulate_fast if fast else simulate)(spec, dyn)
