@@ -119,6 +119,8 @@ def signal_process(expected: ProcessIdentity, sig: int) -> str | None:
         return None
     except ProcessLookupError:
         return f"pid {expected.pid} is not running"
+    except PermissionError:
+        return f"not allowed to signal pid {expected.pid} (another user's process)"
     finally:
         if fd is not None:
             os.close(fd)
