@@ -10,7 +10,6 @@ from agent_runtime.contract.run_options import SCENARIO_OPTIONS, RunOptions, add
 from agent_runtime.contract.zenoh_options import options_from_args
 from agent_runtime.core.errors import ConsensusError, raise_if
 
-
 SCENARIO_HELP = ("a scenario TOML file, e.g. scenarios/paper.toml, or the name of a bundled scenario, e.g. paper "
                  "(`consensus scenarios` lists them); a file of that name, when there is one, always wins")
 
