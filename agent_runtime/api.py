@@ -28,16 +28,18 @@ from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.protocol import AgentResult, MonitorSummary
 from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder
 from agent_runtime.contract.run_options import RunOptions
-from agent_runtime.core.errors import ConsensusError
+from agent_runtime.core.errors import ConsensusError, raise_if
 from agent_runtime.core.scenario import ScenarioSpec, load_scenario, save_scenario, scenario_from_dict
 from agent_runtime.launch.verdict import Verdict
+from agent_runtime.system.outputs import Output, output_problems
 
 __all__ = ["RunReport", "design", "read_recording", "run", "scenario", "simulate"]
 
 
 def scenario(source: ScenarioSpec | Mapping[str, Any] | str | Path, *, controller: str | None = None,
              t_final: float | None = None) -> ScenarioSpec:
-    """A checked scenario from a file (TOML or JSON), a dict of the file's tables, or a spec.
+    """A checked scenario from a file (TOML or JSON), a bundled scenario's name (``"paper"``: a file of that
+    name wins), a dict of the file's tables, or a spec.
 
     Every problem is reported at once in one ``ScenarioError``, exactly as for a file.
     """
@@ -54,7 +56,9 @@ def scenario(source: ScenarioSpec | Mapping[str, Any] | str | Path, *, controlle
         if t_final is not None:
             raw["t_final"] = t_final
         return scenario_from_dict(raw, source=str(raw.get("name", "<scenario>")))
-    return load_scenario(source, controller=controller, t_final=t_final)
+    from agent_runtime.core.bundled import resolve_scenario
+
+    return load_scenario(resolve_scenario(str(source)), controller=controller, t_final=t_final)
 
 
 def design(spec: ScenarioSpec):
@@ -123,9 +127,11 @@ def run(spec: ScenarioSpec | Mapping[str, Any] | str | Path, *, runs_dir: str | 
     except ValueError as exc:
         raise ConsensusError(str(exc)) from None
     folder = RunFolder(Path(runs_dir), run_id)
+    rrd = str(out) if out else (str(folder.recording) if "save" in viewers else None)
+    # tried before any process starts (a monitor that cannot write its file would die after the start)
+    raise_if(output_problems([Output(folder.path, "runs_dir", folder=True), Output(rrd, "out")]), ConsensusError)
     folder.path.mkdir(parents=True, exist_ok=True)
     path = save_scenario(spec, folder.scenario)
-    rrd = str(out) if out else (str(folder.recording) if "save" in viewers else None)
     viewer_args: list[str] = []
     for v in viewers:
         viewer_args += ["--viewer", v]

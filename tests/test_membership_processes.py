@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.contract.run_folder import AgentPids, RunFolder
+from agent_runtime.contract.run_folder import AgentProcesses, RunFolder
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.membership import plan_from_records
 from agent_runtime.core.network import simulate
@@ -103,7 +103,7 @@ def replay_matches(spec, folder: Path, ids) -> None:
 
 def test_a_crash_leaves_five_that_reach_their_own_average(tmp_path):
     spec, run, folder = launch_ring_running(tmp_path, "crash")
-    pid = AgentPids.read(RunFolder.at(folder).agents).pids[4]
+    pid = AgentProcesses.read(RunFolder.at(folder).agents, folder.name).agents[4].pid
     os.kill(pid, signal.SIGKILL)
     code, out = finish(run)
     assert code == 0, out

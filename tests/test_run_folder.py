@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from agent_runtime.contract.protocol import SCHEMA_VERSION, MonitorStatus, MonitorSummary
-from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, AgentPids, RunFolder, ViewerReady
+from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, AgentProcesses, RunFolder, ViewerReady
+from agent_runtime.system.processes import ProcessIdentity
 from agent_runtime.core.errors import ConsensusError
 
 
@@ -48,23 +49,29 @@ def test_the_default_runs_dir_is_the_one_the_commands_and_the_api_use() -> None:
 def test_the_ready_file_and_the_agents_file_round_trip(tmp_path: Path) -> None:
     ViewerReady(urls={"connect": "rerun+http://127.0.0.1:9876/proxy"}).write(tmp_path / "ready.json")
     assert ViewerReady.read(tmp_path / "ready.json").urls == {"connect": "rerun+http://127.0.0.1:9876/proxy"}
-    AgentPids({2: 4242, 10: 77}).write(tmp_path / "agents.json")
-    assert AgentPids.read(tmp_path / "agents.json").pids == {2: 4242, 10: 77}
+    agents = {2: ProcessIdentity(4242, 17, "boot", ("consensus", "agent", "--id", "2", "--run-id", "r")),
+              10: ProcessIdentity(77, 18, "boot", ("x",))}
+    AgentProcesses("r", agents).write(tmp_path / "agents.json")
+    assert AgentProcesses.read(tmp_path / "agents.json", "r").agents == agents
+    assert AgentProcesses("r", agents).entry_problem(2) is None
+    assert "is not agent 10 of run 'r'" in AgentProcesses("r", agents).entry_problem(10)
     assert json.loads((tmp_path / "agents.json").read_text())["v"] == SCHEMA_VERSION
 
 
 @pytest.mark.parametrize("content, words", [
-    ("not json", ["unreadable pid file"]),
-    (json.dumps({"v": SCHEMA_VERSION - 1, "pids": {"1": 5}}), [f"not a pid file of schema {SCHEMA_VERSION}"]),
-    (json.dumps({"v": SCHEMA_VERSION, "pids": {"1": 5, "x": 6, "3": -1, "4": "7"}}),
-     ["agent id 'x' is not a number", "agent 3: pid -1", "agent 4: pid '7'"]),
-    (json.dumps({"v": SCHEMA_VERSION, "pids": [1, 2]}), ["field 'pids' must be a map, found list"]),
+    ("not json", ["unreadable record of agent processes"]),
+    (json.dumps({"v": SCHEMA_VERSION - 1, "run_id": "r", "agents": {}}),
+     [f"not a record of agent processes of schema {SCHEMA_VERSION}"]),
+    (json.dumps({"v": SCHEMA_VERSION, "run_id": "r", "agents": {"x": {}, "3": {"pid": -1}}}),
+     ["agent id 'x' is not a number", "agent 3: not a process identity"]),
+    (json.dumps({"v": SCHEMA_VERSION, "run_id": "other", "agents": [1, 2]}),
+     ["expected the agents of run 'r', found run 'other'", "field 'agents' must be a map, found list"]),
 ])
 def test_a_malformed_agents_file_is_one_error_naming_the_file_and_every_problem(tmp_path, content, words):
     path = tmp_path / "agents.json"
     path.write_text(content)
     with pytest.raises(ConsensusError) as err:
-        AgentPids.read(path)
+        AgentProcesses.read(path, "r")
     assert str(path) in str(err.value) and all(w in str(err.value) for w in words), str(err.value)
 
 

@@ -617,3 +617,147 @@ def test_clients_refuse_a_router_they_cannot_verify(bundle, tmp_path):
         zenoh.open(config(bundle.config_entries("agent-1", connect=[ep1]))).close()  # control
     finally:
         r.close()
+
+
+# --------------------------------------------------------------------------- every valid run id
+
+
+LONG_IDS = ["x" * 51, "a" * 63, "r-" * 31 + "ab", "_" + "9" * 63]  # 51 to 64 characters, all valid
+
+
+@pytest.mark.parametrize("run_id", LONG_IDS)
+def test_every_valid_run_id_yields_valid_certificates(tmp_path, run_id):
+    """The run id goes whole into each certificate's OU; the CN stays the role; the bundle opens again."""
+    from cryptography import x509
+
+    from agent_runtime.contract.keys import MAX_RUN_ID, check_run_id
+
+    assert check_run_id(run_id) == run_id and 51 <= len(run_id) <= MAX_RUN_ID
+    b = create_bundle(tmp_path / "b", run_id, IN)
+    loaded = load_bundle(b.directory)
+    assert loaded.run_id == run_id
+    ca = x509.load_pem_x509_certificate(b.ca.read_bytes())
+    for role in b.roles:
+        cert = x509.load_pem_x509_certificate(b.cert(role).read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert [a.value for a in cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)] == [role]
+        assert sec.run_id_of_certificate(cert) == run_id
+
+
+def test_a_certificate_of_another_run_is_named(bundle, tmp_path):
+    """Same CA, other run id in the manifest: load_bundle says which run the certificates were made for."""
+    d = tmp_path / "relabelled"
+    d.mkdir(mode=0o700)
+    for p in bundle.directory.iterdir():
+        (d / p.name).write_bytes(p.read_bytes())
+        os.chmod(d / p.name, stat.S_IMODE(p.stat().st_mode))
+    manifest = json.loads((d / "manifest.json").read_text())
+    (d / "manifest.json").write_text(json.dumps(manifest | {"run_id": "another-run"}))
+    with pytest.raises(SecurityError) as e:
+        load_bundle(d)
+    assert f"agent-1: {d / 'agent-1.pem'} was issued for run {RUN!r}, the manifest says 'another-run'" in str(e.value)
+
+
+def test_secure_init_takes_a_64_character_run_id(tmp_path):
+    scen = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+    run_id = "s" * 64
+    proc = subprocess.run([sys.executable, "-m", "agent_runtime.cli", "secure", "init", str(scen),
+                           str(tmp_path / "b"), "--run-id", run_id], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert load_bundle(tmp_path / "b").run_id == run_id
+
+
+def _paper_named(path: Path, name: str) -> Path:
+    text = (Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml").read_text()
+    assert '\nname = "paper"\n' in text
+    path.write_text(text.replace('\nname = "paper"\n', f'\nname = "{name}"\n'))
+    return path
+
+
+@pytest.mark.processes
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("how", ["a 64-character --run-id", "a 40-character scenario name, the default id"])
+def test_a_secure_run_with_a_long_run_id_completes(tmp_path, how):
+    """Real processes over mutual TLS: the certificates of a long run id work on the wire, not only on disk."""
+    name = "a-scenario-name-of-forty-characters-abc"
+    assert len(name) >= 38
+    scen = _paper_named(tmp_path / "long.toml", name)
+    runs = tmp_path / "runs"
+    args = ["run", str(scen), "--t-final", "0.5", "--runs-dir", str(runs)]
+    if how.startswith("a 64"):
+        args += ["--run-id", "L" * 64]
+    proc = subprocess.run([sys.executable, "-m", "agent_runtime.cli", *args], capture_output=True, text=True,
+                          timeout=200, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr and "mutual TLS + access control" in proc.stderr
+    (folder,) = [p for p in runs.iterdir() if p.is_dir()]
+    run_id = folder.name
+    assert (runs / f"{run_id}.rrd").is_file()
+    assert run_id == "L" * 64 if how.startswith("a 64") else (run_id.startswith(name) and len(run_id) > 51)
+    assert load_bundle(folder / "secure").run_id == run_id
+    assert "(identical)" in proc.stdout and "recording" in proc.stdout and "complete" in proc.stdout
+
+
+# --------------------------------------------------------------------------- secure init --host
+
+
+BAD_HOSTS = {"": "is empty", "*": "holds '*'", "a b": "holds a space", "../../x": "holds '/'",
+             "a\nb": "holds a space or a control character", "h" * 300: "has a label of 300 characters",
+             "a." * 130 + "com": "has 263 characters, a DNS name at most 253", "x" * 64 + ".com": "label of 64",
+             "0.0.0.0": "the unspecified address", "::": "the unspecified address", "224.0.0.1": "multicast",
+             "a..b": "an empty label", "router.": "ends with '.'", "-a.example": "starts or ends with '-'",
+             "1.2.3": "neither an IP address nor a DNS name", "fe80::1%eth0": "zone index"}
+
+
+def secure_init_cli(tmp_path: Path, *hosts: str) -> subprocess.CompletedProcess:
+    scen = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+    return subprocess.run([sys.executable, "-m", "agent_runtime.cli", "secure", "init", str(scen),
+                           str(tmp_path / "b"), *(f"--host={h}" for h in hosts)],
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("host", list(BAD_HOSTS), ids=[repr(h)[:20] for h in BAD_HOSTS])
+def test_a_bad_host_is_one_line_exit_2_and_writes_nothing(tmp_path, host):
+    proc = secure_init_cli(tmp_path, "127.0.0.1", host)
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --host: 1 bad router host") and "Traceback" not in proc.stderr
+    assert BAD_HOSTS[host] in lines[0], lines[0]
+    assert not (tmp_path / "b").exists()
+
+
+def test_every_bad_host_is_named_in_one_line(tmp_path):
+    proc = secure_init_cli(tmp_path, *BAD_HOSTS, "localhost")
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert f"{len(BAD_HOSTS)} bad router hosts" in lines[0]
+    for why in BAD_HOSTS.values():
+        assert why in lines[0], why
+    assert "localhost" not in lines[0]
+
+
+def test_good_hosts_go_into_the_certificate_and_the_endpoint(tmp_path):
+    """An internationalised name as its A-label (no traceback), IPv6 in brackets, duplicates once."""
+    from cryptography import x509
+
+    proc = secure_init_cli(tmp_path, "bücher.example", "::1", "192.0.2.10", "bücher.example", "Router-1.lan")
+    assert proc.returncode == 0, proc.stderr
+    b = load_bundle(tmp_path / "b")
+    assert b.router_endpoints == ("tls/xn--bcher-kva.example:7447",)
+    cert = x509.load_pem_x509_certificate(b.cert(ROUTER).read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert san.get_values_for_type(x509.DNSName) == ["xn--bcher-kva.example", "Router-1.lan"]
+    assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["::1", "192.0.2.10"]
+    assert sec.check_hosts(["::1"]) == ("::1",)
+    assert create_bundle(tmp_path / "v6", RUN, IN, hosts=["::1"]).router_endpoints == ("tls/[::1]:7447",)
+
+
+@pytest.mark.parametrize("where", ["/proc/bundle", "/sys/bundle"])
+def test_secure_init_into_a_folder_no_file_can_go_to_is_one_line(where):
+    """Tried first (as root too): it used to be a FileNotFoundError traceback from mkdir."""
+    scen = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+    proc = subprocess.run([sys.executable, "-m", "agent_runtime.cli", "secure", "init", str(scen), where],
+                          capture_output=True, text=True, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith(f"error: bundle directory {where}: cannot create its folder {where}"), lines[0]

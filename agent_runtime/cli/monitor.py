@@ -6,13 +6,14 @@ import logging
 import sys
 from pathlib import Path
 
-from agent_runtime.cli.common import (default_run_id, linger_text, load, run_id_arg, run_id_of, run_options,
-                                      scenario_args, serving_text, warn_insecure)
+from agent_runtime.cli.common import (check_writable, default_run_id, linger_text, load, run_id_arg, run_id_of,
+                                      run_options, scenario_args, serving_text, warn_insecure)
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder, ViewerReady
 from agent_runtime.contract.run_options import MONITOR_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
+from agent_runtime.system.outputs import Output
 from viewer.sinks import add_viewer_arguments
 
 
@@ -26,7 +27,10 @@ def cmd_monitor(args) -> int:
         if args.summary and not Path(args.summary).exists():  # it stopped before the monitor wrote its own
             from agent_runtime.monitor.process import failure_text
 
-            MonitorSummary(run=run_id, status=MonitorStatus.FAILED, error=failure_text(err)).write(args.summary)
+            try:
+                MonitorSummary(run=run_id, status=MonitorStatus.FAILED, error=failure_text(err)).write(args.summary)
+            except OSError:  # the summary's own path is what was refused: the error says so on the terminal
+                pass
         raise
 
 
@@ -38,6 +42,7 @@ def _cmd_monitor(args, run_id: str) -> int:
 
     spec = load(args)
     sinks = sinks_from_args(args, run_id)
+    check_writable([Output(sinks.save, "--out"), Output(args.summary, "--summary")], args.scenario)
     check_sinks(sinks)  # a viewer that cannot work is one line and exit 2, before anything starts
     warn_insecure(args, "monitor")
     opts = run_options(args, run_id)
@@ -95,14 +100,14 @@ def _monitor(args, spec, run_id, sinks, opts, role_entries, mlog, server) -> int
         print(f"monitor: stopped; the recording holds what arrived -> {sinks.save or 'the viewer'}", file=sys.stderr)
         return ExitCode.INTERRUPTED
     where = sinks.save or "the viewer"
-    print(f"monitor: recording {'complete' if summary.complete else 'INCOMPLETE'} -> {where}; rows per agent "
+    print(f"monitor: recording {summary.verdict()} -> {where}; rows per agent "
           f"{summary.rows}" + (f"; conflicts {summary.conflicts}" if summary.conflicts else "")
           + (f"; viewer: {summary.viewer_error}" if summary.viewer_error else ""), file=sys.stderr)
     if server is not None and sinks.serve_linger > 0:
         print(f"monitor: serving the run at {server.web_url} {linger_text(sinks.serve_linger)}", file=sys.stderr,
               flush=True)
         print(f"monitor: viewer server {server.linger(sinks.serve_linger)}", file=sys.stderr)
-    return ExitCode.OK if summary.complete and not summary.viewer_error else ExitCode.FAILED
+    return ExitCode.OK if summary.clean and not summary.viewer_error else ExitCode.FAILED  # a refused message fails it, as under `run`
 
 
 def register(command, common) -> None:
@@ -110,7 +115,7 @@ def register(command, common) -> None:
     p = command("monitor", help="the monitor: a run's telemetry -> Rerun recording",
                 description="Record a run: every step of every agent exactly once, the target, the errors, the "
                             "drift of the invariant sum, the graph and the events. Exit code 0 when the recording "
-                            "is complete.")
+                            "is complete and nothing was rejected; 1 otherwise (it says why).")
     scenario_args(p)
     run_id_arg(p, "default: the scenario file's stem")
     p.add_argument("--summary", metavar="FILE", help="write a JSON summary (rows per agent, completeness)")

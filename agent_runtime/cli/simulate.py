@@ -1,7 +1,7 @@
 """``consensus simulate SCENARIO``: the in-process reference simulation (no Zenoh)."""
 from __future__ import annotations
 
-from agent_runtime.cli.common import load, scenario_args
+from agent_runtime.cli.common import check_writable, load, scenario_args
 from agent_runtime.contract.exit_codes import ExitCode
 
 
@@ -14,10 +14,10 @@ def cmd_simulate(args) -> int:
     from agent_runtime.core.network import simulate
 
     fast = getattr(args, "fast", False)  # callers that build their own Namespace may omit it
-    if args.csv:
-        from viewer.table import check_output_path
+    if args.csv is not None:  # before the simulation, not after
+        from agent_runtime.system.outputs import Output
 
-        check_output_path(args.csv, "--csv")  # before the simulation, not after
+        check_writable([Output(args.csv, "--csv")], args.scenario)
     spec = load(args)
     dyn = dynamics_of(spec)
     res = (simulate_fast if fast else simulate)(spec, dyn)

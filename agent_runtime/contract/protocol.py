@@ -168,7 +168,8 @@ class MonitorStatus(enum.StrEnum):
     """Where the monitor is, as its summary file says."""
 
     RUNNING = "running"
-    COMPLETE = "complete"  # every step of every agent recorded exactly once, no conflict
+    COMPLETE = "complete"  # every step of every agent recorded exactly once, no conflict, nothing rejected
+    REJECTED = "rejected"  # every step is in, but it refused messages: not clean (``rejected`` says which)
     INCOMPLETE = "incomplete"  # it ended with rows missing or conflicting (``rows``, ``conflicts`` say which)
     FAILED = "failed"  # an error stopped it (``error`` says what: a viewer that cannot attach, a barrier timeout)
 
@@ -648,7 +649,8 @@ class MonitorSummary:
     """What the monitor leaves behind: is the recording complete, and what did it refuse."""
 
     run: str
-    complete: bool = False
+    complete: bool = False  # every step of every agent exactly once, and no conflict
+    clean: bool = False  # complete, and nothing was rejected: the recording holds what the agents sent, only that
     rows: dict[str, int] = field(default_factory=dict)  # agent id -> distinct steps recorded
     expected_rows: int = 0
     target: list[float] = field(default_factory=list)
@@ -666,6 +668,18 @@ class MonitorSummary:
     def write(self, path: str | Path | None) -> None:
         if path:
             write_json_atomic(path, {"v": SCHEMA_VERSION, **asdict(self)})
+
+    def verdict(self) -> str:
+        """One phrase: complete, or what is wrong (rows missing, conflicts, messages refused)."""
+        if not self.complete:
+            short = {i: n for i, n in self.rows.items() if n != self.expected_rows}
+            return (f"INCOMPLETE (rows per agent {short or self.rows} of {self.expected_rows}"
+                    + (f"; {len(self.conflicts)} conflicts" if self.conflicts else "") + ")")
+        if self.rejected:
+            reasons = ", ".join(f"{n} {r}" for r, n in sorted(self.rejected.items()))
+            return (f"NOT CLEAN: every step is in, but it rejected {sum(self.rejected.values())} messages "
+                    f"({reasons}): a forgery, a second process with an agent's id, or a misconfigured process")
+        return "complete"
 
     @classmethod
     def read(cls, path: str | Path) -> "MonitorSummary":

@@ -7,7 +7,7 @@
     monitor.json        the monitor's summary (``protocol.MonitorSummary``), its failure included
     monitor.log         the monitor's stdout and stderr
     summary.txt         the summary as the launcher printed it (the verdict, ``launch/verdict.py``)
-    agents.json         agent id -> pid, for ``consensus leave`` (``AgentPids``)
+    agents.json         which process is which agent, while the run goes (``AgentProcesses``)
     designs/            the agents' shared designs (``agent/design_cache.py``; unless --design-cache names one)
     secure/             the run's CA, certificates and access-control policy (``transport/security.py``)
     scenario.json       the scenario the processes read, when the Python API wrote it (``api.run``)
@@ -32,6 +32,7 @@ from typing import Any
 from agent_runtime.contract.protocol import SCHEMA_VERSION, read_json_file
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.system.files import write_json_atomic
+from agent_runtime.system.processes import ProcessIdentity, process_identity
 
 #: where ``consensus run``, ``consensus leave``, a monitor alone and ``api.run`` put runs unless told
 DEFAULT_RUNS_DIR = "runs"
@@ -143,33 +144,80 @@ class ViewerReady:
 
 
 @dataclass(frozen=True)
-class AgentPids:
-    """``agents.json``: the pid of every agent process the launcher started (for ``consensus leave``)."""
+class AgentProcesses:
+    """``agents.json``: which process is which agent of a running ``consensus run`` (for ``consensus leave``).
 
-    pids: Mapping[int, int]
+    Written by the launcher once every agent process started, removed by it when the run ends
+    (however it ends).  A pid alone is not an identity (the kernel reuses pids once their process
+    ended), so each agent is recorded as a ``ProcessIdentity``: pid, start time, boot id and the
+    command line the launcher started.  ``consensus leave`` signals only a process that still
+    matches all of them and whose command line is that agent of that run (:meth:`entry_problem`).
 
-    def write(self, path: str | Path) -> None:
-        write_json_atomic(path, {"v": SCHEMA_VERSION, "pids": {str(i): pid for i, pid in sorted(self.pids.items())}})
+    Why not reach the agent over the run's own authenticated Zenoh channel instead?  That needs a
+    new key, a new grant in the access-control policy and a handler in every agent, and on plain TCP
+    anyone could send it; the process check needs none of these, works the same with and without
+    TLS, and ``consensus leave`` only ever worked on the machine that ran ``consensus run`` (it reads
+    its folder).
+    """
+
+    run_id: str
+    agents: Mapping[int, ProcessIdentity]
 
     @classmethod
-    def read(cls, path: str | Path) -> "AgentPids":
-        data = read_json_file(path, "pid file")
-        raw: Any = data.get("pids")
+    def started(cls, run_id: str, started: Mapping[int, tuple[int, Any]]) -> "AgentProcesses":
+        """From (pid, the command line it was started with) per agent; agents that ended already are left out.
+
+        The command line is the one started, not read back: right after ``Popen`` returned,
+        ``/proc/<pid>/cmdline`` was seen empty here (the exec not yet done)."""
+        agents = {}
+        for i, (pid, argv) in sorted(started.items()):
+            ident = process_identity(pid)
+            if ident is not None:
+                agents[i] = ident.with_argv(argv)
+        return cls(run_id, agents)
+
+    def write(self, path: str | Path) -> None:
+        write_json_atomic(path, {"v": SCHEMA_VERSION, "run_id": self.run_id,
+                                 "agents": {str(i): ident.to_json() for i, ident in sorted(self.agents.items())}})
+
+    @classmethod
+    def read(cls, path: str | Path, run_id: str) -> "AgentProcesses":
+        """The agents of run ``run_id``; one ``ConsensusError`` naming the file for anything else."""
+        if not Path(path).exists():
+            raise ConsensusError(f"{path}: no agents file: run {run_id!r} is not running (`consensus run` removes it "
+                                 f"when a run ends), or it is not a run in {Path(path).parent.parent}")
+        data = read_json_file(path, "record of agent processes")
         problems: list[str] = []
-        pids: dict[int, int] = {}
+        if data.get("run_id") != run_id:
+            problems.append(f"expected the agents of run {run_id!r}, found run {data.get('run_id')!r}")
+        raw: Any = data.get("agents")
+        agents: dict[int, ProcessIdentity] = {}
         if not isinstance(raw, dict):
-            problems.append(f"field 'pids' must be a map, found {type(raw).__name__}")
+            problems.append(f"field 'agents' must be a map, found {type(raw).__name__}")
         else:
-            for key, pid in raw.items():
+            for key, entry in raw.items():
                 if not (isinstance(key, str) and key.isdigit()):
                     problems.append(f"agent id {key!r} is not a number")
-                elif type(pid) is not int or pid <= 0:
-                    problems.append(f"agent {key}: pid {pid!r} is not a positive integer")
-                else:
-                    pids[int(key)] = pid
+                    continue
+                try:
+                    agents[int(key)] = ProcessIdentity.from_json(entry)
+                except ValueError as exc:
+                    problems.append(f"agent {key}: {exc}")
         if problems:
-            raise ConsensusError(problems, header=f"{path}: malformed pid file")
-        return cls(pids=pids)
+            raise ConsensusError(problems, header=f"{path}: malformed agents file")
+        return cls(run_id, agents)
+
+    def entry_problem(self, agent: int) -> str | None:
+        """Is the recorded command line of ``agent`` that of agent ``agent`` of this run?  None if so, else why not."""
+        argv = list(self.agents[agent].argv)
+
+        def has(flag: str, value: str) -> bool:
+            return any(a == flag and b == value for a, b in zip(argv, argv[1:])) or f"{flag}={value}" in argv
+
+        if "agent" in argv and has("--id", str(agent)) and has("--run-id", self.run_id):
+            return None
+        return (f"the recorded command line of pid {self.agents[agent].pid} is not agent {agent} of run "
+                f"{self.run_id!r}")
 
 
-__all__ = ["DEFAULT_RUNS_DIR", "AgentPids", "RunFolder", "ViewerReady"]
+__all__ = ["DEFAULT_RUNS_DIR", "AgentProcesses", "RunFolder", "ViewerReady"]

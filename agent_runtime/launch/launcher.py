@@ -37,7 +37,7 @@ from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.presence import Presence
 from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
-from agent_runtime.contract.run_folder import AgentPids, RunFolder, ViewerReady
+from agent_runtime.contract.run_folder import AgentProcesses, RunFolder, ViewerReady
 from agent_runtime.contract.run_options import RunOptions, agent_argv, monitor_argv
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.scenario import ScenarioSpec
@@ -242,7 +242,8 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         for a in spec.agents:
             cmd = agent_argv(child_run, a.id, result=str(folder.agent_result(a.id)))
             procs[f"agent {a.id}"] = spawn(cmd + list(opts.extra_agent_args.get(a.id, ())), folder.agent_log(a.id))
-        AgentPids({a.id: procs[f"agent {a.id}"].pid for a in spec.agents}).write(folder.agents)
+        AgentProcesses.started(run.run_id, {a.id: (procs[f"agent {a.id}"].pid, procs[f"agent {a.id}"].args)
+                                            for a in spec.agents}).write(folder.agents)
         security = "plain TCP (--insecure: no authentication)" if bundle is None else "mutual TLS + access control"
         print(f"run {run.run_id}: {len(spec.agents)} agent processes + "
               f"{'monitor' if 'monitor' in procs else 'no monitor'}, {spec.n_steps} RK4 steps of h = {spec.h:g} "
@@ -256,6 +257,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         return Launched(ExitCode.INTERRUPTED, None)
     finally:
         stop_all(procs)
+        folder.agents.unlink(missing_ok=True)  # its pids mean nothing now: `consensus leave` must not signal them
         if own is not None:
             try:
                 own.close()

@@ -257,8 +257,10 @@ def _recording_checks(folder: RunFolder, mon: MonitorSummary | str, where: str, 
     if mon.rejected:
         failures.append(f"the monitor rejected {sum(mon.rejected.values())} messages ({_reasons(mon.rejected)})")
     changes = "".join(f"\n  membership: {change}" for change in mon.membership)
-    line = f"{name}: {'complete' if mon.complete else 'INCOMPLETE'}, rows per agent {mon.rows}{changes}"
-    out = [Check(CheckKind.RECORDING, name, {"complete": mon.complete, "rows": dict(mon.rows),
+    state = ("INCOMPLETE" if not mon.complete else
+             "complete but NOT CLEAN (it rejected messages)" if mon.rejected else "complete")
+    line = f"{name}: {state}, rows per agent {mon.rows}{changes}"
+    out = [Check(CheckKind.RECORDING, name, {"complete": mon.complete, "clean": mon.clean, "rows": dict(mon.rows),
                                              "expected_rows": mon.expected_rows, "rejected": dict(mon.rejected),
                                              "status": mon.status, "error": mon.error},
                  shown=(line,), failures=tuple(failures))]

@@ -13,7 +13,10 @@ What it believes (see :class:`TelemetryLedger`): exactly one row per
 (agent, step).  A batch that overlaps rows already recorded is a duplicate
 when identical and a conflict when not; a batch from a second incarnation of
 an agent id, or with a sequence number that does not increase, is refused.
-"Complete" means every step of every agent, exactly once, and no conflict.
+"Complete" means every step of every agent, exactly once, and no conflict;
+"clean" that nothing was rejected as well (a refused message means someone
+else spoke on the run's keys: the monitor then exits 1, by hand as under
+``consensus run``).
 The monitor stops when the recording is complete, or when every agent that
 is not complete has finished, failed or left and nothing arrived for a
 while; it never waits for a message forever.
@@ -274,7 +277,8 @@ class Monitor:
         if rows is None:
             return
         for i, (steps, targets) in sorted(rows.agents.items()):
-            self._log_rows(i, steps, targets)
+            # closed membership: every target is the run's average, already its own line
+            self._log_rows(i, steps, targets if self.ledger.open else None)
         if self.ledger.open:
             self._log_membership(rows.t)
         self.sink.log_network(rows.t, rows.max_abs_error, rows.drift)
@@ -363,6 +367,7 @@ class Monitor:
             rejected[reason] = rejected.get(reason, 0) + n
         s.rejected = rejected
         s.complete = self.ledger.complete and not s.conflicts
+        s.clean = s.complete and not s.rejected  # anything refused: someone else spoke on the run's keys
         s.membership = list(self.ledger.membership_log)
         if self.ledger.open:
             last = min(self.spec.n_steps, max(self.ledger.done_upto - 1, 0))
@@ -372,11 +377,14 @@ class Monitor:
                                                                - targets[i]).max()) for i in comp)}
                             for comp in self.ledger.components_at(last)]
         if s.status is not MonitorStatus.FAILED:
-            s.status = MonitorStatus.COMPLETE if s.complete else MonitorStatus.INCOMPLETE
+            s.status = (MonitorStatus.COMPLETE if s.clean else
+                        MonitorStatus.REJECTED if s.complete else MonitorStatus.INCOMPLETE)
         if self.sink is not None:
             t_end = self.spec.n_steps * self.spec.h
-            if s.complete:
+            if s.clean:
                 self.sink.log_event(t_end, "info", "run complete: every step of every agent recorded exactly once")
+            elif s.complete:
+                self.sink.log_event(t_end, "warning", f"recording {s.verdict()}")
             else:
                 why = f"conflicts: {s.conflicts}" if s.conflicts else f"rows per agent {rows}"
                 self.sink.log_event(t_end, "warning", f"recording incomplete: {why}")
