@@ -414,11 +414,11 @@ UNKNOWN_KEYS = [
      "defaults: unknown key 'controler'; 'controller' is a key of the top level (the keys of [defaults] are k, l)"),
     ("seed = 2", "seed = 2\nweigths = [1.0, 2.0, 3.0]",
      "(top level): unknown key 'weigths'; did you mean 'weights'? (the keys of the top level are name, "
-     "description, h, t_final, seed, controller, telemetry_every, allow_unbalanced, on_departure, weights, defaults, "
-     "agents, topology)"),
+     "description, h, t_final, seed, controller, telemetry_every, allow_unbalanced, on_departure, timing, weights, "
+     "defaults, agents, topology)"),
     ("x0 = [0.25]", "x0 = [0.25]\nX0 = [0.5]",
      "agents[2] (agent 3): unknown key 'X0'; did you mean 'x0'? (the keys of an [[agents]] table are id, name, "
-     "A, B, C, x0, xi0, controller, k, l, R, static_lambda, leave_at, join_at)"),
+     "A, B, C, x0, xi0, controller, k, l, R, static_lambda, leave_at, join_at, h)"),
     ("x0 = [0.25]", "x0 = [0.25]\nk = { method = \"lqr\", qq = 2.0 }",
      "agents[2] (agent 3).k: unknown key 'qq'; did you mean 'q'? (the keys of a gain table are method, q, r, "
      "poles, value)"),
@@ -599,3 +599,73 @@ def test_small_weights_speed_the_consensus_dynamics_up(tmp_path: Path) -> None:
         "h * max_i (in-weight_i / w_i) = 20 (agent 2: in-weight 2, w = 0.001) is above 1.39, the bound under "
         "which RK4 is stable on every graph (the Gershgorin disc of -h W^-1 L then lies in the RK4 stability "
         "region); use h <= 0.000695, smaller edge weights or larger weights",)
+
+
+# --- timing = "async" (docs/async.md) -------------------------------------------------------------
+
+ASYNC = GOOD.replace('controller = "state"', 'controller = "state"\ntiming = "async"').replace(
+    "x0 = [1.0]", "x0 = [1.0]\nh = 0.005").replace("x0 = [0.25]", "x0 = [0.25]\nh = 0.02")
+
+
+def test_async_timing_with_own_steps_loads(tmp_path: Path) -> None:
+    spec = load_scenario(write(tmp_path, ASYNC))
+    assert spec.is_async and spec.timing == "async"
+    assert [spec.h_of(i) for i in spec.ids] == [0.005, 0.01, 0.02]
+    assert [spec.n_steps_of(i) for i in spec.ids] == [200, 100, 50]
+    assert spec.most_steps == 200
+    lockstep = load_scenario(write(tmp_path, GOOD, "g.toml"))
+    assert lockstep.timing == "lockstep" and not lockstep.is_async and lockstep.most_steps == lockstep.n_steps
+
+
+def test_timing_can_be_overridden_and_changes_the_digest(tmp_path: Path) -> None:
+    path = write(tmp_path, GOOD)
+    spec = load_scenario(path, timing="async")
+    assert spec.is_async and spec.digest != load_scenario(path).digest
+
+
+def test_an_own_step_needs_async_timing(tmp_path: Path) -> None:
+    err = load_error(write(tmp_path, ASYNC.replace('timing = "async"\n', "")))
+    assert err.problems == (
+        "agents (agent 1).h: an agent's own step needs timing = \"async\" (in the lockstep every agent takes the "
+        "scenario's h)",
+        "agents (agent 3).h: an agent's own step needs timing = \"async\" (in the lockstep every agent takes the "
+        "scenario's h)")
+
+
+def test_an_unknown_timing_is_named(tmp_path: Path) -> None:
+    err = load_error(write(tmp_path, GOOD.replace("seed = 2", 'seed = 2\ntiming = "asynchronous"')))
+    assert err.problems == ("timing: expected one of ['lockstep', 'async'], found 'asynchronous'",)
+
+
+def test_async_refuses_a_directed_graph_and_lists_every_problem_at_once(tmp_path: Path) -> None:
+    text = ASYNC.replace("undirected = [[1, 2], [2, 3]]", "edges = [[1, 2], [2, 3], [3, 1]]")  # balanced, one way
+    err = load_error(write(tmp_path, text.replace("h = 0.02", "h = 0.03")))
+    assert err.problems == (
+        "timing: \"async\" needs an undirected graph (a_ij = a_ji): graph G has one-way or unequal edges "
+        "[(1, 2), (2, 3), (3, 1)]; each flow P_ij is integrated by i alone and must be matched by the -P_ij that "
+        "j's bookkeeping adds, which needs a_ij = a_ji on every edge (docs/async.md)",
+        "agents (agent 3).h: must divide t_final = 1; t_final / h = 33.333333333333336")
+
+
+def test_async_refuses_an_unbalanced_digraph_even_when_allowed(tmp_path: Path) -> None:
+    text = ASYNC.replace("undirected = [[1, 2], [2, 3]]", "edges = [[1, 2], [2, 3], [3, 1], [1, 3]]")
+    err = load_error(write(tmp_path, text.replace("seed = 2", "seed = 2\nallow_unbalanced = true")))
+    assert any(p.startswith('allow_unbalanced: timing = "async" cannot keep the predicted limit') for p in err.problems)
+
+
+def test_async_refuses_a_switching_schedule(tmp_path: Path) -> None:
+    text = ASYNC.replace('schedule = "fixed"', 'schedule = "periodic"\ndwell = 0.5').replace(
+        "[topology.graphs.G]\nundirected = [[1, 2], [2, 3]]",
+        "[topology.graphs.G]\nundirected = [[1, 2], [2, 3]]\n\n[topology.graphs.H]\nundirected = [[1, 3], [2, 3]]")
+    err = load_error(write(tmp_path, text))
+    assert err.problems == ('topology: timing = "async" needs one fixed graph: each agent would switch graphs at '
+                            "its own clock, and the convergence argument of docs/async.md is for a fixed graph",)
+
+
+def test_an_own_step_too_large_for_rk4_is_named_with_the_bound(tmp_path: Path) -> None:
+    # agent 3 hears agent 2 with weight 3 (w = 1): h * rate = 0.5 * 3 is above the bound, 0.25 * 3 is not
+    text = ASYNC.replace("undirected = [[1, 2], [2, 3]]", "undirected = [[1, 2], [2, 3, 3.0]]")
+    assert load_scenario(write(tmp_path, text.replace("h = 0.02", "h = 0.25"))).h_of(3) == 0.25
+    err = load_error(write(tmp_path, text.replace("h = 0.02", "h = 0.5"), "big.toml"))
+    assert err.problems == ("agents (agent 3).h: h = 0.5 is too large for its consensus dynamics: h * in-weight / w "
+                            "= 1.5 is above 1.39 (see the scenario's h); use h <= 0.4633",)

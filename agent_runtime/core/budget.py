@@ -68,7 +68,7 @@ class RunBudget:
 
 def run_budget(spec: ScenarioSpec) -> RunBudget:
     """The figures of ``spec``'s run, from its sizes alone (nothing is allocated)."""
-    rows = spec.n_steps + 1
+    rows = spec.most_steps + 1  # timing "async": the agent with the smallest own h takes the most
     n_agents = len(spec.agents)
     m = spec.agents[0].plant.m
     # LocalDynamics state: x (n), the observer xi (n) under ctr:output, z (m)
@@ -76,7 +76,7 @@ def run_budget(spec: ScenarioSpec) -> RunBudget:
     per_y = rows * n_agents * m * _FLOAT
     simulate = rows * (_FLOAT + state * _FLOAT + _INT) + 4 * per_y + 2 * per_y
     monitor = 3 * per_y + 2 * rows * n_agents * _FLOAT + rows * n_agents * _BOOL
-    return RunBudget(n_steps=spec.n_steps, n_agents=n_agents, m=m, simulate_bytes=simulate,
+    return RunBudget(n_steps=spec.most_steps, n_agents=n_agents, m=m, simulate_bytes=simulate,
                      monitor_bytes=monitor)
 
 
@@ -104,7 +104,8 @@ def budget_problems(spec: ScenarioSpec, budget: RunBudget, ram_bytes: int | None
     """Every bound ``budget`` breaks, with its figures (pure; ``ram_bytes`` None skips memory)."""
     problems = []
     if budget.n_steps > MAX_STEPS:
-        problems.append(f"h, t_final: t_final / h = {spec.t_final:g} / {spec.h:g} = {budget.n_steps:,} RK4 "
+        h = spec.t_final / budget.n_steps
+        problems.append(f"h, t_final: t_final / h = {spec.t_final:g} / {h:g} = {budget.n_steps:,} RK4 "
                         f"steps, more than {MAX_STEPS:,}; raise h or lower t_final (--t-final T)")
     if ram_bytes is not None and budget.largest_bytes > RAM_FRACTION * ram_bytes:
         problems.append(f"memory: over {budget.rows:,} step points, consensus simulate would hold "

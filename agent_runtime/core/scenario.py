@@ -35,8 +35,8 @@ from agent_runtime.core.errors import ConsensusError, ScenarioError
 from agent_runtime.core.plant import Plant, check_assumptions, make_plant
 from agent_runtime.core.scenario_schema import (AGENT, DEFAULTS, DEPARTURE_POLICIES, GAIN, GAIN_METHODS, GRAPH,
                                                 GRAPH_FORMS, MAX_ABS, MAX_ID, MAX_INT, METHOD_KEYS, MIN_POSITIVE,
-                                                PRESET_KEYS, PRESETS, SCHEDULE_KEYS, SCHEDULE_KINDS, TOP, TOPOLOGY, Key,
-                                                Table, unknown_key_problems)
+                                                PRESET_KEYS, PRESETS, SCHEDULE_KEYS, SCHEDULE_KINDS, TIMINGS, TOP,
+                                                TOPOLOGY, Key, Table, unknown_key_problems)
 from topology import presets
 from topology.graph import Digraph, balance_problems, check_graph, digraph, left_null_vector, undirected
 from topology.schedule import Schedule, at_times, check_schedule, fixed, periodic
@@ -71,6 +71,7 @@ class AgentSpec:
     xi0: np.ndarray
     leave_at: float | None = None  # open membership: the time this agent leaves (docs/membership.md)
     join_at: float | None = None  # open membership: the time this agent joins, with z = y(join_at)
+    h: float | None = None  # timing "async": this agent's own RK4 step (None: the scenario's h)
 
     @property
     def controller(self) -> str:
@@ -99,10 +100,30 @@ class ScenarioSpec:
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
     #: "stop" (a departure stops the run) or "continue" (the survivors re-average: docs/membership.md)
     on_departure: str = "stop"
+    #: "lockstep" (every stage a barrier) or "async" (own clocks, own steps, cumulative flows: docs/async.md)
+    timing: str = "lockstep"
 
     @property
     def open_membership(self) -> bool:
         return self.on_departure == "continue"
+
+    @property
+    def is_async(self) -> bool:
+        return self.timing == "async"
+
+    def h_of(self, agent_id: int) -> float:
+        """The RK4 step agent ``agent_id`` takes: its own h (async only) or the scenario's."""
+        own = self.agent(agent_id).h
+        return self.h if own is None else own
+
+    def n_steps_of(self, agent_id: int) -> int:
+        """How many steps agent ``agent_id`` takes to reach t_final with its own step."""
+        return self.n_steps if self.agent(agent_id).h is None else round(self.t_final / self.h_of(agent_id))
+
+    @property
+    def most_steps(self) -> int:
+        """The largest number of steps an agent takes (the lockstep: ``n_steps``)."""
+        return max([self.n_steps] + [self.n_steps_of(a.id) for a in self.agents if a.h is not None])
 
     def window(self, agent_id: int) -> tuple[int, int]:
         """The steps (first, last) agent ``agent_id`` computes by the scenario: its join and leave."""
@@ -194,8 +215,8 @@ def save_scenario(spec: ScenarioSpec, path: str | Path) -> Path:
 
 
 def load_scenario(path: str | Path, *, controller: str | None = None,
-                  t_final: float | None = None) -> ScenarioSpec:
-    """Read and check a scenario file; ``controller``/``t_final`` override the file."""
+                  t_final: float | None = None, timing: str | None = None) -> ScenarioSpec:
+    """Read and check a scenario file; ``controller``/``t_final``/``timing`` override the file."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -222,6 +243,8 @@ def load_scenario(path: str | Path, *, controller: str | None = None,
                 a.pop("controller", None)
     if t_final is not None:
         raw["t_final"] = t_final
+    if timing is not None:
+        raw["timing"] = timing
     return scenario_from_dict(raw, source=str(path))
 
 
@@ -461,9 +484,11 @@ def _agents(p: _Problems, raw: Mapping[str, Any], seed: int) -> tuple[list[Agent
             continue
         leave_at = _number(p, a, "leave_at", None, AGENT["leave_at"], where=where + ".")
         join_at = _number(p, a, "join_at", None, AGENT["join_at"], where=where + ".")
+        own_h = _number(p, a, "h", None, AGENT["h"], where=where + ".")
         specs.append(AgentSpec(id=aid, name=name, plant=plant, options=options, x0=x0, xi0=xi0,
                                leave_at=None if leave_at is None else float(leave_at),
-                               join_at=None if join_at is None else float(join_at)))
+                               join_at=None if join_at is None else float(join_at),
+                               h=None if own_h is None else float(own_h)))
     return specs, declared
 
 
@@ -741,6 +766,11 @@ def scenario_from_dict(raw: Mapping[str, Any], *, source: str = "<scenario>") ->
         p.add("on_departure", f"expected one of {list(DEPARTURE_POLICIES)}, found {on_departure!r}")
         on_departure = "stop"
     _membership_problems(p, agents, schedule, on_departure, h, t_final)
+    timing = raw.get("timing", "lockstep")
+    if timing not in TIMINGS:
+        p.add("timing", f"expected one of {list(TIMINGS)}, found {timing!r}")
+        timing = "lockstep"
+    _timing_problems(p, agents, schedule, timing, t_final, allow_unbalanced, weights)
     if p.items:
         raise ScenarioError(p.items, header=f"{source}: {len(p.items)} problem(s) in the scenario")
     agents.sort(key=lambda a: a.id)
@@ -749,7 +779,7 @@ def scenario_from_dict(raw: Mapping[str, Any], *, source: str = "<scenario>") ->
         t_final=float(t_final), n_steps=n_steps, seed=int(seed), agents=tuple(agents),
         schedule=schedule, weights=weights, allow_unbalanced=allow_unbalanced,
         telemetry_every=int(every), digest=digest_of(raw), schedule_report=report, raw=copy.deepcopy(dict(raw)),
-        on_departure=on_departure,
+        on_departure=on_departure, timing=timing,
     )
 
 
@@ -784,3 +814,46 @@ def _membership_problems(p: _Problems, agents: Sequence[AgentSpec], schedule: Sc
     for a in agents:
         if a.leave_at is not None and a.join_at is not None and a.join_at >= a.leave_at:
             p.add(f"agents ({a.name})", f"join_at = {a.join_at} must come before leave_at = {a.leave_at}")
+
+
+def _timing_problems(p: _Problems, agents: Sequence[AgentSpec], schedule: Schedule | None, timing: str,
+                     t_final: float | None, allow_unbalanced: bool, weights: tuple[float, ...] | None) -> None:
+    """Timing "async" only where its flow bookkeeping is exact and its steps are sound (docs/async.md)."""
+    own = [a for a in agents if a.h is not None]
+    if timing != "async":
+        for a in own:
+            p.add(f"agents ({a.name}).h", "an agent's own step needs timing = \"async\" (in the lockstep every "
+                  "agent takes the scenario's h)")
+        return
+    why = ("each flow P_ij is integrated by i alone and must be matched by the -P_ij that j's bookkeeping "
+           "adds, which needs a_ij = a_ji on every edge (docs/async.md)")
+    if allow_unbalanced:
+        p.add("allow_unbalanced", f'timing = "async" cannot keep the predicted limit of an unbalanced digraph: {why}')
+    for a in agents:
+        if a.leave_at is not None or a.join_at is not None:
+            p.add(f"agents ({a.name})", 'scheduled leave_at/join_at are not supported with timing = "async" yet '
+                  "(an async agent leaves or joins by its process; docs/async.md)")
+    if schedule is not None:
+        if len(set(schedule.used_modes)) > 1:
+            p.add("topology", 'timing = "async" needs one fixed graph: each agent would switch graphs at its '
+                  "own clock, and the convergence argument of docs/async.md is for a fixed graph")
+        for n in sorted(set(schedule.used_modes)):
+            g = schedule.modes[n]
+            weight = {(e.src, e.dst): e.weight for e in g.edges}
+            one_way = sorted((j, i) for (j, i), a in weight.items() if weight.get((i, j)) != a)
+            if one_way:
+                p.add("timing", f'"async" needs an undirected graph (a_ij = a_ji): graph {g.name or n} has '
+                      f"one-way or unequal edges {one_way[:6]}; {why}")
+    for a in own:
+        ratio = t_final / a.h if t_final else 0.0
+        if t_final and abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+            p.add(f"agents ({a.name}).h", f"must divide t_final = {t_final:g}; t_final / h = {ratio}")
+    if schedule is not None:
+        g = schedule.modes[schedule.used_modes[0]]
+        by_id = dict(zip(sorted(a.id for a in agents), weights)) if weights else {}
+        for a in own:
+            rate = sum(w for _, w in g.in_neighbours(a.id)) / by_id.get(a.id, 1.0) if a.id in g.nodes else 0.0
+            if a.h * rate > RK4_DISC:
+                p.add(f"agents ({a.name}).h", f"h = {a.h:g} is too large for its consensus dynamics: "
+                      f"h * in-weight / w = {a.h * rate:.4g} is above {RK4_DISC} (see the scenario's h); "
+                      f"use h <= {RK4_DISC / rate:.4g}")

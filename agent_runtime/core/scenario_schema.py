@@ -54,6 +54,7 @@ SCHEDULE_KINDS = ("fixed", "periodic", "times")
 PRESETS = ("path", "ring", "directed_ring", "complete", "star", "random_balanced")
 GRAPH_FORMS = ("edges", "undirected", "preset")
 DEPARTURE_POLICIES = ("stop", "continue")
+TIMINGS = ("lockstep", "async")
 
 #: the keys of a gain table that each method uses (``method`` itself aside)
 METHOD_KEYS: Mapping[str, tuple[str, ...]] = {"lqr": ("q", "r"), "place": ("poles",), "given": ("value",)}
@@ -142,6 +143,9 @@ TOP = Table("scenario", "the top level", "A scenario: agents, graphs and how the
     Key("on_departure", {"enum": list(DEPARTURE_POLICIES)}, "What a departed agent does to the run: \"stop\" "
         "it (default) or \"continue\" among the survivors, who re-average (undirected graphs only; "
         "docs/membership.md)."),
+    Key("timing", {"enum": list(TIMINGS)}, "\"lockstep\" (default): every RK4 stage a barrier, bit-identical to "
+        "the in-process reference; \"async\": each agent steps on its own clock with its own h and never waits, "
+        "the exact average kept by cumulative flows (a fixed undirected graph; docs/async.md)."),
     Key("weights", {"type": "array", "minItems": 1, "items": POSITIVE},
         "rem:weighted: one weight per agent, in increasing agent id."),
     Key("defaults", _ref("defaults"), "The gain tables of agents that give none."),
@@ -182,6 +186,8 @@ AGENT = Table("agent", "an [[agents]] table", "One agent: x' = A x + B u, y = C 
         "multiple of h; at or after t_final: never)."),
     Key("join_at", POSITIVE, "on_departure = \"continue\": the agent joins the run at this time (a "
         "multiple of h; at or after t_final: never), with z = y(join_at)."),
+    Key("h", POSITIVE, "timing = \"async\" only: this agent's own RK4 step (default: the top-level h); it "
+        "must divide t_final."),
 ))
 
 TOPOLOGY = Table("topology", "[topology]", "The graphs and how they switch (ctr:abs, rem:switch).", (
@@ -301,6 +307,9 @@ def _graph_schema() -> dict[str, Any]:
 def json_schema() -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of a scenario file, from the tables above."""
     top = _object(TOP)
+    # an agent's own h is for timing "async" only
+    top["allOf"] = [{"if": {"not": _when("timing", "async")},
+                     "then": {"properties": {"agents": {"items": _forbid(("h",))}}}}]
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": "consensus-runtime scenario",
