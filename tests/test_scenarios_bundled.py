@@ -45,8 +45,9 @@ def _args(path: Path) -> argparse.Namespace:
 
 
 # membership.toml has a scheduled join and leave: each component's own average is checked in
-# tests/test_membership.py (test_survivors_reach_the_average_of_their_own_entry_values_per_component)
-FIXED_MEMBERS = [p for p in BUNDLED if p.name != "membership.toml"]
+# tests/test_membership.py (test_survivors_reach_the_average_of_their_own_entry_values_per_component);
+# async.toml (timing = "async") has no lockstep reference: test_the_async_scenario_converges below
+FIXED_MEMBERS = [p for p in BUNDLED if p.name not in ("membership.toml", "async.toml")]
 
 
 @pytest.mark.parametrize("path", FIXED_MEMBERS, ids=[p.stem for p in FIXED_MEMBERS])
@@ -136,3 +137,24 @@ def test_unbalanced_scenario_reaches_the_predicted_limit_not_the_average() -> No
     dyn = {i: d for i, (d, _) in design_network(spec).items()}
     res = simulate(spec, dyn)
     assert np.abs(res.y[-1, :, 0] - limit).max() < 1e-4
+
+
+def test_the_async_scenario_converges_with_faults_and_keeps_the_sum_exactly(capsys: pytest.CaptureFixture[str]) -> None:
+    """scenarios/async.toml in the asynchronous simulation (core/async_network.py), under loss and delay."""
+    from agent_runtime.core.async_faults import FaultSpec
+    from agent_runtime.core.async_network import simulate_async
+
+    path = SCENARIOS / "async.toml"
+    spec = load_scenario(path)
+    assert spec.is_async and len(spec.ids) == 16 and len(set(spec.weights)) > 1
+    assert {spec.h_of(i) for i in spec.ids} == {0.005, 0.01, 0.02}
+    assert cli.design.cmd_design(_args(path)) == 0
+    capsys.readouterr()
+    dyn = {i: d for i, (d, _) in design_network(spec).items()}
+    res = simulate_async(spec, dyn, FaultSpec(loss=0.2, delay_ms=(0.0, 20.0), clock_drift=0.01, fault_seed=3))
+    w = np.array(spec.weights)
+    y0 = spec.initial_outputs()
+    target = (w[:, None] * y0).sum(axis=0) / w.sum()
+    assert np.abs(res.y_final - target).max() < 1e-6
+    assert res.flush_complete and res.drift <= 1e-12
+    assert np.ptp(y0) > 1.0

@@ -17,6 +17,36 @@ def scenario_args(p: argparse.ArgumentParser) -> None:
     add_run_arguments(p, SCENARIO_OPTIONS, group="scenario overrides")
 
 
+def fault_args(p: argparse.ArgumentParser) -> None:
+    """The injected faults of the asynchronous mode (docs/async.md): off unless asked for, seeded."""
+    g = p.add_argument_group("injected faults (timing async)")
+    g.add_argument("--loss", type=float, default=0.0, metavar="P",
+                   help="drop each message with probability P (default 0)")
+    g.add_argument("--delay-ms", default="0:0", metavar="LO:HI",
+                   help="delay each message uniformly in [LO, HI] milliseconds, which reorders them (default 0:0)")
+    g.add_argument("--clock-drift", type=float, default=0.0, metavar="D",
+                   help="each agent's clock runs at a rate off by up to +-D, e.g. 0.01 (default 0)")
+    g.add_argument("--fault-seed", type=int, default=0, metavar="N",
+                   help="seeds the faults, apart from the scenario's own seed that draws x0 (default 0)")
+
+
+def faults_of(args, ids):
+    """The ``FaultSpec`` the fault flags ask for, every problem listed at once."""
+    from agent_runtime.core.async_faults import FaultSpec, fault_problems, parse_delay_ms
+
+    problems = []
+    try:
+        delay = parse_delay_ms(getattr(args, "delay_ms", "0:0"))
+    except ConsensusError as err:
+        problems.extend(err.problems)
+        delay = (0.0, 0.0)
+    faults = FaultSpec(loss=getattr(args, "loss", 0.0), delay_ms=delay, clock_drift=getattr(args, "clock_drift", 0.0),
+                       fault_seed=getattr(args, "fault_seed", 0))
+    problems += [f"--{p}" for p in fault_problems(faults, ids)]
+    raise_if(problems, ConsensusError, header=f"{len(problems)} problem(s) with the injected faults")
+    return faults
+
+
 def run_id_of(args, default: str) -> str:
     try:
         return keys.check_run_id(args.run_id or default)

@@ -1,7 +1,12 @@
-"""``consensus simulate SCENARIO``: the in-process reference simulation (no Zenoh)."""
+"""``consensus simulate SCENARIO``: the in-process reference simulation (no Zenoh).
+
+For a scenario with ``timing = "async"``: the asynchronous in-process simulation
+(``core/async_network.py``) with the injected faults asked for, checked by the replay of every
+agent's recorded inputs.
+"""
 from __future__ import annotations
 
-from agent_runtime.cli.common import load, scenario_args
+from agent_runtime.cli.common import fault_args, faults_of, load, scenario_args
 
 
 def cmd_simulate(args) -> int:
@@ -18,6 +23,16 @@ def cmd_simulate(args) -> int:
 
         check_output_path(args.csv, "--csv")  # before the simulation, not after
     spec = load(args)
+    if spec.is_async:
+        return _simulate_async(args, spec)
+    from agent_runtime.core.errors import ConsensusError, raise_if
+
+    asked = [flag for flag, given in (("--loss", getattr(args, "loss", 0.0)),
+                                      ("--delay-ms", getattr(args, "delay_ms", "0:0") not in ("0:0", "0")),
+                                      ("--clock-drift", getattr(args, "clock_drift", 0.0)),
+                                      ("--naive", getattr(args, "naive", False))) if given]
+    raise_if([f"{flag}: for timing = \"async\" only; {spec.source} has timing = \"lockstep\", whose every "
+              "stage is a barrier with nothing lost or late" for flag in asked], ConsensusError)
     dyn = dynamics_of(spec)
     res = (simulate_fast if fast else simulate)(spec, dyn)
     err = np.abs(res.error())
@@ -69,6 +84,52 @@ def _print_membership(spec, res) -> None:
               f"largest |e_i(T)| = {worst:.3e}, drift of its sum {drift:.3e}")
 
 
+def _simulate_async(args, spec) -> int:
+    """timing = "async": the asynchronous in-process simulation with the faults asked for, and its replay."""
+    import numpy as np
+
+    from agent_runtime.core.agent_designs import dynamics_of
+    from agent_runtime.core.async_network import async_setups, initial_states, simulate_async
+    from agent_runtime.core.async_replay import replay_network, same_bits
+    from agent_runtime.core.errors import ConsensusError, raise_if
+
+    raise_if([f"{flag}: not available with timing = \"async\" (the asynchronous simulation has no {what})"
+              for flag, what, given in (("--fast", "one-matrix mode", getattr(args, "fast", False)),
+                                        ("--csv", "tidy table yet", args.csv)) if given], ConsensusError)
+    faults = faults_of(args, spec.ids)
+    naive = getattr(args, "naive", False)
+    dyn = dynamics_of(spec)
+    res = simulate_async(spec, dyn, faults, naive=naive)
+    steps = sorted({spec.h_of(i) for i in spec.ids})
+    kind = "the naive baseline (last received z_j used directly, no flows)" if naive else "cumulative flows"
+    print(f"asynchronous in-process simulation ({kind}): {spec.name}, {len(spec.ids)} agents on their own "
+          f"clocks, own steps h in {{{', '.join(f'{h:g}' for h in steps)}}}, t_final = {spec.t_final:g}")
+    print(f"  faults: {faults.describe()}")
+    print(f"  target {spec.target_label} = {np.array2string(res.target, precision=6)} (from the initial outputs alone)")
+    for n, i in enumerate(spec.ids):
+        r = res.runs[i]
+        print(f"  agent {i:>3}: h = {r.h:g}, clock rate {r.rate:.5f}, {r.steps} steps, "
+              f"y(T) = {np.array2string(res.y_final[n], precision=6):<14} "
+              f"|e(T)| = {np.abs(res.y_final[n] - res.target).max():.2e}")
+    c = res.counters
+    print(f"  largest |y_i(T) - target| = {res.largest_error:.3e}; relative drift of sum w_i z_i after the "
+          f"flush = {res.drift:.3e}")
+    print(f"  messages: {c.sent} sent, {c.lost} lost, {c.cut} cut, {c.delayed} delayed, {c.superseded} superseded, "
+          f"{c.retransmitted} retransmitted in the flush; oldest value used {res.max_age * 1000:.0f} ms old")
+    if not naive:
+        if res.flush_complete:
+            print("  flush: complete (every agent holds every neighbour's final flows, acknowledged)")
+        else:
+            left = {i: r.unflushed for i, r in res.runs.items() if r.unflushed}
+            print(f"  flush: NOT complete; mass in flight {res.in_flight:.3e}; unacknowledged: {left}")
+    again = replay_network(async_setups(spec, dyn, naive=naive), initial_states(spec, dyn),
+                           {i: r.record for i, r in res.runs.items()})
+    differ = [i for i in spec.ids if not same_bits(again[i].states, res.runs[i].states)
+              or again[i].final_z != res.runs[i].final_z]
+    print(f"  replay of every agent's recorded inputs: {'bit-identical' if not differ else f'DIFFERS for {differ}'}")
+    return 1 if differ else 0
+
+
 def register(command, common) -> None:
     """Add the subcommand: ``command(name, **kw)`` makes its subparser, ``common`` holds the shared flags."""
     p = command("simulate", help="the in-process reference simulation (same RK4 kernel, no Zenoh)",
@@ -82,4 +143,8 @@ def register(command, common) -> None:
                    help="one matrix per RK4 step for the whole network (agent_runtime.core.fast_reference), "
                         "about 100x faster; equal to the default exact mode only up to round-off. "
                         "`consensus run` checks the agents against the exact mode, bit for bit")
+    p.add_argument("--naive", action="store_true",
+                   help="timing async only: the naive baseline (the last received z_j used directly, no flows), "
+                        "whose sum drifts")
+    fault_args(p)
     p.set_defaults(func=cmd_simulate)
