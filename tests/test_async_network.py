@@ -306,3 +306,22 @@ def test_the_simulate_command_says_it_is_the_asynchronous_simulation_with_the_fa
     naive = capsys.readouterr().out
     assert "(the naive baseline (last received z_j used directly, no flows))" in naive
     assert float(naive.split("relative drift of sum w_i z_i after the flush = ")[1].split()[0]) > 1e-6
+
+
+def test_the_fault_flags_parse_and_bad_ones_are_listed_at_once(capsys) -> None:
+    from agent_runtime import cli
+
+    args = cli.build_parser().parse_args(["simulate", str(SMALL), "--loss", "0.25", "--delay-ms", "5:40",
+                                          "--clock-drift", "0.02", "--fault-seed", "9"])
+    from agent_runtime.cli.common import faults_of
+
+    assert faults_of(args, [1, 2, 3, 4, 5]) == FaultSpec(loss=0.25, delay_ms=(5.0, 40.0), clock_drift=0.02,
+                                                         fault_seed=9)
+    assert cli.main(["simulate", str(SMALL), "--loss", "1", "--delay-ms", "40:5", "--fault-seed", "-3"]) == 2
+    err = capsys.readouterr().err
+    assert "3 problem(s) with the injected faults" in err
+    assert "--loss: expected a probability in [0, 1)" in err and "--delay-ms: expected LO:HI" in err
+    assert "--fault-seed: expected an integer in [0, 2**63), found -3" in err
+    lockstep = HERE.parent / "scenarios" / "mimo.toml"
+    assert cli.main(["simulate", str(lockstep), "--loss", "0.1"]) == 2
+    assert '--loss: for timing = "async" only' in capsys.readouterr().err

@@ -244,6 +244,7 @@ class AsyncAgent:
         # each end owns half the edge (the sum of both ends is ctr:abs); the naive baseline takes all of a_ij
         self._gain = {j: a if setup.naive else 0.5 * a for j, a in setup.neighbours}
         self._maps: dict[tuple[int, ...], StepMap] = {}  # live edges -> the step map of their gain sum
+        self._prepare()
         self.record = AsyncRecord(setup.id)
         self.published: list[FlowMessage] = [self._message()]
 
@@ -339,6 +340,7 @@ class AsyncAgent:
         self.flows.pop(j, None)
         self.acked.pop(j, None)
         self._used = tuple(u for u in self._used if u[0] != j)
+        self._prepare()
         self._set_z()
 
     def has_news(self) -> bool:
@@ -363,14 +365,12 @@ class AsyncAgent:
         if changed:  # unchanged values give the very same z: the formula of the same numbers
             self._set_z()
             self._used = tuple((j, msg.incarnation, msg.seq) for j, msg in sorted(self.held.items()))
+            self._prepare()
         return self._used
 
-    def step(self) -> FlowMessage:
-        """Take in, one RK4 step of h_i with the held values, publish: the message of sequence k + 1."""
-        if self.stopped:
-            raise RuntimeError(f"agent {self.setup.id}: step {self.k} is past its last step {self.setup.n_steps}")
-        self.record.steps.append(self._take_in())
-        setup, held = self.setup, self.held
+    def _prepare(self) -> None:
+        """What the next steps use, fixed until the held values change: live edges, their gains and values, u."""
+        held, setup = self.held, self.setup
         # a neighbour that took its last step has a frozen P_ji: the edge carries no more flow either way
         live = tuple(j for j, _, _ in self._used if not held[j].final)
         step = self._maps.get(live)
@@ -380,13 +380,25 @@ class AsyncAgent:
         gains = [self._gain[j] for j in live]
         if self.m == 1:
             zhat = [held[j].z[0] for j in live]
-            self.s, zsum = step.apply1(self.s, math.fsum([g * z for g, z in zip(gains, zhat)]))
+            u = math.fsum([g * z for g, z in zip(gains, zhat)])
         else:
             zhat = [np.array(held[j].z) for j in live]
-            self.s, zsum = step.apply(self.s, sum((g * z for g, z in zip(gains, zhat)), np.zeros(self.m)))
-        if not setup.naive:
-            flows, c = self.flows, setup.h / 6.0
-            for j, g, zj in zip(live, gains, zhat):
+            u = sum((g * z for g, z in zip(gains, zhat)), np.zeros(self.m))
+        self._inputs = (step, tuple(zip(live, gains, zhat)), u)
+
+    def step(self) -> FlowMessage:
+        """Take in, one RK4 step of h_i with the held values, publish: the message of sequence k + 1."""
+        if self.stopped:
+            raise RuntimeError(f"agent {self.setup.id}: step {self.k} is past its last step {self.setup.n_steps}")
+        self.record.steps.append(self._take_in())
+        step, edges, u = self._inputs
+        if self.m == 1:
+            self.s, zsum = step.apply1(self.s, u)
+        else:
+            self.s, zsum = step.apply(self.s, u)
+        if not self.setup.naive:
+            flows, c = self.flows, self.setup.h / 6.0
+            for j, g, zj in edges:
                 inc, p = flows[j]
                 # dP_ij = h/6 sum_r c_r g_ij (z_i^(r) - zhat_j): the RK4 combination of the edge's rate
                 if self.m == 1:
