@@ -14,7 +14,7 @@ import pytest
 
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.async_faults import (Fate, FaultSpec, LinkCut, LinkFaults, check_faults, clock_rate,
-                                             fault_problems, parse_delay_ms)
+                                             fault_problems, message_uniforms, parse_delay_ms)
 from agent_runtime.core.async_flows import (Ack, AsyncAgent, AsyncRecord, AsyncSetup, FlowMessage, Receipt,
                                             StepMap)
 from agent_runtime.core.async_network import async_setups, initial_states
@@ -291,27 +291,35 @@ def test_delay_ms_refuses_with_the_form_expected(text: str) -> None:
         parse_delay_ms(text)
 
 
-def test_link_fates_are_seeded_per_link_and_the_loss_rate_is_the_one_asked_for() -> None:
+def test_a_message_fate_is_a_function_of_the_message_and_the_loss_rate_is_the_one_asked_for() -> None:
     f = FaultSpec(loss=0.3, delay_ms=(10.0, 20.0), fault_seed=4)
-    first = [LinkFaults(f, 1, 2).fate(0.0)]
-    a, b, c = LinkFaults(f, 1, 2), LinkFaults(f, 1, 2), LinkFaults(f, 2, 1)
-    fa = [a.fate(0.0) for _ in range(3000)]
-    assert fa == [b.fate(0.0) for _ in range(3000)] and fa[:1] == first
-    assert fa != [c.fate(0.0) for _ in range(3000)]
+    a, b, back = LinkFaults(f, 1, 2), LinkFaults(f, 1, 2), LinkFaults(f, 2, 1)
+    fa = [a.fate(0.0, seq) for seq in range(3000)]
+    # in any order, on any instance: the fate of message seq is the same (a receiver can compute it too)
+    assert [b.fate(0.0, seq) for seq in reversed(range(3000))][::-1] == fa
+    assert fa != [back.fate(0.0, seq) for seq in range(3000)]
+    assert fa != [LinkFaults(FaultSpec(loss=0.3, delay_ms=(10.0, 20.0), fault_seed=5), 1, 2).fate(0.0, seq)
+                  for seq in range(3000)]
+    for seq in (0, 17, 1023, 1024, 2999):  # the block-wise draws are the one-by-one draws, bit for bit
+        u_loss, u_delay = message_uniforms(4, 1, 2, seq)
+        assert fa[seq] == ((Fate.LOST, 0.0) if u_loss < 0.3 else (Fate.SENT, 0.010 + (0.020 - 0.010) * u_delay))
     lost = sum(fate is Fate.LOST for fate, _ in fa)
     n, p = len(fa), 0.3
     assert abs(lost - n * p) < 5 * math.sqrt(n * p * (1 - p))  # binomial, 5 standard deviations
     delays = [d for fate, d in fa if fate is Fate.SENT]
     assert 0.010 <= min(delays) and max(delays) <= 0.020 and max(delays) - min(delays) > 0.009
-    flush = LinkFaults(f, 1, 2, flush=True)
-    assert [flush.fate(0.0) for _ in range(50)] != fa[:50]  # the flush draws from its own stream
+    us = [message_uniforms(4, 1, 2, seq)[1] for seq in range(4000)]
+    assert all(0.0 <= u < 1.0 for u in us) and abs(sum(us) / len(us) - 0.5) < 5 * math.sqrt(1 / 12 / len(us))
+    # retransmissions and acknowledgements draw apart from the first sending
+    assert [a.fate(0.0, 7, attempt) for attempt in range(1, 40)] != [fa[7]] * 39
+    assert message_uniforms(4, 1, 2, 7, 1) != message_uniforms(4, 1, 2, 7, 1, ack=True) != message_uniforms(4, 1, 2, 7)
 
 
 def test_a_cut_drops_whatever_is_sent_while_it_lasts_both_ways() -> None:
     f = FaultSpec(fault_seed=1, cuts=(LinkCut(2, 1, 1.0, 2.0),))
     ab, ba, other = LinkFaults(f, 1, 2), LinkFaults(f, 2, 1), LinkFaults(f, 1, 3)
-    assert ab.fate(0.99)[0] is Fate.SENT and ab.fate(1.0)[0] is Fate.CUT and ba.fate(1.99)[0] is Fate.CUT
-    assert ab.fate(2.0)[0] is Fate.SENT and other.fate(1.5)[0] is Fate.SENT
+    assert ab.fate(0.99, 0)[0] is Fate.SENT and ab.fate(1.0, 1)[0] is Fate.CUT and ba.fate(1.99, 2)[0] is Fate.CUT
+    assert ab.fate(2.0, 3)[0] is Fate.SENT and other.fate(1.5, 4)[0] is Fate.SENT
 
 
 def test_clock_rates_stay_within_the_drift_and_depend_on_the_fault_seed_only() -> None:

@@ -146,7 +146,7 @@ def test_the_naive_baseline_drifts_even_without_faults(small) -> None:
     """Stale copies alone (one step of age) break the antisymmetry of the edges: the sum moves."""
     spec, dyn = small
     res = simulate_async(spec, dyn, FaultSpec(), naive=True, t_final=4.0)
-    assert res.drift > 1e-6
+    assert res.drift > 1e-4  # measured 2.3e-3
     exact = simulate_async(spec, dyn, FaultSpec(), t_final=4.0)
     assert exact.drift <= 1e-12 and exact.flush_complete
 

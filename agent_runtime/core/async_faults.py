@@ -1,11 +1,12 @@
 """Injected faults of the asynchronous mode, seeded and reproducible: loss, delay, clock drift, link cuts.
 
-Pure.  The randomness comes from ``fault_seed`` alone (the scenario's own ``seed`` draws x0), in
-streams that do not depend on each other: one per directed link for the messages of the run (the
-k-th message on a link always gets the k-th draw, so the naive baseline and the flow mode see the
-same fate for the same message), one per link for the flush (retransmissions and acknowledgements,
-which only the flow mode sends), one per agent for its clock.  The in-process simulator draws from
-them; an agent process can draw from the same ones for its own outgoing messages.
+Pure.  The randomness comes from ``fault_seed`` alone (the scenario's own ``seed`` draws x0).  The
+fate of a message is a function of what it is: (fault seed, directed link, sequence, attempt), hashed
+with SplitMix64 into two uniforms (``message_uniforms``), with no state to keep in step.  So the
+naive baseline and the flow mode see the same fate for the same message, the in-process simulator
+and an agent process compute the same fates, and a receiver can compute the fate of a message it
+got as well as its sender can.  The flush's retransmissions (attempt 1, 2, ...) and acknowledgements
+draw from families of their own; each agent's clock rate from its own generator.
 """
 from __future__ import annotations
 
@@ -18,8 +19,58 @@ import numpy as np
 
 from agent_runtime.core.errors import ConsensusError, raise_if
 
-_RUN, _CLOCK, _FLUSH = 1, 2, 3  # the stream families (part of each stream's seed)
-_BLOCK = 512  # draws fetched at once per stream
+_RUN, _CLOCK, _FLUSH, _ACK = 1, 2, 3, 4  # the families of draws (part of every key)
+_MASK = (1 << 64) - 1
+_BLOCK = 1024
+
+
+def _mix(x: int) -> int:
+    """SplitMix64's finalizer: a bijection of 64-bit integers that scrambles every bit."""
+    x = (x + 0x9E3779B97F4A7C15) & _MASK
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK
+    return x ^ (x >> 31)
+
+
+def _key(*parts: int) -> int:
+    h = 0
+    for part in parts:
+        h = _mix(h ^ (part & _MASK))
+    return h
+
+
+def _uniforms(link_key: int, seq: int, attempt: int) -> tuple[float, float]:
+    h = _mix(_mix(link_key ^ (seq & _MASK)) ^ attempt)
+    return (_mix(h) >> 11) * 2.0 ** -53, (_mix(h ^ 1) >> 11) * 2.0 ** -53
+
+
+def _mix_array(x: np.ndarray) -> np.ndarray:
+    """``_mix`` on an array of uint64 (numpy's uint64 arithmetic wraps modulo 2**64, as the mask does)."""
+    with np.errstate(over="ignore"):
+        x = x + np.uint64(0x9E3779B97F4A7C15)
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def _uniforms_block(link_key: int, first: int, n: int) -> tuple[list[float], list[float]]:
+    """``_uniforms(link_key, seq, 0)`` for seq = first .. first + n - 1, computed at once (the same bits)."""
+    seqs = np.arange(first, first + n, dtype=np.uint64)
+    h = _mix_array(_mix_array(np.uint64(link_key) ^ seqs) ^ np.uint64(0))
+    scale = 2.0 ** -53
+    return ((_mix_array(h) >> np.uint64(11)).astype(np.float64) * scale).tolist(), \
+        ((_mix_array(h ^ np.uint64(1)) >> np.uint64(11)).astype(np.float64) * scale).tolist()
+
+
+def message_uniforms(fault_seed: int, sender: int, receiver: int, seq: int, attempt: int = 0, *,
+                     ack: bool = False) -> tuple[float, float]:
+    """Two uniforms in [0, 1) for one message (the first decides its loss, the second its delay).
+
+    ``attempt`` 0 is the message as first sent, 1, 2, ... its retransmissions in the flush; ``ack``:
+    the acknowledgement ``sender`` sends for ``receiver``'s message ``seq``.
+    """
+    family = _ACK if ack else _FLUSH if attempt else _RUN
+    return _uniforms(_key(fault_seed, family, sender, receiver), seq, attempt)
 
 
 class Fate(enum.Enum):
@@ -116,21 +167,27 @@ def clock_rate(f: FaultSpec, agent: int) -> float:
 
 
 class LinkFaults:
-    """The fate of each message on one directed link, drawn in order from its own stream."""
+    """The fate of each message on one directed link: a function of the message, not of what came before."""
 
-    def __init__(self, f: FaultSpec, sender: int, receiver: int, *, flush: bool = False) -> None:
+    def __init__(self, f: FaultSpec, sender: int, receiver: int) -> None:
         self.loss = f.loss
         self.lo, self.hi = f.delay_ms[0] / 1000.0, f.delay_ms[1] / 1000.0
         self.cuts = tuple(c for c in f.cuts if {sender, receiver} == {c.a, c.b})
         self.sender, self.receiver = sender, receiver
-        self._rng = np.random.default_rng([f.fault_seed, _FLUSH if flush else _RUN, sender, receiver])
-        self._draws: list[tuple[float, float]] = []
+        self._keys = {family: _key(f.fault_seed, family, sender, receiver) for family in (_RUN, _FLUSH, _ACK)}
+        self._blocks: dict[int, tuple[list[float], list[float]]] = {}  # first sendings, by blocks of sequences
 
-    def fate(self, t: float) -> tuple[Fate, float]:
-        """For a message sent at real time t: its fate and its delay in seconds (0 unless sent)."""
-        if not self._draws:
-            self._draws = [tuple(r) for r in self._rng.random((_BLOCK, 2)).tolist()][::-1]
-        u_loss, u_delay = self._draws.pop()  # always both draws: the streams stay aligned whatever happens
+    def fate(self, t: float, seq: int, attempt: int = 0, *, ack: bool = False) -> tuple[Fate, float]:
+        """For message ``seq`` sent at real time t (``attempt`` > 0: a retransmission in the flush; ``ack``:
+        the acknowledgement of the receiver's message ``seq``): its fate and its delay in seconds (0 unless sent)."""
+        if attempt or ack:
+            u_loss, u_delay = _uniforms(self._keys[_ACK if ack else _FLUSH], seq, attempt)
+        else:  # the bulk of the messages: their draws computed a block at a time
+            b, at = divmod(seq, _BLOCK)
+            block = self._blocks.get(b)
+            if block is None:
+                block = self._blocks[b] = _uniforms_block(self._keys[_RUN], b * _BLOCK, _BLOCK)
+            u_loss, u_delay = block[0][at], block[1][at]
         if self.cuts and any(c.cuts(self.sender, self.receiver, t) for c in self.cuts):
             return Fate.CUT, 0.0
         if u_loss < self.loss:

@@ -146,7 +146,8 @@ class _Sim:
         self.departures = dict(departures)
         self.detect = detect
         self.links = {i: [(j, LinkFaults(faults, i, j)) for j, _ in setups[i].neighbours] for i in setups}
-        self.flush_links = {(i, j): LinkFaults(faults, i, j, flush=True) for i in setups for j, _ in setups[i].neighbours}
+        self.link = {(i, j): link for i, links in self.links.items() for j, link in links}
+        self.attempts: dict[tuple, int] = {}  # flush retransmissions (and acknowledgements) so far, per link
         self.heap: list = []
         self.order = 0
         self.counts = {name: 0 for name in Counters.__dataclass_fields__}
@@ -168,14 +169,17 @@ class _Sim:
     def send(self, msg: FlowMessage, receivers=None) -> None:
         """One copy of ``msg`` to each neighbour (a run's message) or to ``receivers`` (a flush retransmission)."""
         if receivers is None:
-            links = self.links[msg.sender]
+            links = [(j, link, 0) for j, link in self.links[msg.sender]]
         else:
-            links = [(j, self.flush_links[(msg.sender, j)]) for j in receivers]
+            links = []
+            for j in receivers:
+                n = self.attempts[(msg.sender, j)] = self.attempts.get((msg.sender, j), 0) + 1
+                links.append((j, self.link[(msg.sender, j)], n))
             self.counts["retransmitted"] += len(links)
-        counts, t, heap = self.counts, self.t, self.heap
+        counts, t, heap, seq = self.counts, self.t, self.heap, msg.seq
         counts["sent"] += len(links)
-        for j, link in links:
-            fate, delay = link.fate(t)
+        for j, link, attempt in links:
+            fate, delay = link.fate(t, seq, attempt)
             if fate is Fate.SENT:
                 if delay > 0:
                     counts["delayed"] += 1
@@ -185,7 +189,9 @@ class _Sim:
                 counts["lost" if fate is Fate.LOST else "cut"] += 1
 
     def send_ack(self, ack: Ack) -> None:
-        fate, delay = self.flush_links[(ack.sender, ack.to)].fate(self.t)
+        key = (ack.sender, ack.to, "ack")
+        n = self.attempts[key] = self.attempts.get(key, 0) + 1
+        fate, delay = self.link[(ack.sender, ack.to)].fate(self.t, ack.seq, n, ack=True)
         self.counts["acks_sent"] += 1
         if fate is Fate.SENT:
             self.push(self.t + delay, _ACK, ack)
