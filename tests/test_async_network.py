@@ -325,3 +325,16 @@ def test_the_fault_flags_parse_and_bad_ones_are_listed_at_once(capsys) -> None:
     lockstep = HERE.parent / "scenarios" / "mimo.toml"
     assert cli.main(["simulate", str(lockstep), "--loss", "0.1"]) == 2
     assert '--loss: for timing = "async" only' in capsys.readouterr().err
+
+
+def test_bad_simulation_options_are_listed_at_once(small) -> None:
+    from agent_runtime.core.errors import ConsensusError
+
+    spec, dyn = small
+    with pytest.raises(ConsensusError) as info:
+        simulate_async(spec, dyn, starts={9: 1.0, 2: -1.0}, departures={3: math.inf}, detect=math.nan)
+    assert info.value.problems == (
+        "start of agent 9: expected a finite time >= 0 s of an agent of the scenario, found 1.0",
+        "start of agent 2: expected a finite time >= 0 s of an agent of the scenario, found -1.0",
+        "departure of agent 3: expected a finite time >= 0 s of an agent of the scenario, found inf",
+        "detect: expected a finite delay >= 0 s, found nan")

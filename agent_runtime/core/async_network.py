@@ -30,7 +30,7 @@ from agent_runtime.core.async_faults import Fate, FaultSpec, LinkFaults, check_f
 from agent_runtime.core.async_flows import (Ack, AsyncAgent, AsyncRecord, AsyncSetup, ConflictError, FlowMessage,
                                             Receipt, Value)
 from agent_runtime.core.control_law import LocalDynamics
-from agent_runtime.core.errors import ScenarioError
+from agent_runtime.core.errors import ConsensusError, ScenarioError, raise_if
 from agent_runtime.core.scenario import ScenarioSpec
 
 # event kinds, in the order they are handled at one instant: a departure first, every agent's initial
@@ -156,7 +156,6 @@ class _Sim:
         self.settle_times = {i: [] for i in setups}
         self.settle_z = {i: [] for i in setups}
         self.departed: dict[int, float] = {}
-        self.gave_up: set[int] = set()
         self.t = 0.0
 
     def push(self, t: float, kind: int, payload) -> None:
@@ -281,8 +280,7 @@ class _Sim:
             return
         local = (self.t - self.start[i]) * self.rate[i]
         if local - agent.setup.n_steps * agent.setup.h >= self.faults.flush_timeout - 1e-12:
-            self.gave_up.add(i)
-            return
+            return  # given up: what it could not flush is reported (AgentRun.unflushed)
         waiting = [j for j in self.neighbours(i) if agent.acked.get(j, -1) < agent.k and j not in agent.gone]
         self.send(agent.message, waiting)
         self.push(self.local_to_real(i, local + agent.setup.h), _TICK, i)
@@ -298,6 +296,12 @@ def simulate_async(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], fa
     their edges ``detect`` seconds later (docs/async.md, membership).
     """
     check_faults(faults, spec.ids)
+    problems = [f"{what} of agent {i}: expected a finite time >= 0 s of an agent of the scenario, found {t!r}"
+                for what, times in (("start", starts or {}), ("departure", departures or {}))
+                for i, t in times.items() if i not in spec.ids or not (math.isfinite(t) and t >= 0)]
+    if not (math.isfinite(detect) and detect >= 0):
+        problems.append(f"detect: expected a finite delay >= 0 s, found {detect!r}")
+    raise_if(problems, ConsensusError, header=f"{len(problems)} problem(s) in the simulation's options")
     setups = async_setups(spec, dynamics, naive=naive, t_final=t_final)
     s0 = initial_states(spec, dynamics)
     sim = _Sim(setups, s0, faults, starts or {}, departures or {}, detect)
