@@ -338,3 +338,12 @@ def test_bad_simulation_options_are_listed_at_once(small) -> None:
         "start of agent 2: expected a finite time >= 0 s of an agent of the scenario, found -1.0",
         "departure of agent 3: expected a finite time >= 0 s of an agent of the scenario, found inf",
         "detect: expected a finite delay >= 0 s, found nan")
+
+
+def test_without_faults_no_value_used_is_older_than_its_senders_step(small) -> None:
+    spec, dyn = small
+    res = simulate_async(spec, dyn, FaultSpec(clock_drift=0.01, fault_seed=3), t_final=2.0)
+    # with nothing lost or delayed, the newest value of j is at most one of j's steps old
+    bound = max(r.h / r.rate for r in res.runs.values())
+    assert 0.0 < res.max_age <= bound + 1e-12, (res.max_age, bound)
+    assert res.counters.lost == res.counters.delayed == res.counters.superseded == 0

@@ -384,11 +384,15 @@ def _in_flight(sim: _Sim, members: list[int]) -> float:
 
 
 def _max_age(runs: Mapping[int, AgentRun], i: int) -> float:
-    """The oldest value agent i used in a step: its step time minus the time the value was published."""
+    """The oldest value agent i used in a step: its step time minus the time the value was published.
+
+    A neighbour's final message does not count: its edge carries no more flow, its value is not used.
+    """
     run = runs[i]
     worst = 0.0
     for k, used in enumerate(run.record.steps):
         t = run.step_time(k)
         for j, _, seq in used:
-            worst = max(worst, t - float(runs[j].published_at[seq]))
+            if not runs[j].published[seq].final:
+                worst = max(worst, t - float(runs[j].published_at[seq]))
     return worst
