@@ -19,7 +19,7 @@ CPU seconds.  For the first seed of each row the replay of every agent's record 
 bit (``--replay-all`` for every run).  The 1-minute load average is recorded before every run.
 
     python benchmarks/async_sweep.py --quick      # 3 seeds per row
-    python benchmarks/async_sweep.py              # 20 seeds per row (about 6 CPU s per seed and row)
+    python benchmarks/async_sweep.py              # 20 seeds per row: 6-7 CPU s (flows) + 5 (naive) per seed and row
 """
 
 from __future__ import annotations

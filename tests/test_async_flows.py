@@ -15,8 +15,7 @@ import pytest
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.async_faults import (Fate, FaultSpec, LinkCut, LinkFaults, check_faults, clock_rate,
                                              fault_problems, message_uniforms, parse_delay_ms)
-from agent_runtime.core.async_flows import (Ack, AsyncAgent, AsyncRecord, AsyncSetup, FlowMessage, Receipt,
-                                            StepMap)
+from agent_runtime.core.async_flows import Ack, AsyncAgent, AsyncRecord, AsyncSetup, FlowMessage, Receipt, StepMap
 from agent_runtime.core.async_network import async_setups, initial_states
 from agent_runtime.core.control_law import edge_terms, sum_terms
 from agent_runtime.core.errors import ConsensusError
