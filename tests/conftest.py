@@ -40,14 +40,13 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
 
 @pytest.fixture
 def net(tmp_path):
-    """A router on a free loopback port, and a Procs that kills whatever is left."""
-    import time
-
-    from tests.procs import Procs, free_port, router_cmd
+    """A router on a free loopback port, listening, and a Procs that kills whatever is left."""
+    from tests.procs import Procs, free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs = Procs(tmp_path)
-    procs.start("router", router_cmd(endpoint))
-    time.sleep(0.8)
-    yield procs, endpoint
-    procs.kill_all()
+    try:
+        procs.start_router(endpoint)
+        yield procs, endpoint
+    finally:
+        procs.kill_all()

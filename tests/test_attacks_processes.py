@@ -7,7 +7,6 @@ cannot even say it.  docs/security.md has the table of attacks and outcomes.
 """
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import time
@@ -24,17 +23,20 @@ from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
 from agent_runtime.transport.zenoh_session import open_session
-from tests.procs import Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, result, router_cmd
+from tests.procs import (Procs, Watch, agent_cmd, client, consensus, free_port, monitor_cmd, paper_variant, poll_until,
+                         result, wait_matching, wait_present, wait_routed, wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 
 IDS = (1, 2, 3, 4)
+#: A step well into the run: an attack made once every agent has reported it comes mid-run, while they step.
+UNDER_WAY = 100
 
 
 class Run:
     """A run started by hand: a router, agents (and maybe the monitor), an attacker's raw session."""
 
-    def __init__(self, tmp: Path, run_id: str, *, t_final: str = "10.0", realtime: str = "2", monitor: bool = False,
+    def __init__(self, tmp: Path, run_id: str, *, t_final: str = "10.0", realtime: float = 2.0, monitor: bool = False,
                  secure: Path | None = None) -> None:
         self.tmp, self.run_id, self.secure = tmp, run_id, secure
         self.scen = paper_variant(tmp / f"{run_id}.toml", t_final=t_final)
@@ -44,20 +46,16 @@ class Run:
         self.procs = Procs(tmp)
         self.monitor = monitor
         self.realtime = realtime
-        extra = ["--secure", str(secure)] if secure else []
-        self.procs.start("router", router_cmd(self.endpoint) + extra)
-        self.extra = extra
-        time.sleep(0.8)
+        self.options = {"secure": str(secure)} if secure else {}
+        self.procs.start_router(self.endpoint, *(["--secure", str(secure)] if secure else []))
 
-    def agent(self, i: int, name: str | None = None, *more: str) -> None:
-        extra = [*self.extra, "--realtime-factor", self.realtime, *more]
-        if not self.monitor:
-            extra.append("--no-monitor")
-        self.procs.start(name or f"agent-{i}", agent_cmd(self.scen, i, self.run_id, self.endpoint, *extra))
+    def agent(self, i: int, name: str | None = None, result: str | None = None) -> None:
+        self.procs.start(name or f"agent-{i}", agent_cmd(self.scen, i, self.run_id, self.endpoint, result=result,
+                                                         realtime=self.realtime, monitor=self.monitor, **self.options))
 
     def start_monitor(self) -> None:
-        self.procs.start("monitor", monitor_cmd(self.scen, self.run_id, self.endpoint, "run.rrd", *self.extra,
-                                                "--barrier-timeout", "30"))
+        self.procs.start("monitor", monitor_cmd(self.scen, self.run_id, self.endpoint, "run.rrd", barrier_timeout=30.0,
+                                                **self.options))
 
     def start_all(self) -> None:
         if self.monitor:
@@ -65,30 +63,26 @@ class Run:
         for i in IDS:
             self.agent(i)
 
-    def wait_running(self, ids=IDS, timeout: float = 90.0) -> None:
-        deadline = time.monotonic() + timeout
-        for i in ids:
-            path = self.tmp / f"agent-{i}.json"
-            while True:
-                try:
-                    if json.loads(path.read_text())["status"] in ("running", "done"):
-                        break
-                except (OSError, ValueError, KeyError):
-                    pass
-                assert time.monotonic() < deadline, f"agent {i} never started:\n{self.procs.log(f'agent-{i}')}"
-                time.sleep(0.05)
+    def alive(self) -> dict[str, subprocess.Popen]:
+        return dict(self.procs.procs)
 
-    def wait_present(self, session, ids, timeout: float = 90.0) -> None:
-        """Until the agents ``ids`` wait at the barrier (their alive tokens answer a liveliness query)."""
-        deadline = time.monotonic() + timeout
-        while True:
-            seen = {t.agent for r in session.liveliness().get(keys.tokens_all(self.run_id), timeout=1.0)
-                    if r.ok is not None and (t := keys.parse_token(str(r.ok.key_expr), self.run_id)) is not None
-                    and t.kind == keys.TokenKind.ALIVE}
-            if set(ids) <= seen:
-                return
-            assert time.monotonic() < deadline, f"agents {sorted(set(ids) - seen)} never reached the barrier"
-            time.sleep(0.2)
+    def wait_running(self, ids=IDS) -> None:
+        wait_running(self.tmp, ids, alive=self.alive(), log=lambda i: self.procs.log(f"agent-{i}"))
+
+    def wait_present(self, session, ids) -> None:
+        wait_present(session, self.run_id, ids, alive=self.alive())
+
+    def watch(self) -> Watch:
+        """A session of the test's own that follows the agents' telemetry (with the launcher's certificate when
+        secure)."""
+        if self.secure:
+            return Watch.secure(self.spec, self.run_id, self.secure, self.endpoint)
+        return Watch(self.spec, self.run_id, self.endpoint)
+
+    def wait_under_way(self, watch: Watch) -> None:
+        """Until every agent has reported step UNDER_WAY: the attack that follows comes mid-run."""
+        self.wait_running()
+        watch.wait_step(UNDER_WAY, alive=self.alive())
 
     def attacker(self, cert_role: str | None = None):
         role_entries = ()
@@ -96,14 +90,7 @@ class Run:
             from agent_runtime.transport.security import load_bundle
 
             role_entries = load_bundle(self.secure).config_entries(cert_role, connect=[self.endpoint])
-        deadline = time.monotonic() + 30
-        while True:  # the router may still be starting
-            try:
-                return open_session(ZenohOptions(mode="client", connect=(self.endpoint,), listen=()), role_entries)
-            except ConnectionError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
+        return client(self.endpoint, role_entries)  # the router listens already
 
     def writer(self, sender: int) -> protocol.Writer:
         return protocol.Writer(protocol.Envelope(self.run_id, self.spec.digest), protocol.Origin.new(sender))
@@ -144,18 +131,21 @@ def test_forged_stage_values_at_the_barrier_are_a_conflict_naming_the_sender(tmp
     run = tmp_run("forge0")
     for i in (2, 3, 4):
         run.agent(i)
-    session = run.attacker()
+    session, observer = run.attacker(), client(run.endpoint)
     try:
         run.wait_present(session, (2, 3, 4))
         forger = run.writer(1)  # right key, sender, run and digest (readable on the wire without TLS)
+        pub = session.declare_publisher(keys.z_key(run.run_id, 1))
+        wait_matching(pub, "agent 1's key")  # agents 2 and 4 listen: the session sends rather than drops
         for k in range(15):
             for s in range(4):
-                session.put(keys.z_key(run.run_id, 1), forger.stage(k, s, [0.5]))
-        time.sleep(0.3)
+                pub.put(forger.stage(k, s, [0.5]))
+        wait_routed(session, observer)  # on their way to agents 2 and 4 before agent 1 exists
         run.agent(1)
         codes = run.wait_agents()
     finally:
         session.close()
+        observer.close()
     assert codes[2] == 3, run.procs.log("agent-2")
     r2 = result(run.tmp, 2)
     assert (r2["fault"], r2["culprit"]) == ("conflict", 1), r2
@@ -199,9 +189,9 @@ def test_forged_answers_racing_the_real_ones_are_a_conflict(tmp_run):
 
 
 def test_two_processes_claiming_one_id_are_named(tmp_run):
-    run = tmp_run("twins", realtime="4")
+    run = tmp_run("twins", realtime=4.0)
     run.start_all()
-    run.agent(1, "agent-1-twin", "--result", "twin.json")
+    run.agent(1, "agent-1-twin", result="twin.json")
     codes = run.wait_agents()
     run.procs.wait("agent-1-twin", 120)
     conflicts = [result(run.tmp, i) for i in IDS if result(run.tmp, i)["fault"] == "conflict"]
@@ -221,8 +211,8 @@ def test_tokens_of_strangers_and_forged_departures_change_nothing(tmp_run):
         strangers = [live.declare_token(keys.alive_key(run.run_id, 9, "deadbeef")),
                      live.declare_token(keys.alive_key(run.run_id, 2, "zz"))]  # another digest
         run.start_all()
-        run.wait_running()
-        time.sleep(1.0)
+        with run.watch() as watch:
+            run.wait_under_way(watch)
         for i in IDS:  # declare, then delete, each agent's own token key (the digest is public without TLS)
             live.declare_token(keys.alive_key(run.run_id, i, run.spec.digest)).undeclare()
         codes = run.wait_agents()
@@ -235,14 +225,14 @@ def test_tokens_of_strangers_and_forged_departures_change_nothing(tmp_run):
 
 
 def test_a_fake_monitor_token_leaves_an_incomplete_recording_that_says_so(tmp_run):
-    run = tmp_run("fakemon", t_final="10.0", realtime="1", monitor=True)
+    run = tmp_run("fakemon", t_final="10.0", realtime=1.0, monitor=True)
     session = run.attacker()
     try:
         tok = session.liveliness().declare_token(keys.monitor_key(run.run_id, run.spec.digest))
         for i in IDS:
             run.agent(i)
-        run.wait_running()
-        time.sleep(1.5)
+        with run.watch() as watch:
+            run.wait_under_way(watch)  # the telemetry of steps 0 to UNDER_WAY is gone by
         run.start_monitor()  # the real monitor, late: it records what is left
         codes = run.wait_agents()
         mcode = run.procs.wait("monitor", 60)
@@ -265,13 +255,17 @@ def test_forged_events_and_telemetry_are_refused_counted_and_fail_the_recording(
     session = run.attacker()
     try:
         w3, w2 = run.writer(3), run.writer(2)
-        session.put(keys.event_key(run.run_id, 3), w3.event(EventKind.DONE, 2000, 20.0, "agent 3 done at step 2000"))
-        session.put(keys.event_key(run.run_id, 3), w3.event(EventKind.FAULT, 100, 1.0, "agent 3 died"))
+        events, telemetry = (session.declare_publisher(keys.event_key(run.run_id, 3)),
+                             session.declare_publisher(keys.telemetry_key(run.run_id, 2)))
+        for pub in (events, telemetry):
+            wait_matching(pub, "the monitor's subscriptions")  # every forged message goes out
+        events.put(w3.event(EventKind.DONE, 2000, 20.0, "agent 3 done at step 2000"))
+        events.put(w3.event(EventKind.FAULT, 100, 1.0, "agent 3 died"))
         h = run.spec.h
-        for k0 in range(300, 2000, 50):
+        batches = range(300, 2000, 50)
+        for k0 in batches:
             rows = list(range(k0, k0 + 50))
-            session.put(keys.telemetry_key(run.run_id, 2),
-                        w2.telemetry(k0, [k * h for k in rows], [9.0] * 50, [9.0] * 50, [0.0] * 50, None, None))
+            telemetry.put(w2.telemetry(k0, [k * h for k in rows], [9.0] * 50, [9.0] * 50, [0.0] * 50, None, None))
         codes = run.wait_agents()
         mcode = run.procs.wait("monitor", 60)
     finally:
@@ -284,14 +278,15 @@ def test_forged_events_and_telemetry_are_refused_counted_and_fail_the_recording(
     assert any("telemetry from two incarnations of agent 2" in c for c in summary.conflicts), summary.conflicts
     assert any("an event from another incarnation of agent 3" in c for c in summary.conflicts)
     assert mcode == 1 and not summary.complete, "a recording with forged rows offered is not called complete"
-    assert not any("agent 3 died" in e for e in summary.events)
+    # each forged message refused for its incarnation, the fault event ("agent 3 died") among them, and nothing else
+    assert summary.rejected == {str(Reject.INCARNATION): 2 + len(batches)}, summary.rejected
 
 
 # --------------------------------------------------------------------------- floods and junk
 
 
 def test_a_flood_of_junk_slows_a_run_but_never_hangs_it(tmp_run):
-    run = tmp_run("flood", realtime="4")
+    run = tmp_run("flood", realtime=4.0)
     run.start_all()
     run.wait_running()
     session = run.attacker()
@@ -318,20 +313,22 @@ def test_a_flood_of_junk_slows_a_run_but_never_hangs_it(tmp_run):
 
 
 def test_a_huge_valid_message_is_refused_without_building_it(tmp_run):
-    run = tmp_run("huge", realtime="4")
+    run = tmp_run("huge", realtime=4.0)
     for i in (2, 3, 4):
         run.agent(i)
-    session = run.attacker()
+    session, observer = run.attacker(), client(run.endpoint)
     try:
         run.wait_present(session, (2, 3, 4))  # agent 1's out-neighbours wait for it: the message cannot be late
         import zenoh
 
-        session.put(keys.z_key(run.run_id, 1), msgpack.packb(list(range(5_000_000))),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(2.0)  # 25 MB in fragments: let them leave before the session closes
+        pub = session.declare_publisher(keys.z_key(run.run_id, 1), congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_matching(pub, "agent 1's key")
+        pub.put(msgpack.packb(list(range(5_000_000))))
+        wait_routed(session, observer)  # 25 MB in fragments: they have left before the session closes
         run.agent(1)
     finally:
         session.close()
+        observer.close()
     assert run.wait_agents() == {i: 0 for i in IDS}
     run.assert_identical_to_reference()
     for i in (2, 4):
@@ -360,22 +357,25 @@ def test_in_secure_mode_a_stranger_cannot_connect_and_an_agent_cannot_speak_for_
     run.start_all()
     run.wait_running()
     session = run.attacker(cert_role="agent-3")  # a real certificate of this run, for agent 3
+    watch = run.watch()
     try:
         forger = run.writer(1)
-        stop = time.monotonic() + 2.0
         live = session.liveliness()
         tokens = [live.declare_token(keys.alive_key(run.run_id, 9, run.spec.digest)),
                   live.declare_token(keys.monitor_key(run.run_id, run.spec.digest))]
-        while time.monotonic() < stop:
+
+        def forge() -> bool:  # step 500's values for agent 1, until every agent has gone past step 500
             for s in range(4):
                 session.put(keys.z_key(run.run_id, 1), forger.stage(500, s, [123.0]))
             session.put(keys.telemetry_key(run.run_id, 1), forger.telemetry_hello())
-            time.sleep(0.01)
+            return all(watch.step(i) > 500 for i in IDS) or any(p.poll() is not None for p in run.alive().values())
+        poll_until(forge, 120, period=0.01)
         codes = run.wait_agents()
         mcode = run.procs.wait("monitor", 60)
         for t in tokens:
             t.undeclare()
     finally:
+        watch.close()
         session.close()
     assert codes == {i: 0 for i in IDS}, {i: run.procs.log(f"agent-{i}")[-600:] for i in IDS}
     assert mcode == 0

@@ -14,36 +14,44 @@ import pytest
 
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.protocol import Reject
-from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from agent_runtime.transport.zenoh_session import open_session
-from tests.procs import agent_cmd, consensus, monitor_cmd, paper_variant, pids_with, result, wait_for_log
+from tests.procs import (Watch, agent_cmd, client, consensus, monitor_cmd, paper_variant, pids_with, result,
+                         wait_matching, wait_routed, wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(180)]
 
-
-def wait_until_started(launcher: subprocess.Popen, agent_log: Path, timeout: float = 60.0) -> None:
-    """Until the agent behind ``agent_log`` (a child of a `consensus run`) has passed the barrier."""
-    deadline = time.monotonic() + timeout
-    while not (agent_log.exists() and "every agent is ready" in agent_log.read_text()):
-        assert time.monotonic() < deadline and launcher.poll() is None, "agents never started"
-        time.sleep(0.1)
+IDS = (1, 2, 3, 4)
+#: A step well into the run: a fault injected once every agent has reported it strikes mid-run, not at the barrier.
+UNDER_WAY = 100
 
 
-def start_agents(procs, endpoint, scen, run_id, *extra, ids=(1, 2, 3, 4)):
+def start_agents(procs, endpoint, scen, run_id, ids=IDS, **options):
     for i in ids:
-        procs.start(f"agent-{i}", agent_cmd(scen, i, run_id, endpoint, *extra))
+        procs.start(f"agent-{i}", agent_cmd(scen, i, run_id, endpoint, **options))
+
+
+def under_way(procs, endpoint, folder: Path, scen: Path, run_id: str, ids=IDS) -> None:
+    """Until the agents ``ids`` have passed the barrier and each has reported step UNDER_WAY."""
+    alive = {f"agent-{i}": procs.procs[f"agent-{i}"] for i in ids}
+    wait_running(folder, ids, alive=alive, log=lambda i: procs.log(f"agent-{i}"))
+    with Watch(load_scenario(scen), run_id, endpoint) as watch:
+        watch.wait_step(UNDER_WAY, ids, alive=alive)
+
+
+def launched_under_way(run: subprocess.Popen, folder: Path, scen: Path, run_id: str) -> None:
+    """The same for a `consensus run` (secure: the watch has the launcher's certificate from the run's bundle)."""
+    wait_running(folder, IDS, alive={"consensus run": run})
+    with Watch.secure(load_scenario(scen), run_id, folder / "secure") as watch:
+        watch.wait_step(UNDER_WAY, alive={"consensus run": run})
 
 
 def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
-    start_agents(procs, endpoint, scen, "die", "--no-monitor", "--realtime-factor", "2")
-    for i in (1, 2, 3, 4):
-        wait_for_log(procs, f"agent-{i}", "every agent is ready")
-    time.sleep(1.0)
+    start_agents(procs, endpoint, scen, "die", monitor=False, realtime=2.0)
+    under_way(procs, endpoint, tmp_path, scen, "die")
     killed = time.monotonic()
     os.kill(procs.procs["agent-3"].pid, signal.SIGKILL)
     stopped = {}
@@ -65,10 +73,8 @@ def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net):
 def test_silent_neighbour_times_out_with_step_and_time(tmp_path, net):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
-    start_agents(procs, endpoint, scen, "silent", "--no-monitor", "--realtime-factor", "2", "--stage-timeout", "1.0")
-    for i in (1, 2, 3, 4):
-        wait_for_log(procs, f"agent-{i}", "every agent is ready")
-    time.sleep(1.0)
+    start_agents(procs, endpoint, scen, "silent", monitor=False, realtime=2.0, stage_timeout=1.0)
+    under_way(procs, endpoint, tmp_path, scen, "silent")
     os.kill(procs.procs["agent-3"].pid, signal.SIGSTOP)
     try:
         for i in (2, 4):
@@ -88,8 +94,7 @@ def test_launcher_reports_a_dead_agent_and_exits_nonzero(tmp_path):
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
                            start_new_session=True)
     try:
-        wait_until_started(run, tmp_path / "lf" / "agent-2.log")
-        time.sleep(0.5)
+        launched_under_way(run, tmp_path / "lf", scen, "lf")
         (pid,) = [p for p in pids_with("agent", "2", "lf") if "--id" in Path(f"/proc/{p}/cmdline").read_text()]
         os.kill(pid, signal.SIGKILL)
         out, err = run.communicate(timeout=60)
@@ -107,7 +112,7 @@ def test_ctrl_c_stops_every_child(tmp_path):
                                      "--realtime"),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
-        wait_until_started(run, tmp_path / "cc" / "agent-1.log")
+        wait_running(tmp_path / "cc", IDS, alive={"consensus run": run})
         run.send_signal(signal.SIGINT)
         out, err = run.communicate(timeout=30)
     finally:
@@ -130,10 +135,9 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net):
     scen = paper_variant(tmp_path / "mid.toml", t_final="20.0")
     spec = load_scenario(scen)
     run, dig = "inject", spec.digest
-    start_agents(procs, endpoint, scen, run, "--no-monitor", "--realtime-factor", "4")
-    for i in (1, 2, 3, 4):
-        wait_for_log(procs, f"agent-{i}", "every agent is ready")
-    session = open_session(ZenohOptions(mode="client", connect=(endpoint,), listen=()))
+    start_agents(procs, endpoint, scen, run, monitor=False, realtime=4.0)
+    wait_running(tmp_path, IDS, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
+    session, observer = client(endpoint), client(endpoint)
     try:
         key2 = keys.z_key(run, 2)  # agents 1 and 3 hear agent 2
         bad = [
@@ -146,12 +150,14 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net):
             _stage(run, dig, 2, 10**6, 0, [math.nan]),                # NaN
             _stage(run, dig, 2, 10**6, 0, [math.inf]),                # infinite
         ]
-        time.sleep(0.5)
+        pub = session.declare_publisher(key2)
+        wait_matching(pub, key2)  # this session knows that 1 and 3 listen: it sends, it does not drop
         for payload in bad:
-            session.put(key2, payload)
-            time.sleep(0.05)
+            pub.put(payload)
+        wait_routed(session, observer)  # before the session closes: the router has passed them on to 1 and 3
     finally:
         session.close()
+        observer.close()
     for i in (1, 2, 3, 4):
         assert procs.wait(f"agent-{i}", 90) == 0, procs.log(f"agent-{i}")
     ref = simulate(spec, dynamics_of(spec))
@@ -173,8 +179,8 @@ def test_agent_with_another_scenario_is_ignored_and_named_at_the_barrier(tmp_pat
     procs, endpoint = net
     a = paper_variant(tmp_path / "a.toml", t_final="5.0")
     b = paper_variant(tmp_path / "b.toml", t_final="6.0")
-    start_agents(procs, endpoint, a, "mixed", "--no-monitor", "--barrier-timeout", "8", ids=(1, 2, 3))
-    start_agents(procs, endpoint, b, "mixed", "--no-monitor", "--barrier-timeout", "8", ids=(4,))
+    start_agents(procs, endpoint, a, "mixed", ids=(1, 2, 3), monitor=False, barrier_timeout=8.0)
+    start_agents(procs, endpoint, b, "mixed", ids=(4,), monitor=False, barrier_timeout=8.0)
     for i in (1, 2, 3, 4):
         assert procs.wait(f"agent-{i}", 60) == 3, procs.log(f"agent-{i}")
     digest_a, digest_b = load_scenario(a).digest, load_scenario(b).digest
@@ -190,7 +196,7 @@ def test_agent_with_another_scenario_is_ignored_and_named_at_the_barrier(tmp_pat
 def test_barrier_times_out_naming_the_missing_agents(tmp_path, net):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "s.toml", t_final="5.0")
-    start_agents(procs, endpoint, scen, "alone", "--barrier-timeout", "5", ids=(1, 2))
+    start_agents(procs, endpoint, scen, "alone", ids=(1, 2), barrier_timeout=5.0)
     for i in (1, 2):
         assert procs.wait(f"agent-{i}", 60) == 3
         r = result(tmp_path, i)
@@ -208,10 +214,8 @@ def test_dead_monitor_does_not_stop_the_agents(tmp_path, net):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "mid.toml", t_final="20.0")
     procs.start("monitor", monitor_cmd(scen, "nomon", endpoint, "nomon.rrd"))
-    start_agents(procs, endpoint, scen, "nomon", "--realtime-factor", "4")
-    for i in (1, 2, 3, 4):
-        wait_for_log(procs, f"agent-{i}", "every agent is ready")
-    time.sleep(1.0)
+    start_agents(procs, endpoint, scen, "nomon", realtime=4.0)
+    under_way(procs, endpoint, tmp_path, scen, "nomon")
     os.kill(procs.procs["monitor"].pid, signal.SIGKILL)
     for i in (1, 2, 3, 4):
         assert procs.wait(f"agent-{i}", 90) == 0, procs.log(f"agent-{i}")

@@ -13,18 +13,20 @@ import os
 import re
 import signal
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from agent_runtime.contract.protocol import EventKind
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.membership import plan_from_records
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from tests.procs import SCENARIOS, agent_cmd, consensus, result
+from tests.procs import SCENARIOS, Watch, agent_cmd, consensus, result, wait_running
 
+#: A step well into the run: a change made once every agent has reported it comes mid-run, while they step.
+UNDER_WAY = 100
 #: |y_i(T) - target| at the end (the issue's bound); membership-ring runs 30 s so that agent 5 (an undamped
 #: oscillator under its tracking loop, the slowest to settle) gets there after a change at t of about 4.
 #: The exact check is the sum (sum_is_kept); a rejoin at t of about 11 gets ten times this bound.
@@ -41,19 +43,6 @@ def entry(spec, i) -> float:
     return float((np.asarray(a.plant.C) @ np.asarray(a.x0))[0])
 
 
-def wait_running(folder: Path, ids, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    for i in ids:
-        while True:
-            try:
-                if json.loads((folder / f"agent-{i}.json").read_text())["status"] in ("running", "done", "left"):
-                    break
-            except (OSError, ValueError, KeyError):
-                pass
-            assert time.monotonic() < deadline, f"agent {i} never started"
-            time.sleep(0.1)
-
-
 def launch(tmp_path: Path, scenario: Path, run_id: str, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(consensus("run", str(scenario), "--runs-dir", str(tmp_path), "--run-id", run_id, *extra),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
@@ -61,12 +50,15 @@ def launch(tmp_path: Path, scenario: Path, run_id: str, *extra: str) -> subproce
 
 
 def launch_ring_running(tmp_path: Path, run_id: str):
-    """`consensus run` of the ring at 4x real time, returned once every agent steps (and 1 s more)."""
+    """`consensus run` of the ring at 4x real time, returned once every agent has reported step UNDER_WAY
+    (watched with the launcher's certificate from the run's own bundle)."""
     spec = load_scenario(RING)
     run = launch(tmp_path, RING, run_id, "--realtime-factor", "4")
     folder = tmp_path / run_id
-    wait_running(folder, spec.ids)
-    time.sleep(1.0)
+    alive = {"consensus run": run}
+    wait_running(folder, spec.ids, alive=alive)
+    with Watch.secure(spec, run_id, folder / "secure") as watch:
+        watch.wait_step(UNDER_WAY, alive=alive)
     return spec, run, folder
 
 
@@ -157,12 +149,14 @@ def test_a_late_joiner_enters_with_its_own_output_and_the_average_includes_it(tm
     scen = tmp_path / "late.toml"
     scen.write_text(RING.read_text().replace("x0 = [3.0]", "x0 = [3.0]\njoin_at = 5.0"))
     spec = load_scenario(scen)
-    flags = ("--no-monitor", "--realtime-factor", "2")
-    for i in (1, 2, 3, 4, 5):  # the run starts without its scheduled joiner
-        procs.start(f"agent-{i}", agent_cmd(scen, i, "late", endpoint, *flags))
-    wait_running(tmp_path, (1, 2, 3, 4, 5))
-    time.sleep(1.0)
-    procs.start("agent-6", agent_cmd(scen, 6, "late", endpoint, *flags))  # started by hand, while they run
+    flags = dict(monitor=False, realtime=2.0)
+    first = (1, 2, 3, 4, 5)
+    for i in first:  # the run starts without its scheduled joiner
+        procs.start(f"agent-{i}", agent_cmd(scen, i, "late", endpoint, **flags))
+    wait_running(tmp_path, first, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
+    with Watch(spec, "late", endpoint) as watch:
+        watch.wait_step(UNDER_WAY, first, alive=procs.procs)
+    procs.start("agent-6", agent_cmd(scen, 6, "late", endpoint, **flags))  # started by hand, while they run
     for i in spec.ids:
         assert procs.wait(f"agent-{i}", 200) == 0, procs.log(f"agent-{i}")
     assert result(tmp_path, 6)["membership"]["first"] == 500
@@ -178,15 +172,18 @@ def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
     # 60 s of simulated time: the restart (a new process, its design, its handshake) takes seconds of
     # wall time, more under load; whenever it rejoins, it gets the 19 s it needs to agree again
     spec = load_scenario(RING, t_final=60.0)
-    flags = ("--no-monitor", "--realtime-factor", "2", "--t-final", "60")
+    flags = dict(monitor=False, realtime=2.0, t_final=60.0)
     for i in spec.ids:
-        procs.start(f"agent-{i}", agent_cmd(RING, i, "rejoin", endpoint, *flags))
-    wait_running(tmp_path, spec.ids)
-    time.sleep(1.0)
-    os.kill(procs.procs["agent-6"].pid, signal.SIGKILL)
-    time.sleep(2.0)
+        procs.start(f"agent-{i}", agent_cmd(RING, i, "rejoin", endpoint, **flags))
+    wait_running(tmp_path, spec.ids, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
+    with Watch(spec, "rejoin", endpoint) as watch:
+        watch.wait_step(UNDER_WAY, alive=procs.procs)
+        os.kill(procs.procs["agent-6"].pid, signal.SIGKILL)
+        for i in (1, 5):  # its ring neighbours have dropped its first life before the second one starts
+            watch.wait_event(lambda e, i=i: e.sender == i and e.kind == EventKind.LEFT and e.neighbour == 6,
+                             f"agent {i} saying that agent 6 left")
     (tmp_path / "agent-6.json").unlink()
-    procs.start("agent-6-again", agent_cmd(RING, 6, "rejoin", endpoint, *flags))
+    procs.start("agent-6-again", agent_cmd(RING, 6, "rejoin", endpoint, **flags))
     for i in (1, 2, 3, 4, 5):
         assert procs.wait(f"agent-{i}", 200) == 0, procs.log(f"agent-{i}")
     assert procs.wait("agent-6-again", 60) == 0, procs.log("agent-6-again")

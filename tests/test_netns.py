@@ -53,7 +53,8 @@ import pytest
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from tests.procs import ROOT, Procs, consensus, paper_variant, result, wait_for_log
+from tests.procs import (ROOT, Procs, agent_cmd, consensus, endpoint_port, monitor_cmd, paper_variant, poll_until,
+                         result, router_cmd, wait_listening, wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(150)]
 
@@ -63,6 +64,7 @@ PORT = {"A": "pA", "B": "pB"}  # the switch port in R of each side
 ENDPOINT = f"tls/{ADDR['R']}:7447"
 SIDE = {1: "A", 2: "A", 3: "B", 4: "B"}
 STAGE_TIMEOUT = 5.0  # the runtime's default, passed explicitly so the bound below stays true
+BLIP = 2.0  # s the cable is out in the short cut: the experiment's length (shorter than the stage timeout)
 NS_PREFIX = "cns"    # namespace names: cns<pid of the pytest process>-<R|A|B>
 
 
@@ -90,11 +92,9 @@ def _remove(names: Sequence[str]) -> None:
     """Kill what runs inside, then delete: deleting a namespace destroys its veth ends and the bridge."""
     for ns in names:
         _kill_inside(ns)
-    for ns in names:
-        for _ in range(50):  # a killed process may hold the namespace for a moment
-            if ns not in _netns_names() or ip("netns", "del", ns, check=False).returncode == 0:
-                break
-            time.sleep(0.1)
+    for ns in names:  # a killed process may hold the namespace for a moment
+        poll_until(lambda ns=ns: ns not in _netns_names() or ip("netns", "del", ns, check=False).returncode == 0,
+                   5.0, period=0.1)
 
 
 def _stale_namespaces() -> list[str]:
@@ -122,11 +122,10 @@ class Fabric:
     def is_up(self, side: str) -> bool:
         return ",UP" in ip("-n", self.names["R"], "-o", "link", "show", PORT[side]).stdout.split(">")[0]
 
-    def cli(self, ns: str, *args: str | Path) -> list[str]:
-        """``consensus ARGS`` run inside namespace ns, importing this checkout."""
+    def inside(self, ns: str, argv: list[str]) -> list[str]:
+        """``argv`` (a ``consensus`` command line) run inside namespace ns, importing this checkout."""
         path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
-        return ["ip", "netns", "exec", self.names[ns], "env", f"PYTHONPATH={path}",
-                *consensus(*(str(a) for a in args))]
+        return ["ip", "netns", "exec", self.names[ns], "env", f"PYTHONPATH={path}", *argv]
 
     def kill_everything(self) -> None:
         for ns in self.names.values():
@@ -215,38 +214,24 @@ def procs(fabric, tmp_path) -> Iterator[Procs]:
                 fabric.restore(side)
 
 
-def start_run(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_id: str, *agent_extra: str) -> None:
+def start_run(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_id: str, **agent_options) -> None:
     """A secure bundle for the router's address in R, then router and monitor in R, agents on their sides."""
     bundle = folder / "bundle"
     made = subprocess.run(consensus("secure", "init", str(scenario), str(bundle), "--run-id", run_id,
                                     "--host", ADDR["R"]), capture_output=True, text=True, timeout=120, check=False)
     assert made.returncode == 0, made.stderr
-    procs.start("router", fabric.cli("R", "router", "--secure", bundle, "--listen", ENDPOINT))
-    wait_listening(fabric, procs)
-    procs.start("monitor", fabric.cli("R", "monitor", scenario, "--run-id", run_id, "--secure", bundle,
-                                      "--connect", ENDPOINT, "--out", "run.rrd", "--summary", "monitor.json"))
+    router = procs.start("router", fabric.inside("R", router_cmd(ENDPOINT, "--secure", str(bundle))))
+    # read in R's namespace through the router's /proc entry: the port listens there, held by the router
+    wait_listening(endpoint_port(ENDPOINT), router, "router", lambda: procs.log("router"), timeout=30)
+    procs.start("monitor", fabric.inside("R", monitor_cmd(scenario, run_id, ENDPOINT, "run.rrd", secure=str(bundle))))
     for i, side in SIDE.items():
-        procs.start(f"agent-{i}", fabric.cli(side, "agent", scenario, "--id", str(i), "--run-id", run_id,
-                                             "--secure", bundle, "--connect", ENDPOINT,
-                                             "--result", f"agent-{i}.json", *agent_extra))
+        procs.start(f"agent-{i}", fabric.inside(side, agent_cmd(scenario, i, run_id, ENDPOINT, secure=str(bundle),
+                                                                **agent_options)))
 
 
-def wait_listening(fabric: Fabric, procs: Procs, timeout: float = 30.0) -> None:
-    port = ENDPOINT.rsplit(":", 1)[1]
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        ss = subprocess.run(["ip", "netns", "exec", fabric.names["R"], "ss", "-Hltn", f"sport = :{port}"],
-                            capture_output=True, text=True, timeout=10, check=False)
-        if ss.stdout.strip():
-            return
-        assert procs.procs["router"].poll() is None, f"the router exited:\n{procs.log('router')}"
-        time.sleep(0.1)
-    raise AssertionError(f"the router never listened on {ENDPOINT}:\n{procs.log('router')}")
-
-
-def wait_ready(procs: Procs) -> None:
-    for i in SIDE:
-        wait_for_log(procs, f"agent-{i}", "every agent is ready", timeout=90)
+def wait_started(procs: Procs, folder: Path) -> None:
+    """Until every agent has passed the start barrier (its result file says so): a cut now falls inside the run."""
+    wait_running(folder, SIDE, timeout=90, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
 
 
 def assert_bit_identical(procs: Procs, folder: Path, scenario: Path) -> None:
@@ -263,7 +248,7 @@ def assert_bit_identical(procs: Procs, folder: Path, scenario: Path) -> None:
 
 def test_secure_run_across_namespaces_is_bit_identical(fabric, procs, tmp_path):
     scen = paper_variant(tmp_path / "short.toml", t_final="4.0")
-    start_run(fabric, procs, tmp_path, scen, "netns-ok", "--stage-timeout", str(STAGE_TIMEOUT))
+    start_run(fabric, procs, tmp_path, scen, "netns-ok", stage_timeout=STAGE_TIMEOUT)
     for i in SIDE:
         assert procs.wait(f"agent-{i}", 120) == 0, procs.log(f"agent-{i}")
     assert procs.wait("monitor", 60) == 0, procs.log("monitor")
@@ -273,14 +258,12 @@ def test_secure_run_across_namespaces_is_bit_identical(fabric, procs, tmp_path):
 def test_two_second_cut_mid_run_is_survived_bit_identical(fabric, procs, tmp_path):
     scen = paper_variant(tmp_path / "mid.toml", t_final="12.0")
     # 12 s of simulated time at 3x the wall clock: a 4 s window for the cut
-    start_run(fabric, procs, tmp_path, scen, "netns-blip", "--stage-timeout", str(STAGE_TIMEOUT),
-              "--realtime-factor", "3")
-    wait_ready(procs)
-    time.sleep(1.0)
+    start_run(fabric, procs, tmp_path, scen, "netns-blip", stage_timeout=STAGE_TIMEOUT, realtime=3.0)
+    wait_started(procs, tmp_path)
     fabric.cut("B")
     try:
         assert not fabric.is_up("B")
-        time.sleep(2.0)
+        time.sleep(BLIP)  # the length of the cut, not a wait for anything
     finally:
         fabric.restore("B")
     still = [n for n in ("agent-1", "agent-2", "agent-3", "agent-4") if procs.procs[n].poll() is None]
@@ -317,20 +300,20 @@ def test_long_cut_of_namespace_b_stops_everyone_naming_the_cut(fabric, procs, tm
     cut_length = 20.0
     bound = STAGE_TIMEOUT + 15.0  # a guard against a hang, not a timing claim
     scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
-    start_run(fabric, procs, tmp_path, scen, "netns-cut", "--stage-timeout", str(STAGE_TIMEOUT),
-              "--realtime-factor", "2")
-    wait_ready(procs)
-    time.sleep(1.0)
+    start_run(fabric, procs, tmp_path, scen, "netns-cut", stage_timeout=STAGE_TIMEOUT, realtime=2.0)
+    wait_started(procs, tmp_path)
     watched = ["agent-1", "agent-2", "agent-3", "agent-4", "monitor"]
     fabric.cut("B")
     cut = time.monotonic()
     exited: dict[str, float] = {}
+
+    def all_exited() -> bool:  # each exit noted with its time since the cut
+        for n in watched:
+            if n not in exited and procs.procs[n].poll() is not None:
+                exited[n] = time.monotonic() - cut
+        return len(exited) == len(watched)
     try:
-        while time.monotonic() - cut < cut_length and len(exited) < len(watched):
-            for n in watched:
-                if n not in exited and procs.procs[n].poll() is not None:
-                    exited[n] = time.monotonic() - cut
-            time.sleep(0.05)
+        poll_until(all_exited, cut_length)  # the cable stays out cut_length s, or until every process is gone
     finally:
         fabric.restore("B")
     restored = time.monotonic() - cut

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,8 @@ import pytest
 from agent_runtime.core.agent_designs import design_network
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from tests.procs import SCENARIOS, Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, result
+from tests.procs import (SCENARIOS, Procs, agent_cmd, client, consensus, free_port, monitor_cmd, paper_variant, result,
+                         wait_present)
 from viewer.readback import entity_row_counts, has_blueprint, read_events, read_graph_log, read_trajectories
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
@@ -127,12 +127,13 @@ def test_clients_of_one_router_started_in_any_order(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs = Procs(tmp_path)
     try:
-        procs.start("router", consensus("router", "--listen", endpoint))
-        time.sleep(1.0)
+        procs.start_router(endpoint)
         procs.start("monitor", monitor_cmd(scen, "clients", endpoint, "clients.rrd"))
-        for i in (4, 3, 2, 1):
-            procs.start(f"agent-{i}", agent_cmd(scen, i, "clients", endpoint, mode="client"))
-            time.sleep(0.7)
+        order = (4, 3, 2, 1)
+        with client(endpoint) as session:
+            for n, i in enumerate(order):  # each one once those before it wait at the barrier
+                wait_present(session, "clients", order[:n], alive=procs.procs)
+                procs.start(f"agent-{i}", agent_cmd(scen, i, "clients", endpoint, mode="client"))
         for i in (1, 2, 3, 4):
             assert procs.wait(f"agent-{i}", 120) == 0, procs.log(f"agent-{i}")
         assert procs.wait("monitor", 60) == 0, procs.log("monitor")
