@@ -1,9 +1,22 @@
 """Mutual TLS and the default-deny access-control policy, proved with real Zenoh sessions on loopback.
 
 One router (mTLS + the run's ACL) per module; every test opens its own client
-sessions with certificates from the bundle.  A message that must NOT arrive is
-always followed by a legitimate control message that must arrive, so a broken
-network cannot make a "denied" test pass.
+sessions with certificates from the bundle.  Nothing here waits for a time:
+
+* routes are in place once a probe put again and again has arrived (or a
+  publisher's ``matching_status`` says a subscriber matches it);
+* "nothing arrives": the forbidden message is followed, from the same session
+  and of the same kind, by an allowed control message that the observer's
+  session receives too, put until it arrives.  Zenoh keeps the order of one
+  link's messages of one priority (a put after a put, a declaration after a
+  declaration; declarations travel at a higher priority than puts), and the
+  observers' callbacks run on their session's network thread in that order
+  (``subscribe``): had the router let the forbidden message through, it would
+  have arrived before the control.  So a broken network cannot make a
+  "denied" test pass, and no test waits "long enough".
+
+The monitor and the launcher may put nothing at all: their forbidden puts
+are the one case without a control of their kind (``READ_ONLY_SILENCE``).
 """
 from __future__ import annotations
 
@@ -11,12 +24,11 @@ import dataclasses
 import datetime as dt
 import json
 import os
-import socket
 import stat
 import subprocess
 import sys
 import threading
-import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import pytest
@@ -27,20 +39,17 @@ from agent_runtime.core.errors import ConsensusError
 from agent_runtime.transport import security as sec
 from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, access_control_policy,
                                               agent_role, create_bundle, load_bundle, secure_init)
+from tests.procs import free_port, poll_until, wait_for, wait_matching
 
 # The paper's path graph G1: agent i hears these agents.
 IN = {1: [2], 2: [1, 3], 3: [2, 4], 4: [3]}
 RUN = "sec-test"
 P = f"consensus/{RUN}"
-SETTLE = 0.3      # for declarations to reach the router and come back
-NOTHING = 1.0     # a generous wait for something that must not arrive
 ARRIVE = 10.0     # an upper bound for something that must arrive
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+#: How long the forbidden puts of the monitor and the launcher are watched for.  Those roles may put nothing,
+#: and every message they may send (a declaration) travels at a higher priority than a put, so no message of
+#: theirs can follow a forbidden put in order: for them alone "nothing arrived" is "nothing within this long".
+READ_ONLY_SILENCE = 1.0
 
 
 def config(entries) -> zenoh.Config:
@@ -48,15 +57,6 @@ def config(entries) -> zenoh.Config:
     for key, value in entries:
         c.insert_json5(key, value)
     return c
-
-
-def wait_for(pred, timeout: float = ARRIVE) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return bool(pred())
 
 
 class Inbox:
@@ -78,6 +78,26 @@ class Inbox:
     def payloads(self) -> list[str]:
         with self._lock:
             return [p for _, p, _ in self.items]
+
+
+def subscribe(session, key: str, box: Inbox, *, tokens: bool = False):
+    """``box`` gets what arrives on ``key`` (liveliness tokens, with history, if ``tokens``).
+
+    The callback runs on the session's own network thread (``indirect=False``),
+    so the callbacks of all the subscriptions of one session run in the order
+    its link delivered: what the "nothing arrives" proofs rely on.
+    """
+    handler = zenoh.handlers.Callback(box, indirect=False)
+    if tokens:
+        return session.liveliness().declare_subscriber(key, handler, history=True)
+    return session.declare_subscriber(key, handler)
+
+
+def until_arrives(put: Callable[[], object], boxes: Inbox | Iterable[Inbox], payload: str) -> None:
+    """``put()`` again until ``payload`` is in every box (the first may go before the routes are in place)."""
+    boxes = [boxes] if isinstance(boxes, Inbox) else list(boxes)
+    wait_for(lambda: put() or all(payload in b.payloads() for b in boxes),
+             lambda: f"{payload!r} in every box: {[b.items for b in boxes]}", ARRIVE)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -351,35 +371,40 @@ def test_legit_traffic_flows(bundle, router, open_role):
     a = {i: open_role(agent_role(i)) for i in IN}
     mon, lau = open_role(MONITOR), open_role(LAUNCHER)
     # the router knows every client by its certificate's common name
-    assert wait_for(lambda: {ln.auth_identifier for ln in router.s.info.links()}
-                    >= {MONITOR, LAUNCHER, *(agent_role(i) for i in IN)})
+    wait_for(lambda: {ln.auth_identifier for ln in router.s.info.links()}
+             >= {MONITOR, LAUNCHER, *(agent_role(i) for i in IN)}, "every client known by its common name", ARRIVE)
     pubs = {i: a[i].declare_publisher(f"{P}/z/{i}") for i in IN}
     tels = {i: a[i].declare_publisher(f"{P}/telemetry/{i}") for i in IN}
     z_in = {i: Inbox() for i in IN}
     for i, ins in IN.items():
         for j in ins:
-            a[i].declare_subscriber(f"{P}/z/{j}", z_in[i])
+            subscribe(a[i], f"{P}/z/{j}", z_in[i])
     mon_t, mon_e, lau_t, lau_e, local_t = Inbox(), Inbox(), Inbox(), Inbox(), Inbox()
-    mon.declare_subscriber(f"{P}/telemetry/*", mon_t)
-    mon.declare_subscriber(f"{P}/event/*", mon_e)
-    lau.declare_subscriber(f"{P}/telemetry/*", lau_t)
-    lau.declare_subscriber(f"{P}/event/*", lau_e)
-    router.s.declare_subscriber(f"{P}/telemetry/*", local_t)  # the launcher's in-process router session
-    time.sleep(SETTLE)
-    for i in IN:
-        pubs[i].put(f"z{i}")
-        tels[i].put(f"t{i}")
-        a[i].put(f"{P}/event/{i}", f"e{i}")
-    a[1].put(f"{P}/z/1", "z1-session-put")
-    for i, ins in IN.items():
-        assert wait_for(lambda i=i, ins=ins: {f"{P}/z/{j}" for j in ins} <= z_in[i].keyset()), i
-        assert z_in[i].keyset() == {f"{P}/z/{j}" for j in ins}
-    assert wait_for(lambda: "z1-session-put" in z_in[2].payloads())
+    subscribe(mon, f"{P}/telemetry/*", mon_t)
+    subscribe(mon, f"{P}/event/*", mon_e)
+    subscribe(lau, f"{P}/telemetry/*", lau_t)
+    subscribe(lau, f"{P}/event/*", lau_e)
+
+    def send() -> None:
+        for i in IN:
+            pubs[i].put(f"z{i}")
+            tels[i].put(f"t{i}")
+            a[i].put(f"{P}/event/{i}", f"e{i}")
+        a[1].put(f"{P}/z/1", "z1-session-put")
+
     every_t = {f"{P}/telemetry/{i}" for i in IN}
     every_e = {f"{P}/event/{i}" for i in IN}
-    for box, want in ((mon_t, every_t), (lau_t, every_t), (local_t, every_t),
-                      (mon_e, every_e), (lau_e, every_e)):
-        assert wait_for(lambda box=box, want=want: box.keyset() == want), box.items
+    wanted = [(z_in[i], {f"{P}/z/{j}" for j in ins}) for i, ins in IN.items()]
+    wanted += [(mon_t, every_t), (lau_t, every_t), (local_t, every_t), (mon_e, every_e), (lau_e, every_e)]
+    local = subscribe(router.s, f"{P}/telemetry/*", local_t)  # the launcher's in-process router session
+    try:  # sent again until everything has arrived everywhere: the first may go out before the routes are in place
+        wait_for(lambda: send() or (all(want <= box.keyset() for box, want in wanted)
+                                    and "z1-session-put" in z_in[2].payloads()),
+                 lambda: f"every message everywhere: {[box.items for box, _ in wanted]}", ARRIVE)
+    finally:  # the router outlives this test: the next ones find no reader of telemetry there
+        local.undeclare()
+    for box, want in wanted:  # and nothing else
+        assert box.keyset() == want, box.items
 
 
 @pytest.mark.timeout(120)
@@ -390,50 +415,50 @@ def test_liveliness_tokens_with_history_and_get(bundle, router, open_role):
     tokens += [a[i].liveliness().declare_token(f"{P}/ready/{i}") for i in IN]
     tokens.append(mon.liveliness().declare_token(f"{P}/monitor/d1g"))
     everyone = {f"{P}/alive/{i}/d1g" for i in IN} | {f"{P}/ready/{i}" for i in IN} | {f"{P}/monitor/d1g"}
-    time.sleep(SETTLE)
+    wait_for(lambda: {str(r.ok.key_expr) for r in router.s.liveliness().get(f"{P}/**", timeout=5)
+                      if r.ok is not None} == everyone, "the router holding every token", ARRIVE)
     watchers = {**{agent_role(i): a[i] for i in IN}, MONITOR: mon, LAUNCHER: lau}
     seen = {}
-    for role, s in watchers.items():  # declared after the tokens: history must replay them
+    for role, s in watchers.items():  # declared after the router has the tokens: history must replay them
         seen[role] = Inbox()
         s.liveliness().declare_subscriber(f"{P}/**", seen[role], history=True)
     for role, s in watchers.items():
-        assert wait_for(lambda role=role: seen[role].keyset("PUT") == everyone), (role, seen[role].items)
+        wait_for(lambda role=role: seen[role].keyset("PUT") == everyone, lambda role=role: f"{role}: {seen[role].items}",
+                 ARRIVE)
         got = {str(r.ok.key_expr) for r in s.liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
         assert got == everyone, role
     a[3].liveliness().declare_token(f"{P}/done/3")  # a token declared while they watch
     for role in watchers:
-        assert wait_for(lambda role=role: f"{P}/done/3" in seen[role].keyset("PUT")), role
+        wait_for(lambda role=role: f"{P}/done/3" in seen[role].keyset("PUT"), role, ARRIVE)
     a[4].close()  # a process that goes away: its tokens are deleted for everyone
     for role in (MONITOR, LAUNCHER, "agent-1"):
-        assert wait_for(lambda role=role: {f"{P}/alive/4/d1g", f"{P}/ready/4"} <= seen[role].keyset("DELETE")), role
+        wait_for(lambda role=role: {f"{P}/alive/4/d1g", f"{P}/ready/4"} <= seen[role].keyset("DELETE"), role, ARRIVE)
 
 
 @pytest.mark.timeout(60)
 def test_session_local_wake_on_a_foreign_key_stays_local(router, open_role):
     """The agent wakes its own subscription by a SESSION_LOCAL put on z/<j>: not an ACL matter."""
-    a2, a4 = open_role("agent-2"), open_role("agent-4")
-    own, other = Inbox(), Inbox()
-    a2.declare_subscriber(f"{P}/z/3", own)
-    a4.declare_subscriber(f"{P}/z/3", other)
-    time.sleep(SETTLE)
+    a2, a3, a4 = open_role("agent-2"), open_role("agent-3"), open_role("agent-4")
+    own, after, other = Inbox(), Inbox(), Inbox()
+    subscribe(a2, f"{P}/z/3", own)
+    subscribe(a3, f"{P}/z/2", after)  # agent 3 hears agent 2
+    subscribe(a4, f"{P}/z/3", other)
     a2.put(f"{P}/z/3", "wake", allowed_destination=zenoh.Locality.SESSION_LOCAL)
-    assert wait_for(lambda: own.payloads() == ["wake"])
-    a3 = open_role("agent-3")
-    time.sleep(SETTLE)
-    a3.put(f"{P}/z/3", "control")
-    assert wait_for(lambda: "control" in other.payloads())
-    assert other.payloads() == ["control"]
+    wait_for(lambda: own.payloads() == ["wake"], lambda: f"the wake at home: {own.items}", ARRIVE)
+    # had the wake left agent 2: a put of agent 2 after it (to agent 3), then one of agent 3 after that (to agent
+    # 4) follow it on each link it could have taken; the control's arrival at agent 4 proves it did not come
+    until_arrives(lambda: a2.put(f"{P}/z/2", "after"), after, "after")
+    until_arrives(lambda: a3.put(f"{P}/z/3", "control"), other, "control")
+    assert set(other.payloads()) == {"control"}, other.items
 
 
 # --------------------------------------------------------------------------- live: what is denied
 
 
-def _assert_silent_then_control(box: Inbox, forbidden: str, control) -> None:
-    """Nothing ``forbidden`` arrives within NOTHING s, then a legitimate ``control()`` put does."""
-    time.sleep(NOTHING)
-    control()
-    assert wait_for(lambda: "control" in box.payloads()), box.items
-    time.sleep(SETTLE)
+def _nothing_before(box: Inbox, control: Callable[[], object], forbidden: str) -> None:
+    """``forbidden`` (put before) never arrives in ``box``: ``control()``, an allowed put of the same session that
+    ``box``'s session receives too, is put until it arrives, and it would have come after the forbidden one."""
+    until_arrives(control, box, "control")
     assert forbidden not in box.payloads(), box.items
 
 
@@ -441,29 +466,32 @@ def _assert_silent_then_control(box: Inbox, forbidden: str, control) -> None:
 def test_agent_cannot_put_on_another_agents_key(router, open_role):
     a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
     box = Inbox()
-    a2.declare_subscriber(f"{P}/z/1", box)
+    subscribe(a2, f"{P}/z/1", box)
+    subscribe(a2, f"{P}/z/3", box)  # agent 2 hears 1 and 3: the control comes on agent 3's own key
+    until_arrives(lambda: a1.put(f"{P}/z/1", "probe"), box, "probe")  # the router routes z/1 to agent 2
     forged = a3.declare_publisher(f"{P}/z/1")
-    time.sleep(SETTLE)
     a3.put(f"{P}/z/1", "forged")
     forged.put("forged")
-    _assert_silent_then_control(box, "forged", lambda: a1.put(f"{P}/z/1", "control"))
-    assert box.payloads() == ["control"]
+    _nothing_before(box, lambda: a3.put(f"{P}/z/3", "control"), "forged")
+    assert set(box.payloads()) == {"probe", "control"}, box.items
 
 
 @pytest.mark.timeout(60)
 def test_monitor_and_launcher_cannot_write(router, open_role):
     a1, a2, mon, lau = open_role("agent-1"), open_role("agent-2"), open_role(MONITOR), open_role(LAUNCHER)
     z, tel = Inbox(), Inbox()
-    a2.declare_subscriber(f"{P}/z/1", z)
-    mon.declare_subscriber(f"{P}/telemetry/*", tel)
-    time.sleep(SETTLE)
+    subscribe(a2, f"{P}/z/1", z)
+    subscribe(mon, f"{P}/telemetry/*", tel)
+    until_arrives(lambda: a1.put(f"{P}/z/1", "probe"), z, "probe")  # the routes the forged puts would take
+    until_arrives(lambda: a1.put(f"{P}/telemetry/1", "probe"), tel, "probe")
     mon.put(f"{P}/z/1", "forged")
     lau.put(f"{P}/z/1", "forged")
     lau.put(f"{P}/telemetry/1", "forged")
     lau.put(f"{P}/event/1", "forged")
-    _assert_silent_then_control(z, "forged", lambda: a1.put(f"{P}/z/1", "control"))
-    _assert_silent_then_control(tel, "forged", lambda: a1.put(f"{P}/telemetry/1", "control"))
-    assert z.payloads() == ["control"] and tel.payloads() == ["control"]
+    assert not poll_until(lambda: "forged" in z.payloads() + tel.payloads(), READ_ONLY_SILENCE), (z.items, tel.items)
+    until_arrives(lambda: a1.put(f"{P}/z/1", "control"), z, "control")  # the network still carries what is allowed
+    until_arrives(lambda: a1.put(f"{P}/telemetry/1", "control"), tel, "control")
+    assert set(z.payloads()) == set(tel.payloads()) == {"probe", "control"}, (z.items, tel.items)
 
 
 @pytest.mark.timeout(60)
@@ -471,21 +499,33 @@ def test_foreign_liveliness_tokens_are_not_seen(router, open_role):
     a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
     mon, lau = open_role(MONITOR), open_role(LAUNCHER)
     live = Inbox()  # (a session always sees its own tokens: the watchers here forge nothing)
-    a2.liveliness().declare_subscriber(f"{P}/**", live, history=True)
-    time.sleep(SETTLE)
+    subscribe(a2, f"{P}/**", live, tokens=True)  # with history: tokens that came before it count too
+    a2.declare_subscriber(f"{P}/z/1", lambda sample: None)  # agent 2 hears agent 1 (see the late watcher below)
+    # the launcher may declare no token: its control is a subscription, which agent 2 hears of through a publisher
+    heard = a2.declare_publisher(f"{P}/telemetry/2")
+    a1.declare_subscriber(f"{P}/z/2", lambda sample: None)  # agent 1 hears agent 2
+    # the router answers agent 2's declarations in order: once it has told a later publisher of agent 1's
+    # subscription, it has told `heard` of every reader it had
+    wait_matching(a2.declare_publisher(f"{P}/z/2"), "agent 1's subscription, at agent 2")
+    assert not heard.matching_status.matching, "nobody reads telemetry yet"
     forged = [f"{P}/alive/9/x", f"{P}/alive/1/x", f"{P}/ready/1", f"{P}/done/2", f"{P}/monitor/x"]
     toks = [a3.liveliness().declare_token(k) for k in forged]
     toks += [lau.liveliness().declare_token(f"{P}/alive/1/launcher"),
              mon.liveliness().declare_token(f"{P}/ready/2")]
-    time.sleep(NOTHING)
-    toks.append(a3.liveliness().declare_token(f"{P}/alive/3/x"))  # the control: 3's own token
-    assert wait_for(lambda: f"{P}/alive/3/x" in live.keyset())
+    # the controls: an allowed declaration of each forger after its forgeries (declarations keep their order)
+    lau.declare_subscriber(f"{P}/telemetry/*", lambda sample: None)
+    wait_matching(heard, "the launcher's subscription, at agent 2")
+    toks.append(mon.liveliness().declare_token(f"{P}/monitor/m0n"))  # the monitor's own kind of token
+    toks.append(a3.liveliness().declare_token(f"{P}/alive/3/x"))  # agent 3's own token
+    legit = {f"{P}/alive/3/x", f"{P}/monitor/m0n"}
+    wait_for(lambda: legit <= live.keyset(), lambda: f"the controls at agent 2: {live.items}", ARRIVE)
     late = Inbox()  # a watcher that joins later gets the same history: no forged token in it
-    a1.liveliness().declare_subscriber(f"{P}/**", late, history=True)
-    assert wait_for(lambda: f"{P}/alive/3/x" in late.keyset())
+    subscribe(a1, f"{P}/**", late, tokens=True)
+    # the router answers agent 1's declarations in order: once it has told agent 1's publisher (declared after the
+    # watcher) of agent 2's subscription, the whole history is in
+    wait_matching(a1.declare_publisher(f"{P}/z/1"), "agent 2's subscription, at agent 1")
     got = {str(r.ok.key_expr) for r in a1.liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
-    time.sleep(SETTLE)
-    assert live.keyset() == late.keyset() == got == {f"{P}/alive/3/x"}
+    assert live.keyset() == late.keyset() == got == legit, (live.items, late.items, got)
 
 
 @pytest.mark.timeout(60)
@@ -493,18 +533,32 @@ def test_subscriptions_outside_the_policy_get_nothing(router, open_role):
     a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
     mon = open_role(MONITOR)
     spy_z3, spy_all, spy_mon, legit = Inbox(), Inbox(), Inbox(), Inbox()
-    a1.declare_subscriber(f"{P}/z/3", spy_z3)  # 3 is not an in-neighbour of 1
-    a3.declare_subscriber(f"{P}/**", spy_all)  # a wildcard: not covered by 3's narrower rules
-    mon.declare_subscriber(f"{P}/z/*", spy_mon)
-    a2.declare_subscriber(f"{P}/z/3", legit)
-    time.sleep(SETTLE)
-    a3.put(f"{P}/z/3", "control")
+    ctl1, ctl3, ctl_mon, hears1 = Inbox(), Inbox(), Inbox(), Inbox()
+    subscribe(a1, f"{P}/z/3", spy_z3)  # 3 is not an in-neighbour of 1
+    subscribe(a3, f"{P}/**", spy_all)  # a wildcard: not covered by 3's narrower rules
+    subscribe(mon, f"{P}/z/*", spy_mon)
+    # after each forbidden subscription an allowed one of the same session: once that one is served, the
+    # router has taken the forbidden one before it
+    subscribe(a1, f"{P}/z/2", ctl1)
+    subscribe(a3, f"{P}/z/2", ctl3)
+    subscribe(mon, f"{P}/telemetry/*", ctl_mon)
+    subscribe(a2, f"{P}/z/3", legit)
+    subscribe(a2, f"{P}/z/1", hears1)
+    until_arrives(lambda: a2.put(f"{P}/z/2", "probe"), (ctl1, ctl3), "probe")
+    until_arrives(lambda: a1.put(f"{P}/telemetry/1", "probe"), ctl_mon, "probe")
+    # what the spies would get
+    until_arrives(lambda: a3.put(f"{P}/z/3", "control"), legit, "control")
     a1.put(f"{P}/z/1", "z1")
     a1.put(f"{P}/telemetry/1", "t1")
-    assert wait_for(lambda: legit.payloads() == ["control"])
-    time.sleep(NOTHING)
-    assert spy_z3.items == [] and spy_mon.items == []
-    assert spy_all.payloads() == ["control"]  # only its own put, delivered inside its own session
+    until_arrives(lambda: a1.put(f"{P}/z/1", "after"), hears1, "after")  # the router has taken z1 and t1
+    # then a put to each spy's session: whatever the router had sent a spy arrived before it
+    until_arrives(lambda: a2.put(f"{P}/z/2", "after"), (ctl1, ctl3), "after")
+    until_arrives(lambda: a1.put(f"{P}/telemetry/1", "after"), ctl_mon, "after")
+    assert spy_z3.items == [] and spy_mon.items == [], (spy_z3.items, spy_mon.items)
+    # no more than its session gets anyway: its own puts, and agent 2's for its allowed subscription (a session
+    # hands what arrives to each of its subscriptions that matches)
+    assert spy_all.keyset() == {f"{P}/z/3", f"{P}/z/2"}, spy_all.items
+    assert {p for k, p, _ in spy_all.items if k == f"{P}/z/3"} == {"control"}, spy_all.items
 
 
 @pytest.mark.timeout(60)
@@ -513,7 +567,9 @@ def test_queries_and_queryables_are_denied(router, open_role):
     answered = []
     a2.declare_queryable(f"{P}/z/2", lambda q: (answered.append(1), q.reply(f"{P}/z/2", "secret")))
     local = router.s.declare_queryable(f"{P}/state", lambda q: q.reply(f"{P}/state", "secret"))
-    time.sleep(SETTLE)
+    # the router has taken agent 2's queryable before agent 1 asks: a declaration of agent 2 after it reached agent 1
+    a2.declare_subscriber(f"{P}/z/1", lambda sample: None)  # agent 2 hears agent 1
+    wait_matching(a1.declare_publisher(f"{P}/z/1"), "agent 2's subscription, at agent 1")
     replies = [r for key in (f"{P}/z/2", f"{P}/state", f"{P}/**") for r in a1.get(key, timeout=1)]
     assert [r for r in replies if r.ok is not None] == [] and answered == []
     # control: the router's own session reaches its own queryable
@@ -571,7 +627,7 @@ def test_unauthenticated_clients_are_refused_at_connect(bundle, router, tmp_path
     # control: the real agent-1 is let in through the same endpoint
     s = zenoh.open(config(bundle.config_entries("agent-1", connect=[ep])))
     try:
-        assert wait_for(lambda: len(router.s.info.links()) == before + 1)
+        wait_for(lambda: len(router.s.info.links()) == before + 1, "the real agent-1's link at the router", ARRIVE)
     finally:
         s.close()
 
@@ -586,9 +642,10 @@ def test_role_config_files_are_complete_zenoh_configs(tmp_path):
         a2 = zenoh.open(zenoh.Config.from_file(str(b.config_file("agent-2"))))
         box = Inbox()
         a2.declare_subscriber(f"{P}/z/1", box)
-        time.sleep(SETTLE)
-        a1.put(f"{P}/z/1", "from-files")
-        assert wait_for(lambda: box.payloads() == ["from-files"])
+        pub = a1.declare_publisher(f"{P}/z/1")
+        wait_matching(pub, "agent 2's subscription, at agent 1")  # one subscriber: the route is in place
+        pub.put("from-files")
+        wait_for(lambda: box.payloads() == ["from-files"], lambda: f"the put at agent 2: {box.items}", ARRIVE)
         a1.close()
         a2.close()
     finally:
