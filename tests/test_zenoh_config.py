@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import pytest
 
 from agent_runtime.contract.zenoh_options import DEFAULT_ROUTER, add_zenoh_arguments, options_from_args
-from agent_runtime.system.processes import free_port
 from agent_runtime.transport.zenoh_session import open_session, resolved_layers
+from tests.procs import free_port, wait_for
 
 
 def parse(*argv: str, default_mode: str = "client"):
@@ -72,24 +71,20 @@ def test_a_config_file_that_sets_mode_and_endpoints_is_obeyed(tmp_path):
         got = []
         sub = router.declare_subscriber("cfg/test", lambda s: got.append(s.payload.to_bytes()))
         client = open_session(parse("--zenoh-config", str(client_cfg)))
-        try:
-            deadline = time.monotonic() + 20
-            while not got and time.monotonic() < deadline:
-                client.put("cfg/test", b"hello")
-                time.sleep(0.1)
+        try:  # put again until it arrives: the first may go out before the router's subscription reached it
+            wait_for(lambda: client.put("cfg/test", b"hello") or got, "the client's put at the router", 20)
+            assert client.info.routers_zid() == [router.info.zid()]
         finally:
             client.close()
-        assert got and got[0] == b"hello"
-        # a flag given on top of the file overrides it: this client connects nowhere the router listens
+        assert got[0] == b"hello"
+        # a flag given on top of the file overrides it: this session connects nowhere the router listens.
+        # open() returns with the links to its endpoints made (a peer whose endpoint listens is linked by
+        # then), so no link now is none from the file's endpoint; nothing it puts could reach the router
         lonely = open_session(parse("--zenoh-config", str(client_cfg), "--mode", "peer", "--connect",
                                     f"tcp/127.0.0.1:{free_port()}", "--listen", "tcp/127.0.0.1:0"))
         try:
-            got.clear()
-            for _ in range(10):
-                lonely.put("cfg/test", b"lost")
-                time.sleep(0.05)
-            time.sleep(0.5)
-            assert got == []
+            assert lonely.info.routers_zid() == [] and lonely.info.peers_zid() == []
+            assert lonely.info.zid() not in router.info.peers_zid()
         finally:
             lonely.close()
         del sub
