@@ -194,25 +194,42 @@ def test_an_unusable_cache_directory_is_one_error_naming_it(tmp_path):
 
 # --------------------------------------------------------------------------- races between processes
 
-RACER = """
-import json, sys, time
+# Both scripts note each time the cache module pauses because a lock it wants is held (its ``_pause``, called
+# only then): what the racers wait for is the race itself, observed, not a time.
+SPY = """
+import os, sys
 from pathlib import Path
+import agent_runtime.agent.design_cache as dc
+from tests.procs import wait_for
+
+def spy_on_pauses(folder, name):
+    real = dc._pause
+
+    def pause(delay, deadline):  # a lock this process wants is held by another
+        Path(folder, name).touch()
+        return real(delay, deadline)
+    dc._pause = pause
+"""
+
+RACER = SPY + """
+import json
 from agent_runtime.agent.design_cache import cached_design
 from agent_runtime.core.agent_designs import design_one
 from agent_runtime.core.scenario import load_scenario
 
-scenario, agent_id, cache, counter, go = sys.argv[1:]
+scenario, agent_id, cache, counter, go, waiting, n = sys.argv[1:]
 agent = load_scenario(scenario).agent(int(agent_id))
+spy_on_pauses(waiting, agent_id)
 
 def compute():
     with open(counter, "a") as f:
         f.write(agent_id + "\\n")
-    time.sleep(0.3)  # the others arrive while this one computes
+    # the race under test: every other racer found this key's lock held and waits for this design
+    wait_for(lambda: len(set(os.listdir(waiting)) - {agent_id}) >= int(n) - 1, "the others waiting", 120)
     dyn, report = design_one(agent)
     return dyn.to_dict(), report
 
-while not Path(go).exists():
-    time.sleep(0.002)
+wait_for(Path(go).exists, "the start", 120, period=0.002)
 got = cached_design(cache, agent.id, agent.plant, agent.options, compute, timeout=120)
 print(json.dumps({"computed": got.computed, "origin": got.origin, "dynamics": got.dynamics, "report": got.report}))
 """
@@ -220,9 +237,11 @@ print(json.dumps({"computed": got.computed, "origin": got.origin, "dynamics": go
 
 def test_racing_agents_with_the_same_key_compute_it_once(tmp_path, ring):
     spec = load_scenario(ring)
-    counter, go = tmp_path / "computed", tmp_path / "go"
+    counter, go, waiting = tmp_path / "computed", tmp_path / "go", tmp_path / "waiting"
+    waiting.mkdir()
     procs = [subprocess.Popen([sys.executable, "-c", RACER, str(ring), str(i), str(tmp_path / "cache"), str(counter),
-                               str(go)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+                               str(go), str(waiting), str(len(spec.ids))],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
              for i in spec.ids]
     try:
         go.write_text("")
@@ -241,14 +260,13 @@ def test_racing_agents_with_the_same_key_compute_it_once(tmp_path, ring):
         assert g["dynamics"] == json.loads(json.dumps(dyn.to_dict())) and g["report"] == report
 
 
-HOLDER = """
-import fcntl, os, sys, time
-from pathlib import Path
+HOLDER = SPY + """
+import fcntl
 from agent_runtime.agent.design_cache import design_slot
 
-cache, slots, tally, go = sys.argv[1:]
-while not Path(go).exists():
-    time.sleep(0.002)
+cache, slots, tally, go, refused, n = sys.argv[1:]
+spy_on_pauses(refused, str(os.getpid()))  # it found every slot held
+wait_for(Path(go).exists, "the start", 120, period=0.002)
 
 def bump(by):
     with open(tally + ".lock", "w") as lk:
@@ -259,7 +277,8 @@ def bump(by):
 
 with design_slot(cache, int(slots), timeout=120):
     inside = bump(+1)
-    time.sleep(0.15)
+    # the race under test: keep the slot until as many processes as find no free slot have been refused one
+    wait_for(lambda: len(os.listdir(refused)) >= int(n) - int(slots), "the others refused a slot", 120)
     bump(-1)
 print(inside)
 """
@@ -267,9 +286,11 @@ print(inside)
 
 def test_the_slot_semaphore_never_admits_more_than_k_processes(tmp_path):
     k, n = 2, 7
-    tally, go = tmp_path / "tally", tmp_path / "go"
+    tally, go, refused = tmp_path / "tally", tmp_path / "go", tmp_path / "refused"
     tally.write_text("0")
-    procs = [subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path / "cache"), str(k), str(tally), str(go)],
+    refused.mkdir()
+    procs = [subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path / "cache"), str(k), str(tally), str(go),
+                               str(refused), str(n)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env()) for _ in range(n)]
     try:
         go.write_text("")
@@ -282,6 +303,7 @@ def test_the_slot_semaphore_never_admits_more_than_k_processes(tmp_path):
     assert all(p.returncode == 0 for p in procs), [e for _, e in outs]
     seen = [int(o) for o, _ in outs]
     assert len(seen) == n and max(seen) <= k and tally.read_text() == "0"
+    assert max(seen) == k  # the first k held their slots together while the others were refused
 
 
 def test_a_full_semaphore_admits_no_one_until_a_slot_is_free(tmp_path):
