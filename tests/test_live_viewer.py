@@ -25,15 +25,15 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 import urllib.request
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from agent_runtime.core.errors import ConsensusError
-from tests.procs import SCENARIOS, consensus, free_port
+from agent_runtime.core.scenario import load_scenario
+from tests.procs import SCENARIOS, Watch, consensus, free_port, poll_until, wait_for, wait_listening, wait_running
+from tests.shots import AGENT_PIXELS, agent_pixels, drawn, not_blank
 from viewer.sinks import (DEFAULT_CONNECT_URL, ViewerSinks, add_viewer_arguments, check_sinks, parse_grpc_url,
                           sinks_from_args, tcp_problem, viewer_argv, web_viewer_url)
 
@@ -42,15 +42,19 @@ SHOTS = os.environ.get("CONSENSUS_LIVE_SHOTS")
 URL_LINE = re.compile(r"^live viewer: open (http://\S+)$", re.M)
 CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                  "--ignore-gpu-blocklist"]
-AGENT_PIXELS = 300  # pixels of one agent's colour: line plots and graph nodes drawn, not the UI's accents
+RUN_ID = "live"
+IDS = (1, 2, 3, 4)
+LATER = 1000  # steps: the kept screenshots (CONSENSUS_LIVE_SHOTS) are taken this much further into the run
 
 
 class Launcher:
-    """``consensus run`` in the background; its stderr collected line by line as it comes."""
+    """``consensus run`` in the background (run id RUN_ID); its stderr collected line by line as it comes."""
 
     def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None) -> None:
         self.runs = tmp / "runs"
-        self.proc = subprocess.Popen(consensus("run", str(PAPER), "--runs-dir", str(self.runs), *args),
+        self.run_dir = self.runs / RUN_ID
+        self.proc = subprocess.Popen(consensus("run", str(PAPER), "--runs-dir", str(self.runs), "--run-id", RUN_ID,
+                                               *args),
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
                                      text=True, cwd=tmp, env=env, start_new_session=True)
         self.lines: list[str] = []
@@ -71,22 +75,28 @@ class Launcher:
     def stderr(self) -> str:
         return "\n".join(self.lines)
 
-    def wait_for(self, pattern: re.Pattern[str], timeout: float) -> re.Match[str]:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if (m := pattern.search(self.stderr)) is not None:
-                return m
+    def url(self, timeout: float = 120) -> str:
+        """The live viewer's URL, as the launcher prints it for the user: the only place that names the web page
+        (its port is the server's choice), and what the served-run tests are about."""
+        def printed() -> str | None:
+            if (m := URL_LINE.search(self.stderr)) is not None:
+                return m.group(1)
             if self.proc.poll() is not None:
-                self._err.join(5)
-                if (m := pattern.search(self.stderr)) is not None:
-                    return m
-                break
-            time.sleep(0.1)
-        raise AssertionError(f"no line matching {pattern.pattern!r} within {timeout:g} s; stderr:\n{self.stderr}")
+                self._err.join(5)  # what it printed before it exited
+                m = URL_LINE.search(self.stderr)
+                return m.group(1) if m else "exited"
+            return None
+        url = wait_for(printed, lambda: f"the live viewer's URL; stderr:\n{self.stderr}", timeout)
+        assert url != "exited", f"the launcher exited first; stderr:\n{self.stderr}"
+        return url
 
-    def run_dir(self) -> Path:
-        m = self.wait_for(re.compile(r"^run (\S+): \d+ agent processes", re.M), 180)
-        return self.runs / m.group(1)
+    def wait_running(self, timeout: float = 180) -> None:
+        """Until every agent has passed the start barrier (its result file says so)."""
+        wait_running(self.run_dir, IDS, timeout, alive={"consensus run": self.proc})
+
+    def watch(self) -> Watch:
+        """The run's telemetry, with the launcher's certificate from the run's own bundle (secure by default)."""
+        return Watch.secure(load_scenario(PAPER), RUN_ID, self.run_dir / "secure")
 
     def wait(self, timeout: float) -> int:
         code = self.proc.wait(timeout=timeout)
@@ -108,27 +118,19 @@ def agent_statuses(run_dir: Path) -> list[str]:
     return [json.loads(p.read_text()).get("status", "?") for p in sorted(run_dir.glob("agent-*.json"))]
 
 
-def still_running(launcher: Launcher, run_dir: Path) -> bool:
+def still_running(launcher: Launcher) -> bool:
     """The launcher runs, every agent says it steps, and the monitor has not summed up."""
-    statuses = agent_statuses(run_dir)
+    statuses = agent_statuses(launcher.run_dir)
     return (launcher.proc.poll() is None and len(statuses) == 4 and set(statuses) == {"running"}
-            and not (run_dir / "monitor.json").exists())
+            and not (launcher.run_dir / "monitor.json").exists())
 
 
-def agent_pixels(png: Path, tol: int = 30) -> list[int]:
-    """How many pixels show each of the four agents' colours (within ``tol`` per channel)."""
-    from PIL import Image
-
-    from viewer.recording import agent_color
-
-    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
-    return [int((np.abs(img - np.array(agent_color(i))).max(axis=2) <= tol).sum()) for i in range(1, 5)]
-
-
-def not_blank(png: Path) -> float:
-    from PIL import Image
-
-    return float(np.asarray(Image.open(png).convert("L"), dtype=float).std())
+def a_little_later(run: Launcher) -> None:
+    """Until the run has gone LATER steps further than now (or is over): for the kept screenshots."""
+    with run.watch() as watch:
+        wait_for(lambda: max(watch.step(i) for i in IDS) >= 0, "a step of the run", 120, alive={"run": run.proc})
+        target = max(watch.step(i) for i in IDS) + LATER
+        poll_until(lambda: min(watch.step(i) for i in IDS) >= target or not still_running(run), 600)
 
 
 def _kept(src: Path, name: str) -> None:
@@ -279,7 +281,7 @@ def test_two_served_runs_at_once_get_their_own_ports_serve_from_the_start_and_bo
     runs = [Launcher(tmp_path / name, "--t-final", "3", "--viewer", "serve", "--serve-linger", "3")
             for name in ("a", "b")]
     try:
-        urls = [r.wait_for(URL_LINE, 120).group(1) for r in runs]
+        urls = [r.url() for r in runs]
         ports = [(int(m[1]), int(m[2])) for m in (re.search(r":(\d+)/\?url=.*:(\d+)/proxy$", u) for u in urls)]
         assert len({p for pair in ports for p in pair}) == 4, f"ports shared between two runs: {urls}"
         for url in urls:  # the web viewer answers at once, before the agents exist
@@ -318,17 +320,11 @@ def test_a_viewer_that_goes_away_during_the_run_fails_the_run_and_the_file_stays
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     run = None
     try:
-        deadline = time.monotonic() + 60
-        while tcp_problem("127.0.0.1", port, timeout=1.0) is not None:
-            assert time.monotonic() < deadline and proxy.poll() is None, "the proxy did not start"
-            time.sleep(0.2)
+        wait_listening(port, proxy, "the gRPC proxy")
         run = Launcher(tmp_path, "--t-final", "8", "--realtime-factor", "1", "--viewer", "connect",
                        "--connect-url", url, "--viewer", "save")
-        run_dir = run.run_dir()
-        deadline = time.monotonic() + 180
-        while agent_statuses(run_dir) != ["running"] * 4:
-            assert time.monotonic() < deadline and run.proc.poll() is None, run.stderr
-            time.sleep(0.2)
+        run_dir = run.run_dir
+        run.wait_running()
         os.killpg(proxy.pid, signal.SIGKILL)  # the viewer goes away while the agents step
         proxy.wait()
         code = run.wait(240)
@@ -356,29 +352,30 @@ def test_the_native_viewer_shows_the_run_while_it_goes(tmp_path: Path) -> None:
     with HeadlessViewer(window_size=(1400, 900)) as viewer:
         run = Launcher(tmp_path, "--realtime-factor", "0.5", "--viewer", "connect", "--connect-url", viewer.url)
         try:
-            run_dir = run.run_dir()
-            deadline = time.monotonic() + 300
-            seen = None
-            while seen is None:
-                assert time.monotonic() < deadline, f"no step reached the viewer; stderr:\n{run.stderr}"
-                assert run.proc.poll() is None, f"the run ended first; stderr:\n{run.stderr}"
+            alive = {"consensus run": run.proc}
+
+            def step_in_viewer():  # the recording's sim_time range, once it holds a step after 0 while the run goes
                 for rec in viewer.call("get_state").recordings:
                     sim = [t for t in rec.timelines if t.name == "sim_time" and t.end is not None and t.end > 0]
-                    if sim and still_running(run, run_dir):
-                        seen = sim[0]
-                time.sleep(0.5)
+                    if sim and still_running(run):
+                        return sim[0]
+                return None
+            seen = wait_for(step_in_viewer, lambda: f"a step in the viewer while the run goes; stderr:\n{run.stderr}",
+                            300, period=0.5, alive=alive)
             assert seen.start == 0  # step 0 is there: the viewer got the run from its start
             shot = tmp_path / "native.png"
-            time.sleep(3)  # a frame or two with the data drawn
-            viewer.call("save_screenshot", str(shot))
-            assert still_running(run, run_dir), "the screenshot was taken after the run had finished"
+            # no state says a frame with the data was drawn: its frames, saved until every agent's colour shows
+            wait_for(lambda: viewer.call("save_screenshot", str(shot)) or drawn(shot),
+                     lambda: f"every agent drawn; pixels {agent_pixels(shot) if shot.exists() else None}", 300,
+                     period=1.0, alive=alive)
+            assert still_running(run), "the screenshot was taken after the run had finished"
             state = viewer.call("get_state")
             assert {v.name for v in state.views} >= {"outputs y_i and the average (grey)"}, [v.name for v in state.views]
             assert not [v.reports for v in state.views if v.reports]
             assert not_blank(shot) > 10 and min(agent_pixels(shot)) >= AGENT_PIXELS, agent_pixels(shot)
             if SHOTS:
-                time.sleep(20)
-                if still_running(run, run_dir):
+                a_little_later(run)
+                if still_running(run):
                     viewer.call("save_screenshot", str(shot))
                 _kept(shot, "live-native-viewer.png")
             assert run.interrupt() == 130
@@ -400,26 +397,23 @@ def test_the_web_viewer_in_a_browser_shows_the_served_run_while_it_goes(tmp_path
         pytest.skip("playwright is not installed (pip install playwright)")
     run = Launcher(tmp_path, "--realtime-factor", "0.25", "--viewer", "serve", "--serve-linger", "0")
     try:
-        url = run.wait_for(URL_LINE, 120).group(1)
+        url = run.url()
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=exe, headless=True, args=CHROMIUM_ARGS)
             try:
                 page = browser.new_page(viewport={"width": 1400, "height": 900}, color_scheme="dark")
                 page.goto(url, wait_until="commit", timeout=120_000)  # the page opens while the agents design
-                run_dir = run.run_dir()
                 shot = tmp_path / "web.png"
-                deadline = time.monotonic() + 400
-                while True:
-                    assert time.monotonic() < deadline, f"no agent's data drawn; pixels {agent_pixels(shot)}"
-                    assert run.proc.poll() is None, f"the run ended first; stderr:\n{run.stderr}"
+
+                def shown() -> bool:  # the page's pixels: the browser says nothing else of what it drew
                     page.screenshot(path=str(shot), timeout=120_000)
-                    if min(agent_pixels(shot)) >= AGENT_PIXELS and still_running(run, run_dir):
-                        break
-                    time.sleep(3)
+                    return drawn(shot) and still_running(run)
+                wait_for(shown, lambda: f"every agent drawn in the page; pixels {agent_pixels(shot)}", 400, period=3,
+                         alive={"consensus run": run.proc})
                 assert not_blank(shot) > 10
                 if SHOTS:
-                    time.sleep(50)
-                    if still_running(run, run_dir):
+                    a_little_later(run)
+                    if still_running(run):
                         page.screenshot(path=str(shot), timeout=120_000)
                     _kept(shot, "live-web-viewer.png")
             finally:

@@ -16,14 +16,14 @@ import signal
 import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from agent_runtime.core.errors import ConsensusError, GraphError, ShapeError
-from agent_runtime.system.processes import free_port
+from tests.procs import free_port, wait_for
+from tests.shots import agent_pixels, drawn
 from viewer import readback
 from viewer.recording import (GRAPH, GRAPH_CAPTION_NODE, LOG10_ERROR, LOG10_FLOOR, SWITCH_ON_ERROR,
                               SWITCH_ON_LOG10_ERROR, SWITCH_ON_OUTPUTS, AgentInfo, Recording, ViewerSinks,
@@ -500,15 +500,16 @@ def test_real_viewer_shows_every_view_healthy(run_state: tuple[Path, dict], tmp_
     """Open the file in a headless viewer, wait for the data, check every view and screenshot it.
 
     `--screenshot-to` fires as soon as the UI settles, before lazily fetched chunks
-    arrive; the viewer-control API lets us wait for the data first.
+    arrive; the viewer-control API lets us wait for the data first: the file loaded
+    (its state), then the chunks the views ask for drawn (its frames' pixels).
     """
     with HeadlessViewer(window_size=(1400, 900)) as headless:
         viewer = headless.client
         viewer.open(str(run_state[0]))
-        deadline = time.monotonic() + 60
-        while viewer.get_state().loading and time.monotonic() < deadline:
-            time.sleep(0.25)
-        time.sleep(3.0)  # chunks are fetched on demand once views ask for them
+        wait_for(lambda: not viewer.get_state().loading, "the viewer loading the file", 60, period=0.25)
+        shot = tmp_path / "viewer.png"
+        wait_for(lambda: viewer.save_screenshot(str(shot)) or drawn(shot),
+                 lambda: f"every agent drawn; pixels {agent_pixels(shot) if shot.exists() else None}", 120, period=1.0)
         state = viewer.get_state()
         names = {v.name for v in state.views}
         for expected in (
@@ -527,8 +528,6 @@ def test_real_viewer_shows_every_view_healthy(run_state: tuple[Path, dict], tmp_
         assert {f"agent {i}" for i in range(1, 5)} <= names
         broken = {v.name: v.reports for v in state.views if v.reports}
         assert not broken, broken
-        shot = tmp_path / "viewer.png"
-        viewer.save_screenshot(str(shot))
         assert shot.stat().st_size > 50_000
         if os.environ.get("VIEWER_SHOT_OUT"):
             shutil.copyfile(shot, os.environ["VIEWER_SHOT_OUT"])
