@@ -368,7 +368,8 @@ class Watch:
 # --------------------------------------------------------------------------- command lines
 
 
-def run_options(scenario: str | Path, run_id: str, endpoint: str, *, mode: str = "client", **options: Any) -> RunOptions:
+def run_options(scenario: str | Path, run_id: str, endpoint: str, *, mode: str = "client",
+                **options: Any) -> RunOptions:
     """The ``RunOptions`` of a run started by hand: its processes join the router at ``endpoint``
     (``options`` are ``RunOptions`` fields: ``monitor=False``, ``realtime=2.0``, ``secure=...``)."""
     listen = (LOOPBACK_ANY_PORT,) if mode == "peer" else None

@@ -423,8 +423,8 @@ def test_liveliness_tokens_with_history_and_get(bundle, router, open_role):
         seen[role] = Inbox()
         s.liveliness().declare_subscriber(f"{P}/**", seen[role], history=True)
     for role, s in watchers.items():
-        wait_for(lambda role=role: seen[role].keyset("PUT") == everyone, lambda role=role: f"{role}: {seen[role].items}",
-                 ARRIVE)
+        wait_for(lambda role=role: seen[role].keyset("PUT") == everyone,
+                 lambda role=role: f"{role}: {seen[role].items}", ARRIVE)
         got = {str(r.ok.key_expr) for r in s.liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
         assert got == everyone, role
     a[3].liveliness().declare_token(f"{P}/done/3")  # a token declared while they watch
