@@ -225,7 +225,9 @@ def test_tokens_of_strangers_and_forged_departures_change_nothing(tmp_run):
 
 
 def test_a_fake_monitor_token_leaves_an_incomplete_recording_that_says_so(tmp_run):
-    run = tmp_run("fakemon", t_final="10.0", realtime=1.0, monitor=True)
+    # 20 s at the wall clock's pace: the real monitor, started late (seconds to start on a loaded machine), must
+    # still find the run going, or it hears no agent at all and gives up at its barrier
+    run = tmp_run("fakemon", t_final="20.0", realtime=1.0, monitor=True)
     session = run.attacker()
     try:
         tok = session.liveliness().declare_token(keys.monitor_key(run.run_id, run.spec.digest))
