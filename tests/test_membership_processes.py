@@ -149,13 +149,13 @@ def test_a_late_joiner_enters_with_its_own_output_and_the_average_includes_it(tm
     scen = tmp_path / "late.toml"
     scen.write_text(RING.read_text().replace("x0 = [3.0]", "x0 = [3.0]\njoin_at = 5.0"))
     spec = load_scenario(scen)
-    flags = dict(monitor=False, realtime=2.0)
+    # at the wall clock's pace: the joiner, started once the others step, has 5 s to start and design (seconds
+    # on a loaded machine) before its step 500 comes; at 2x it was late by 29 steps once, at load 10
+    flags = dict(monitor=False, realtime=1.0)
     first = (1, 2, 3, 4, 5)
     for i in first:  # the run starts without its scheduled joiner
         procs.start(f"agent-{i}", agent_cmd(scen, i, "late", endpoint, **flags))
     wait_running(tmp_path, first, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
-    with Watch(spec, "late", endpoint) as watch:
-        watch.wait_step(UNDER_WAY, first, alive=procs.procs)
     procs.start("agent-6", agent_cmd(scen, 6, "late", endpoint, **flags))  # started by hand, while they run
     for i in spec.ids:
         assert procs.wait(f"agent-{i}", 200) == 0, procs.log(f"agent-{i}")
