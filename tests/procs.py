@@ -35,6 +35,9 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
 
 POLL = 0.05  # s between two looks at a condition
+#: A step well into a run: a fault or an attack made once every agent has reported it comes mid-run, while the
+#: agents step (``Watch.wait_under_way``), not at the start barrier.
+UNDER_WAY = 100
 consensus = consensus_argv  # ``python -m agent_runtime.cli ARGS``, as the launcher starts its children
 T = TypeVar("T")
 
@@ -348,6 +351,11 @@ class Watch:
         wait_for(lambda: all(self.step(i) >= k for i in ids),
                  lambda: f"agents {ids} at step {k} (they reported {({i: self.step(i) for i in ids})})", timeout,
                  alive=alive)
+
+    def wait_under_way(self, ids: Iterable[int] | None = None, timeout: float = 120.0,
+                       alive: Mapping[str, subprocess.Popen] | None = None) -> None:
+        """Until every agent of ``ids`` (default: all) has reported step UNDER_WAY."""
+        self.wait_step(UNDER_WAY, ids, timeout, alive)
 
     def wait_event(self, match: Callable[[Event], bool], what: str, timeout: float = 120.0,
                    alive: Mapping[str, subprocess.Popen] | None = None) -> Event:

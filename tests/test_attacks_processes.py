@@ -29,8 +29,6 @@ from tests.procs import (Procs, Watch, agent_cmd, client, consensus, free_port, 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 
 IDS = (1, 2, 3, 4)
-#: A step well into the run: an attack made once every agent has reported it comes mid-run, while they step.
-UNDER_WAY = 100
 
 
 class Run:
@@ -82,7 +80,7 @@ class Run:
     def wait_under_way(self, watch: Watch) -> None:
         """Until every agent has reported step UNDER_WAY: the attack that follows comes mid-run."""
         self.wait_running()
-        watch.wait_step(UNDER_WAY, alive=self.alive())
+        watch.wait_under_way(alive=self.alive())
 
     def attacker(self, cert_role: str | None = None):
         role_entries = ()

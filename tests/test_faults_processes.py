@@ -23,8 +23,6 @@ from tests.procs import (Watch, agent_cmd, client, consensus, monitor_cmd, paper
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(180)]
 
 IDS = (1, 2, 3, 4)
-#: A step well into the run: a fault injected once every agent has reported it strikes mid-run, not at the barrier.
-UNDER_WAY = 100
 
 
 def start_agents(procs, endpoint, scen, run_id, ids=IDS, **options):
@@ -37,14 +35,14 @@ def under_way(procs, endpoint, folder: Path, scen: Path, run_id: str, ids=IDS) -
     alive = {f"agent-{i}": procs.procs[f"agent-{i}"] for i in ids}
     wait_running(folder, ids, alive=alive, log=lambda i: procs.log(f"agent-{i}"))
     with Watch(load_scenario(scen), run_id, endpoint) as watch:
-        watch.wait_step(UNDER_WAY, ids, alive=alive)
+        watch.wait_under_way(ids, alive=alive)
 
 
 def launched_under_way(run: subprocess.Popen, folder: Path, scen: Path, run_id: str) -> None:
     """The same for a `consensus run` (secure: the watch has the launcher's certificate from the run's bundle)."""
     wait_running(folder, IDS, alive={"consensus run": run})
     with Watch.secure(load_scenario(scen), run_id, folder / "secure") as watch:
-        watch.wait_step(UNDER_WAY, alive={"consensus run": run})
+        watch.wait_under_way(alive={"consensus run": run})
 
 
 def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net):

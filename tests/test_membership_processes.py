@@ -25,8 +25,6 @@ from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
 from tests.procs import SCENARIOS, Watch, agent_cmd, consensus, result, wait_running
 
-#: A step well into the run: a change made once every agent has reported it comes mid-run, while they step.
-UNDER_WAY = 100
 #: |y_i(T) - target| at the end (the issue's bound); membership-ring runs 30 s so that agent 5 (an undamped
 #: oscillator under its tracking loop, the slowest to settle) gets there after a change at t of about 4.
 #: The exact check is the sum (sum_is_kept); a rejoin at t of about 11 gets ten times this bound.
@@ -58,7 +56,7 @@ def launch_ring_running(tmp_path: Path, run_id: str):
     alive = {"consensus run": run}
     wait_running(folder, spec.ids, alive=alive)
     with Watch.secure(spec, run_id, folder / "secure") as watch:
-        watch.wait_step(UNDER_WAY, alive=alive)
+        watch.wait_under_way(alive=alive)
     return spec, run, folder
 
 
@@ -177,7 +175,7 @@ def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
         procs.start(f"agent-{i}", agent_cmd(RING, i, "rejoin", endpoint, **flags))
     wait_running(tmp_path, spec.ids, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
     with Watch(spec, "rejoin", endpoint) as watch:
-        watch.wait_step(UNDER_WAY, alive=procs.procs)
+        watch.wait_under_way(alive=procs.procs)
         os.kill(procs.procs["agent-6"].pid, signal.SIGKILL)
         for i in (1, 5):  # its ring neighbours have dropped its first life before the second one starts
             watch.wait_event(lambda e, i=i: e.sender == i and e.kind == EventKind.LEFT and e.neighbour == 6,
