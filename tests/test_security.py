@@ -24,9 +24,11 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 
 from agent_runtime.core.errors import ConsensusError
+from agent_runtime.transport import policy as pol_mod
 from agent_runtime.transport import security as sec
-from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, access_control_policy,
-                                              agent_role, create_bundle, load_bundle, secure_init)
+from agent_runtime.transport.policy import access_control_policy, client_policy, direct_policy
+from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, agent_role, create_bundle,
+                                              load_bundle, secure_init)
 
 # The paper's path graph G1: agent i hears these agents.
 IN = {1: [2], 2: [1, 3], 3: [2, 4], 4: [3]}
@@ -48,6 +50,11 @@ def config(entries) -> zenoh.Config:
     for key, value in entries:
         c.insert_json5(key, value)
     return c
+
+
+def without_own_policy(entries):
+    """A role's entries minus its own access_control: what the router alone enforces (an attacker drops it)."""
+    return [(k, v) for k, v in entries if k != "access_control"]
 
 
 def wait_for(pred, timeout: float = ARRIVE) -> bool:
@@ -103,11 +110,14 @@ def router(bundle):
 
 @pytest.fixture
 def open_role(bundle, router):
-    """open_role(role) -> a client session of that role, closed after the test."""
+    """open_role(role) -> a client session of that role, closed after the test.
+
+    ``own=False`` leaves out the role's own policy: what the router alone enforces (an attacker drops its own)."""
     opened = []
 
-    def _open(role: str):
-        s = zenoh.open(config(bundle.config_entries(role, connect=[router.endpoint])))
+    def _open(role: str, own: bool = True):
+        entries = bundle.config_entries(role, connect=[router.endpoint])
+        s = zenoh.open(config(entries if own else without_own_policy(entries)))
         opened.append(s)
         return s
 
@@ -115,6 +125,12 @@ def open_role(bundle, router):
     for s in opened:
         if not s.is_closed():
             s.close()
+
+
+@pytest.fixture
+def open_bare(open_role):
+    """open_bare(role) -> a client session of that role without its own policy: only the router's applies."""
+    return lambda role: open_role(role, own=False)
 
 
 # --------------------------------------------------------------------------- the policy (pure)
@@ -167,8 +183,8 @@ def test_policy_lists_every_graph_problem():
 
 
 def test_one_table_row_adds_a_key(monkeypatch):
-    row = sec.Grant("status/{i}", sec.PUT, sec.AGENT, readers=(MONITOR,), subscribe_on="status/*")
-    monkeypatch.setattr(sec, "PERMISSIONS", (*sec.PERMISSIONS, row))
+    row = pol_mod.Grant("status/{i}", pol_mod.PUT, pol_mod.AGENT, readers=(MONITOR,), subscribe_on="status/*")
+    monkeypatch.setattr(pol_mod, "PERMISSIONS", (*pol_mod.PERMISSIONS, row))
     pol = access_control_policy(RUN, IN)
     assert f"{P}/status/3" in _rules(pol, "agent-3", "ingress", "put")
     assert f"{P}/status/*" in _rules(pol, MONITOR, "ingress", "declare_subscriber")
@@ -198,7 +214,7 @@ def test_bundle_files_modes_and_certificates(bundle):
     assert not (bundle.directory / "ca.key").exists()  # the CA key is never written
     manifest = json.loads(bundle.manifest.read_text())
     assert manifest["run_id"] == RUN and manifest["roles"] == list(bundle.roles)
-    assert manifest["access_control"] == access_control_policy(RUN, IN)
+    assert manifest["access_control"] == {ROUTER: access_control_policy(RUN, IN)}
 
 
 def test_no_key_material_outside_the_key_files(bundle):
@@ -337,7 +353,7 @@ def test_secure_init_takes_in_neighbours_from_the_scenario(tmp_path):
     from agent_runtime.core.scenario import load_scenario
 
     union = load_scenario(scen).schedule.union()
-    pol = json.loads(b.manifest.read_text())["access_control"]
+    pol = json.loads(b.manifest.read_text())["access_control"][ROUTER]
     for i in (1, 2, 3, 4):
         heard = {f"consensus/paper/z/{j}" for j, _ in union.in_neighbours(i)}
         assert _rules(pol, agent_role(i), "egress", "put") == heard
@@ -438,8 +454,8 @@ def _assert_silent_then_control(box: Inbox, forbidden: str, control) -> None:
 
 
 @pytest.mark.timeout(60)
-def test_agent_cannot_put_on_another_agents_key(router, open_role):
-    a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
+def test_agent_cannot_put_on_another_agents_key(router, open_bare):
+    a1, a2, a3 = open_bare("agent-1"), open_bare("agent-2"), open_bare("agent-3")
     box = Inbox()
     a2.declare_subscriber(f"{P}/z/1", box)
     forged = a3.declare_publisher(f"{P}/z/1")
@@ -451,8 +467,8 @@ def test_agent_cannot_put_on_another_agents_key(router, open_role):
 
 
 @pytest.mark.timeout(60)
-def test_monitor_and_launcher_cannot_write(router, open_role):
-    a1, a2, mon, lau = open_role("agent-1"), open_role("agent-2"), open_role(MONITOR), open_role(LAUNCHER)
+def test_monitor_and_launcher_cannot_write(router, open_bare):
+    a1, a2, mon, lau = open_bare("agent-1"), open_bare("agent-2"), open_bare(MONITOR), open_bare(LAUNCHER)
     z, tel = Inbox(), Inbox()
     a2.declare_subscriber(f"{P}/z/1", z)
     mon.declare_subscriber(f"{P}/telemetry/*", tel)
@@ -467,9 +483,9 @@ def test_monitor_and_launcher_cannot_write(router, open_role):
 
 
 @pytest.mark.timeout(60)
-def test_foreign_liveliness_tokens_are_not_seen(router, open_role):
-    a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
-    mon, lau = open_role(MONITOR), open_role(LAUNCHER)
+def test_foreign_liveliness_tokens_are_not_seen(router, open_bare):
+    a1, a2, a3 = open_bare("agent-1"), open_bare("agent-2"), open_bare("agent-3")
+    mon, lau = open_bare(MONITOR), open_bare(LAUNCHER)
     live = Inbox()  # (a session always sees its own tokens: the watchers here forge nothing)
     a2.liveliness().declare_subscriber(f"{P}/**", live, history=True)
     time.sleep(SETTLE)
@@ -489,9 +505,9 @@ def test_foreign_liveliness_tokens_are_not_seen(router, open_role):
 
 
 @pytest.mark.timeout(60)
-def test_subscriptions_outside_the_policy_get_nothing(router, open_role):
-    a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
-    mon = open_role(MONITOR)
+def test_subscriptions_outside_the_policy_get_nothing(router, open_bare):
+    a1, a2, a3 = open_bare("agent-1"), open_bare("agent-2"), open_bare("agent-3")
+    mon = open_bare(MONITOR)
     spy_z3, spy_all, spy_mon, legit = Inbox(), Inbox(), Inbox(), Inbox()
     a1.declare_subscriber(f"{P}/z/3", spy_z3)  # 3 is not an in-neighbour of 1
     a3.declare_subscriber(f"{P}/**", spy_all)  # a wildcard: not covered by 3's narrower rules
@@ -508,8 +524,8 @@ def test_subscriptions_outside_the_policy_get_nothing(router, open_role):
 
 
 @pytest.mark.timeout(60)
-def test_queries_and_queryables_are_denied(router, open_role):
-    a1, a2 = open_role("agent-1"), open_role("agent-2")
+def test_queries_and_queryables_are_denied(router, open_bare):
+    a1, a2 = open_bare("agent-1"), open_bare("agent-2")
     answered = []
     a2.declare_queryable(f"{P}/z/2", lambda q: (answered.append(1), q.reply(f"{P}/z/2", "secret")))
     local = router.s.declare_queryable(f"{P}/state", lambda q: q.reply(f"{P}/state", "secret"))

@@ -110,7 +110,7 @@ class Agent:
         window = len(spec.agents) + 2
         self.link = Link(opts, self.env, protocol.Origin.new(i), i, self.union_in,
                          ring_depth=4 * window + 64,  # every stage a neighbour can be ahead, and hellos
-                         inbox=self.inbox)
+                         inbox=self.inbox, union={j: tuple(k for k, _ in union.in_neighbours(j)) for j in spec.ids})
         self.events = Events(self.link.event_writer, self.link.put_event, spec.h)
         self.rejections = Rejections(i, opts.run_id, self.position, self.events)
         self.receiver = Receiver(agent_id=i, env=self.env, m=dyn.m, secure=bool(opts.secure), scenario=opts.scenario,
@@ -210,6 +210,7 @@ class Agent:
                         report=self.report)
             log.info("agent %d: every agent is ready, stepping %d steps of h = %g", self.i, spec.n_steps, spec.h)
             self.result.status = AgentStatus.RUNNING
+            self.result.links = self.link.links()  # every neighbour's hello came: the links are up
             self.result.write(self.cfg.result)
             final = self.run_steps()
             self.result.final_state = final.tolist()

@@ -12,6 +12,14 @@ which cannot fill.  So a flood may slow a run or, if it pushes real messages
 out of the ring, stop it with an error naming the flooded key; it never
 blocks it, and every wait has a deadline.
 
+Two sessions with ``--links direct``: the stage values (publisher, rings,
+pokes) travel on a peer session of the agent's own that links to its
+neighbours only (``transport.layout``; with ``--secure`` each link is
+mutually authenticated and the session's own policy accepts ``z/j`` only
+from agent j's certificate); the tokens, telemetry and events go on the
+session with the router, as with ``--links routed``, where one session does
+everything.
+
 The only module of the agent that imports zenoh.
 """
 from __future__ import annotations
@@ -20,11 +28,12 @@ import logging
 import secrets
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from agent_runtime.contract import keys, protocol
-from agent_runtime.contract.run_options import RunOptions
+from agent_runtime.contract.run_options import DIRECT, RunOptions
+from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.transport.inbox import Inbox, InboxKind
 from agent_runtime.transport.zenoh_session import open_session
 
@@ -35,18 +44,42 @@ ROUTER_QUERY_TIMEOUT = 2.0  # s for the router to answer the liveliness query of
 CLOSE_WAIT = 2.0  # s to let the session close; over a dead link zenoh's own close times out after 10 s
 
 
+def check_direct(opts: RunOptions, agent_id: int, ids: Sequence[int]) -> None:
+    """Before anything starts: ``--links direct`` has every agent's direct endpoint (a ConsensusError if not)."""
+    if opts.links != DIRECT:
+        return
+    from agent_runtime.core.errors import ConsensusError
+
+    if opts.secure:
+        from agent_runtime.transport.security import agent_role, load_bundle
+
+        bundle = load_bundle(Path(opts.secure), roles=[agent_role(agent_id)])
+        for j in ids:
+            bundle.direct_endpoint(j)
+    elif opts.direct_table:
+        from agent_runtime.transport.layout import read_direct_table
+
+        read_direct_table(opts.direct_table, ids)
+    else:
+        raise ConsensusError(f"agent {agent_id}: --links direct needs the agents' direct endpoints: --secure DIR "
+                             "(a bundle holds them) or --direct-table FILE")
+
+
 class Link:
     """One agent's session and everything it declared on it."""
 
     def __init__(self, opts: RunOptions, env: protocol.Envelope, origin: protocol.Origin, agent_id: int,
-                 in_neighbours: Sequence[int], ring_depth: int, inbox: Inbox) -> None:
+                 in_neighbours: Sequence[int], ring_depth: int, inbox: Inbox,
+                 union: Mapping[int, Sequence[int]] | None = None) -> None:
         self.opts = opts
         self.env = env
         self.i = agent_id
         self.in_neighbours = tuple(in_neighbours)
+        self.union = union or {agent_id: self.in_neighbours}  # every agent's in-neighbours: whom to dial
         self.ring_depth = ring_depth
         self.inbox = inbox
         self.session = None
+        self.zsession = None  # where the stage values travel: the session itself, or the direct session
         self.z_writer = protocol.Writer(env, origin)
         self.tel_writer = protocol.Writer(env, origin)
         self.event_writer = protocol.Writer(env, origin)
@@ -63,23 +96,51 @@ class Link:
         import zenoh
 
         role_entries = ()
+        bundle = None
         if self.opts.secure:
             from agent_runtime.transport.security import agent_role, load_bundle
 
-            role_entries = load_bundle(Path(self.opts.secure)).config_entries(agent_role(self.i))
+            bundle = load_bundle(Path(self.opts.secure))
+            role_entries = bundle.config_entries(agent_role(self.i))
+        direct_entries = self._direct_entries(bundle) if self.opts.links == DIRECT else None
         self.session = s = open_session(self.opts.zenoh, role_entries)
+        # the direct session takes only its own entries: the --connect/--listen/--mode flags are the router's
+        self.zsession = zs = s if direct_entries is None else open_session(ZenohOptions(mode="peer"), direct_entries)
         block = zenoh.CongestionControl.BLOCK
         run = self.env.run
-        self.z_pub = s.declare_publisher(keys.z_key(run, self.i), congestion_control=block, express=self.opts.express)
+        self.z_pub = zs.declare_publisher(keys.z_key(run, self.i), congestion_control=block, express=self.opts.express)
         self.tel_pub = s.declare_publisher(keys.telemetry_key(run, self.i), congestion_control=block)
         self.event_pub = s.declare_publisher(keys.event_key(run, self.i), congestion_control=block)
-        self.rings.update({j: s.declare_subscriber(keys.z_key(run, j), zenoh.handlers.RingChannel(self.ring_depth))
+        self.rings.update({j: zs.declare_subscriber(keys.z_key(run, j), zenoh.handlers.RingChannel(self.ring_depth))
                            for j in self.in_neighbours})
         self._local = zenoh.Locality.SESSION_LOCAL
         self._put_kind = zenoh.SampleKind.PUT
         self._tok_sub = s.liveliness().declare_subscriber(keys.tokens_all(run), self._on_token, history=True)
         self.declare_token(keys.alive_key(run, self.i, self.env.digest))
         threading.Thread(target=self._watchdog, name="watchdog", daemon=True).start()
+
+    def _direct_entries(self, bundle) -> tuple[tuple[str, str], ...]:
+        """The direct session's config: from the bundle (mutual TLS, its own policy), or plain from --direct-table."""
+        from agent_runtime.transport.layout import dial, plain_direct_entries, read_direct_table
+
+        if bundle is not None:
+            from agent_runtime.transport.security import agent_role
+
+            return bundle.config_entries(agent_role(self.i), direct=True)
+        table = read_direct_table(self.opts.direct_table, sorted(self.union))
+        return plain_direct_entries(self.i, table, dial(self.union, self.i))
+
+    def links(self) -> dict[str, list[str]]:
+        """Who each session is linked to now (the certificate's common name, or the zenoh id without TLS)."""
+        def names(session) -> list[str]:
+            try:
+                return sorted(ln.auth_identifier or str(ln.zid) for ln in session.info.links())
+            except Exception:  # a closing session
+                return []
+        out = {"router": names(self.session)}
+        if self.zsession is not self.session:
+            out["direct"] = names(self.zsession)
+        return out
 
     def declare_token(self, key: str) -> None:
         self._tokens.append(self.session.liveliness().declare_token(key))
@@ -116,7 +177,7 @@ class Link:
         j = self._waiting_on
         if j is not None:
             try:
-                self.session.put(keys.z_key(self.env.run, j), self.wake, allowed_destination=self._local)
+                self.zsession.put(keys.z_key(self.env.run, j), self.wake, allowed_destination=self._local)
             except Exception:  # a closing session: the stepping thread is leaving anyway
                 pass
 
@@ -176,12 +237,14 @@ class Link:
         self._stopped.set()
         if self.session is None:
             return
+        sessions = [self.session] + ([self.zsession] if self.zsession not in (None, self.session) else [])
 
         def close_quietly() -> None:
-            try:
-                self.session.close()
-            except Exception:
-                pass
+            for session in sessions:
+                try:
+                    session.close()
+                except Exception:
+                    pass
         closer = threading.Thread(target=close_quietly, name="close", daemon=True)
         closer.start()
         closer.join(CLOSE_WAIT)

@@ -6,6 +6,7 @@ import signal
 import threading
 
 from agent_runtime.agent.agent import Agent, AgentConfig, Stopped
+from agent_runtime.agent.link import check_direct
 from agent_runtime.agent.own_design import own_design
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.protocol import AgentResult, AgentStatus, FaultKind
@@ -46,6 +47,7 @@ def run_agent(cfg: AgentConfig) -> ExitCode:
     try:
         spec = load_scenario(cfg.run.scenario, controller=cfg.run.controller, t_final=cfg.run.t_final)
         spec.agent(cfg.agent_id)
+        check_direct(cfg.run, cfg.agent_id, spec.ids)
         dyn, report = own_design(cfg.run, cfg.agent_id, spec)
     except ConsensusError as err:
         log.error("%s", err)

@@ -27,9 +27,6 @@ def cmd_run(args) -> int:
     sinks = sinks_from_args(args, run_id, default_dir=runs_dir)
     if sinks.save:
         check_out(sinks.save, args.scenario, args.force)
-    if args.agent_mode == "peer" and not args.insecure:
-        raise ConsensusError("--agent-mode peer needs --insecure: in secure mode every process is a client of the "
-                             "router, which enforces the access-control policy (peers could link around it)")
     check_sinks(sinks)  # before any process starts: a viewer that cannot work is one line and exit 2
     server = None
     if sinks.serve:  # first thing: the URL works from now on, before the monitor and the agents exist
@@ -84,10 +81,13 @@ def register(command, common) -> None:
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP without certificates or access control (prints a warning)")
     p.add_argument("--agent-mode", choices=("peer", "client"), default="client",
-                   help="zenoh mode of the agents when the launcher starts the router: clients of the router "
-                        "(default: every message and token goes through it, robust at any N) or peers that find "
-                        "each other by gossip and link directly (one hop less; discovery can lag under load)")
-    add_run_arguments(p, [n for n in AGENT_OPTIONS if n not in SCENARIO_OPTIONS and n != "secure"])
+                   help="how the agents exchange their stage values: as clients of the router (default: every "
+                        "message goes through it) or as peers, each linked directly to its neighbours only "
+                        "(with TLS each link is mutually authenticated and each agent's own default-deny policy "
+                        "takes z/j only from agent j's certificate); tokens and telemetry go through the router "
+                        "either way")
+    add_run_arguments(p, [n for n in AGENT_OPTIONS if n not in SCENARIO_OPTIONS
+                          and n not in ("secure", "links", "direct_table")])
     add_viewer_arguments(p)
     add_zenoh_arguments(p, default_mode="client")
     p.set_defaults(func=cmd_run)

@@ -612,6 +612,8 @@ class AgentResult:
     rss_mb: float | None = None
     cpu_seconds: float | None = None  # user + sys of this process while stepping
     rounds: int = 0  # exchange rounds done (4 per step)
+    #: at the start: who each session was linked to ("router": the router's session, "direct": the direct one)
+    links: dict[str, list[str]] = field(default_factory=dict)
     #: open membership: {"first", "last": steps computed, "edges": EdgeBook.records(), "flows": {j: [...]}}
     membership: dict | None = None
 

@@ -17,6 +17,8 @@ from typing import Any
 from agent_runtime.contract.zenoh_options import ZenohOptions
 
 CONTROLLER_CHOICES = ("state", "output", "static")
+ROUTED, DIRECT = "routed", "direct"  # how stage values travel: through the router, or on links between neighbours
+LINKS_CHOICES = (ROUTED, DIRECT)
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,8 @@ class RunOptions:
     allow_large: bool = False  # accept runs beyond the size bounds of scenario.run_budget
     secure: str | None = None  # a secure bundle directory (security.py); None: plain TCP
     design_cache: str | None = None  # a directory the agents share identical designs in (design_cache.py)
+    links: str = ROUTED  # how stage values travel (ROUTED | DIRECT)
+    direct_table: str | None = None  # without a bundle: a JSON file {agent id: endpoint} of the direct listeners
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def with_(self, **changes: Any) -> "RunOptions":
@@ -106,11 +110,18 @@ OPTIONS: dict[str, Flag] = {f.name: f for f in (
     Flag("design_cache", "--design-cache", "agents with the same plant and design options compute their design "
          "once, sharing it in DIR, and at most one design process per core runs at once (consensus run gives "
          "<run folder>/designs)", metavar="DIR"),
+    Flag("links", "--links", "how the stage values travel: 'routed' through the router, or 'direct' on a link to "
+         "each neighbour (a peer session of the agent's own, mutually authenticated with --secure, that accepts "
+         "z/j only from agent j's certificate); tokens, telemetry and events always go through the router "
+         "(default {default})", choices=LINKS_CHOICES),
+    Flag("direct_table", "--direct-table", "with --links direct and without --secure: a JSON file "
+         "{{\"<agent id>\": \"<endpoint>\"}} naming every agent's direct listener (a bundle holds them otherwise)",
+         metavar="FILE"),
 )}
 
 SCENARIO_OPTIONS = ("controller", "t_final", "allow_large")
 AGENT_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "realtime", "telemetry", "monitor",
-                                    "express", "secure", "design_cache")
+                                    "express", "secure", "design_cache", "links", "direct_table")
 MONITOR_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "secure")
 _DEFAULTS = {f.name: f.default for f in fields(RunOptions) if f.name in OPTIONS}
 

@@ -34,7 +34,7 @@ import numpy as np
 
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.protocol import AgentResult, AgentStatus, MonitorSummary
-from agent_runtime.contract.run_options import RunOptions, agent_argv, monitor_argv
+from agent_runtime.contract.run_options import DIRECT, ROUTED, RunOptions, agent_argv, monitor_argv
 from agent_runtime.core import invariant
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.membership import Plan, component_targets, final_components, plan_from_records
@@ -45,6 +45,7 @@ from agent_runtime.transport.zenoh_session import open_session
 log = logging.getLogger("consensus.run")
 
 SUMMARY_FILE = "summary.txt"
+DIRECT_TABLE = "direct.json"  # --agent-mode peer without TLS: every agent's direct endpoint, for the agents
 AGENTS_FILE = "agents.json"  # agent id -> pid, for `consensus leave`  # the summary as printed, kept in the run's folder
 DESIGNS_DIR = "designs"  # the agents' shared designs, in the run's folder (unless --design-cache names one)
 MONITOR_GRACE = 30.0  # s the monitor may take to close its recording after the agents left
@@ -176,13 +177,23 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def _secure_bundle(opts: LaunchOptions, spec: ScenarioSpec, router_endpoint: str | None):
-    """The run's own CA, certificates and policy, in ``<out_dir>/secure`` (mode 0700, keys 0600)."""
+def _secure_bundle(opts: LaunchOptions, spec: ScenarioSpec, router_endpoint: str | None,
+                   direct: dict[int, str] | None):
+    """The run's own CA, certificates and policies, in ``<out_dir>/secure`` (mode 0700, keys 0600)."""
     from agent_runtime.transport.security import create_bundle
 
     in_neighbours = {i: [j for j, _ in spec.schedule.union().in_neighbours(i)] for i in spec.ids}
     return create_bundle(opts.out_dir / "secure", opts.run.run_id, in_neighbours, force=True,
-                         router_endpoints=(router_endpoint,) if router_endpoint else None)
+                         router_endpoints=(router_endpoint,) if router_endpoint else None, direct=direct,
+                         direct_port=None)
+
+
+def _direct_endpoints(spec: ScenarioSpec, scheme: str, out_dir: Path, insecure: bool) -> dict[int, str]:
+    """A free loopback port per agent for its direct session; without TLS also the table file the agents read."""
+    table = {i: f"{scheme}/127.0.0.1:{free_port()}" for i in spec.ids}
+    if insecure:
+        (out_dir / DIRECT_TABLE).write_text(json.dumps({str(i): e for i, e in table.items()}, indent=1) + "\n")
+    return table
 
 
 def _fresh_design_cache(out_dir: Path) -> Path:
@@ -205,7 +216,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
     run = opts.run
     scheme = "tcp" if opts.insecure else "tls"
     endpoint = f"{scheme}/127.0.0.1:{free_port()}" if opts.own_router else None
-    bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint)
+    peers = opts.agent_mode == "peer"  # direct links between neighbours: every agent's direct endpoint, fixed now
+    direct = _direct_endpoints(spec, scheme, opts.out_dir, opts.insecure) if peers else None
+    bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint, direct)
     own = None
     if opts.own_router:
         router_entries = ()
@@ -214,8 +227,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
 
             router_entries = bundle.config_entries(ROUTER, listen=[endpoint])
         own = open_session(run.zenoh.override(mode="router", connect=(), listen=(endpoint,)), router_entries)
-        child_z = run.zenoh.override(mode=opts.agent_mode, connect=(endpoint,),
-                                     listen=(f"{scheme}/127.0.0.1:0",) if opts.agent_mode == "peer" else None)
+        child_z = run.zenoh.override(mode="client", connect=(endpoint,), listen=None)
         log.info("zenoh router on %s (loopback only, multicast scouting off)", endpoint)
     else:
         child_z = run.zenoh
@@ -226,7 +238,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
             own_entries = bundle.config_entries(LAUNCHER, connect=list(run.zenoh.connect or ()))
         own = open_session(run.zenoh.override(mode="client", listen=()), own_entries)
     child_run = run.with_(secure=str(bundle.directory) if bundle is not None else None, zenoh=child_z,
-                          design_cache=run.design_cache or str(_fresh_design_cache(opts.out_dir)))
+                          design_cache=run.design_cache or str(_fresh_design_cache(opts.out_dir)),
+                          links=DIRECT if peers else ROUTED,
+                          direct_table=str((opts.out_dir / DIRECT_TABLE).resolve()) if peers and bundle is None else None)
     procs: dict[str, subprocess.Popen] = {}
     t0 = time.monotonic()
     code = 1

@@ -1,36 +1,28 @@
-"""Mutual TLS for every process of a run, and a default-deny Zenoh access-control policy.
+"""Mutual TLS for every process of a run, and each node's default-deny Zenoh policy, as a bundle of files.
 
-Who may say what is one table, ``PERMISSIONS`` (run id R, ``{i}`` = the agent that owns the key):
+Who may say what is one table (``policy.PERMISSIONS``); every node enforces
+its part of it with its own ``access_control`` section (``policy.py``): each
+router for the roles of its site, each client for what its router may tell
+it, each agent's direct session for its neighbours.  Every process
+authenticates with a certificate from the run's own CA whose common name is
+its role (``router`` or ``router-<site>``, ``monitor``, ``launcher``,
+``agent-<i>``); the policies name their subjects by ``cert_common_names``.
+See ``docs/security-policy-notes.md`` for what was measured.
 
-| key expression                     | kind  | written by | read by                                          |
-|------------------------------------|-------|------------|--------------------------------------------------|
-| consensus/R/z/{i}                  | put   | agent i    | i's out-neighbours, each subscribed on z/{i}     |
-| consensus/R/telemetry/{i}          | put   | agent i    | monitor, launcher, subscribed on telemetry/*     |
-| consensus/R/event/{i}              | put   | agent i    | monitor, launcher, subscribed on event/*         |
-| consensus/R/alive/{i}/<digest>     | token | agent i    | liveliness watchers                              |
-| consensus/R/ready/{i}              | token | agent i    | liveliness watchers                              |
-| consensus/R/done/{i}               | token | agent i    | liveliness watchers                              |
-| consensus/R/monitor/<digest>       | token | monitor    | liveliness watchers                              |
-| consensus/R/**                     | watch | -          | agents, monitor, launcher (liveliness subscriber |
-|                                    |       |            | with history, and liveliness queries)            |
+Two ways for the stage values to travel (``SecureBundle.config_entries``):
 
-Nothing else is allowed to anyone.  The router enforces it: every agent, the
-monitor and an out-of-process launcher are Zenoh *clients* of one router, each
-authenticated by a certificate from the run's own CA whose common name is its
-role (``router``, ``monitor``, ``launcher``, ``agent-<i>``); the router's
-``access_control`` section names its subjects by ``cert_common_names``.  With
-``default_permission: "deny"`` a message crossing the router needs an allow rule
-on both hops: *ingress* from the sender's subject and *egress* to the
-receiver's subject, and declarations need the same (a subscriber declared by a
-reader comes in; the router's announcement of it goes out to the writer, whose
-session otherwise does not send at all: write-side filtering).  See
-``docs/security-policy-notes.md`` for what was measured.
+* *routed* (every process a client of its site's router): the router's policy
+  lets agent j's ``z/j`` through to j's out-neighbours only;
+* *direct* (``direct=True``): each agent also opens a peer session that
+  listens on its own endpoint and links to its neighbours only (the larger id
+  dials), gossip off, and accepts ``z/j`` only from the certificate of agent
+  j, for its in-neighbours j.  Tokens, telemetry and events still go through
+  the router.
 
-The router's own session (the launcher's, in the default topology) is not
-subject to ingress rules: it receives everything, and what it sends to a client
-is filtered only by that client's egress rules.  It is trusted: it made the
-bundle.  Every session also sees its own puts and tokens locally; the policy
-protects the others from it.
+A router's own session (the launcher's, in the default topology) is not
+subject to that router's ingress rules: it is trusted (it made the bundle).
+Every session also sees its own puts and tokens locally; the policies
+protect the others from it.
 
 A bundle is a directory, mode 0700::
 
@@ -38,20 +30,21 @@ A bundle is a directory, mode 0700::
                                  no one can mint a new identity for the run afterwards)
     <role>.pem, <role>.key       each role's certificate and private key (0600)
     <role>.json5                 a complete zenoh config for that role (``--zenoh-config``)
-    manifest.json                run id, roles, endpoints, hosts, the directory it was made in
+    agent-<i>.direct.json5       agent i's direct session (when the bundle has direct endpoints)
+    manifest.json                run id, roles, the layout (sites, endpoints), the routers'
+                                 policies, the directory it was made in
 
-Moving a bundle.  The ``<role>.json5`` files name the key files by absolute path
+Moving a bundle.  The ``.json5`` files name the key files by absolute path
 (zenoh resolves relative paths against the working directory, not the config
 file).  Two things keep them right after a move: ``SecureBundle.config_entries``
 always rebuilds the paths from where the bundle is now, and ``load_bundle``
 rewrites the ``.json5`` files it finds when the manifest says the bundle was
 made elsewhere (if the directory is read-only it leaves them; the entries are
 still right).  To run a role on another machine copy only what that role needs
-(``SecureBundle.files_for(role)``: ca.pem, the role's .pem/.key/.json5 and
-manifest.json, keeping the key 0600) and open it there with
-``load_bundle(dir, roles=[role])``.  Give the router's host name or address in
-``hosts`` (it goes in the router certificate's subject alternative names,
-checked by every client) and the router's endpoint in ``router_endpoints``.
+(``SecureBundle.files_for(role)``, keeping the key 0600) and open it there with
+``load_bundle(dir, roles=[role])``.  The routers' host names or addresses go
+in their certificates' subject alternative names (checked by every client),
+and so do the agents' (checked by the neighbours that dial them).
 """
 from __future__ import annotations
 
@@ -64,178 +57,27 @@ from dataclasses import dataclass, field
 from ipaddress import ip_address
 from pathlib import Path
 
-from agent_runtime.contract.keys import PREFIX, check_run_id
-from agent_runtime.core.errors import ConsensusError, raise_if
+from agent_runtime.contract.keys import check_run_id
+from agent_runtime.core.errors import raise_if
+from agent_runtime.transport.layout import (DEFAULT_DIRECT_PORT, DEFAULT_PORT, DIRECT_RETRY, Layout, Site, dial,
+                                            make_layout)
+from agent_runtime.transport.policy import (AGENT, LAUNCHER, MONITOR, ROUTER, SecurityError, agent_role, check_graph,
+                                            client_policy, direct_policy, is_router, router_policy)
 
-ROUTER, MONITOR, LAUNCHER = "router", "monitor", "launcher"
-AGENT = "agent"                  # in the table: the agent that owns the key (``{i}``)
-OUT_NEIGHBOURS = "out-neighbours"  # in the table: every agent that has the owner as in-neighbour
+__all__ = ["AGENT", "DEFAULT_PORT", "LAUNCHER", "MONITOR", "ROUTER", "SecureBundle", "SecurityError", "agent_role",
+           "create_bundle", "load_bundle", "roles_for", "secure_init"]
 
-PUT, TOKEN, WATCH = "put", "token", "watch"
-MANIFEST_VERSION = 1
-DEFAULT_PORT = 7447
-
-
-class SecurityError(ConsensusError):
-    """A bundle is missing, incomplete, unsafe, or cannot be created."""
+MANIFEST_VERSION = 2
+DIRECT_SUFFIX = ".direct.json5"
 
 
-def agent_role(i: int) -> str:
-    return f"agent-{i}"
+def roles_for(agents: Iterable[int], routers: Sequence[str] = (ROUTER,)) -> tuple[str, ...]:
+    return (*routers, MONITOR, LAUNCHER, *(agent_role(i) for i in sorted(agents)))
 
 
-# --------------------------------------------------------------------------- the table
-
-
-@dataclass(frozen=True)
-class Grant:
-    """One row of the permission table.
-
-    ``key`` is relative to ``consensus/<run>/`` and may hold ``{i}``, the owning
-    agent.  ``PUT`` rows: ``writer`` puts on ``key``, ``readers`` subscribe on
-    ``subscribe_on`` (the key itself when None).  ``TOKEN`` rows: ``writer``
-    declares liveliness tokens on ``key``; every ``WATCH`` role sees them.
-    ``WATCH`` rows: ``readers`` declare liveliness subscribers and queries on
-    ``key``.
-    """
-
-    key: str
-    kind: str
-    writer: str | None = None
-    readers: tuple[str, ...] | str = ()
-    subscribe_on: str | None = None
-
-
-PERMISSIONS: tuple[Grant, ...] = (
-    Grant("z/{i}", PUT, AGENT, readers=OUT_NEIGHBOURS),
-    Grant("telemetry/{i}", PUT, AGENT, readers=(MONITOR, LAUNCHER), subscribe_on="telemetry/*"),
-    Grant("event/{i}", PUT, AGENT, readers=(MONITOR, LAUNCHER), subscribe_on="event/*"),
-    Grant("alive/{i}/*", TOKEN, AGENT),
-    Grant("ready/{i}", TOKEN, AGENT),
-    Grant("done/{i}", TOKEN, AGENT),
-    Grant("monitor/*", TOKEN, MONITOR),
-    Grant("**", WATCH, readers=(AGENT, MONITOR, LAUNCHER)),
-)
-
-# Zenoh ACL message names.  Replies to liveliness queries travel as
-# liveliness_token messages (egress), so a watcher needs no "reply" rule.
-_PUT_MESSAGES = ("put",)
-_SUBSCRIBE_MESSAGES = ("declare_subscriber",)
-_TOKEN_MESSAGES = ("liveliness_token",)
-_WATCH_MESSAGES = ("declare_liveliness_subscriber", "liveliness_query")
-
-
-def _readers(g: Grant) -> tuple[str, ...]:
-    return g.readers if isinstance(g.readers, tuple) else (g.readers,)
-
-
-def _check_table(table: Sequence[Grant]) -> None:
-    """The table is code: a malformed row is a programming error, caught on first use."""
-    for g in table:
-        owned = "{i}" in g.key
-        assert g.kind in (PUT, TOKEN, WATCH), g
-        assert (g.writer is None) == (g.kind == WATCH), g
-        assert (g.writer == AGENT) == owned or g.kind == WATCH, f"{g}: agent keys carry {{i}}"
-        assert OUT_NEIGHBOURS not in _readers(g) or owned, g
-        assert g.kind == PUT or g.subscribe_on is None, g
-
-
-def roles_for(agents: Iterable[int]) -> tuple[str, ...]:
-    return (ROUTER, MONITOR, LAUNCHER, *(agent_role(i) for i in sorted(agents)))
-
-
-def _check_graph(in_neighbours: Mapping[int, Sequence[int]]) -> dict[int, tuple[int, ...]]:
-    problems = []
-    graph: dict[int, tuple[int, ...]] = {}
-    for i, ins in in_neighbours.items():
-        if not isinstance(i, int) or isinstance(i, bool) or i < 0:
-            problems.append(f"agent id {i!r} must be a non-negative integer")
-            continue
-        bad = [j for j in ins if j not in in_neighbours]
-        if bad:
-            problems.append(f"agent {i}: in-neighbours {bad} are not agents of the run "
-                            f"(agents: {sorted(in_neighbours)})")
-        graph[i] = tuple(j for j in ins if j in in_neighbours)
-    if not in_neighbours:
-        problems.append("the run has no agents")
-    raise_if(problems, SecurityError, header="cannot build the access-control policy")
-    return graph
-
-
-def permissions(run_id: str, in_neighbours: Mapping[int, Sequence[int]]
-                ) -> dict[tuple[str, str, str], set[str]]:
-    """The table expanded: (role, flow, message) -> key expressions the router lets through.
-
-    ``ingress`` is what the router accepts from that role, ``egress`` what it
-    forwards to it.
-    """
-    check_run_id(run_id)
-    graph = _check_graph(in_neighbours)
-    agents = sorted(graph)
-    out: dict[int, list[int]] = {i: [] for i in agents}
-    for j in agents:
-        for i in dict.fromkeys(graph[j]):
-            out[i].append(j)
-    base = f"{PREFIX}/{run_id}/"
-    allowed: dict[tuple[str, str, str], set[str]] = {}
-
-    def allow(role: str, flow: str, messages: Sequence[str], key: str) -> None:
-        for m in messages:
-            allowed.setdefault((role, flow, m), set()).add(base + key)
-
-    def expand(who: str, owner: int | None) -> list[str]:
-        if who == AGENT:
-            return [agent_role(i) for i in agents] if owner is None else [agent_role(owner)]
-        if who == OUT_NEIGHBOURS:
-            assert owner is not None, "out-neighbours need an owning agent"
-            return [agent_role(j) for j in out[owner]]
-        return [who]
-
-    _check_table(PERMISSIONS)
-    watchers = sorted({r for g in PERMISSIONS if g.kind == WATCH for w in _readers(g)
-                       for r in expand(w, None)})
-    for g in PERMISSIONS:
-        if g.kind == WATCH:
-            for w in watchers:
-                allow(w, "ingress", _WATCH_MESSAGES, g.key)
-            continue
-        if g.kind == TOKEN:  # every watcher sees every token (the owner chunk as a wildcard)
-            for w in watchers:
-                allow(w, "egress", _TOKEN_MESSAGES, g.key.replace("{i}", "*"))
-        assert g.writer is not None
-        for owner in (agents if "{i}" in g.key else [None]):
-            key = g.key if owner is None else g.key.format(i=owner)
-            writers = expand(g.writer, owner)
-            for writer in writers:
-                allow(writer, "ingress", _TOKEN_MESSAGES if g.kind == TOKEN else _PUT_MESSAGES, key)
-            if g.kind != PUT:
-                continue
-            sub = g.subscribe_on or key
-            readers = [r for w in _readers(g) for r in expand(w, owner)]
-            for r in readers:
-                allow(r, "ingress", _SUBSCRIBE_MESSAGES, sub)
-                allow(r, "egress", _PUT_MESSAGES, key)
-            if readers:  # the router announces the readers' subscriptions to the writer
-                for writer in writers:
-                    allow(writer, "egress", _SUBSCRIBE_MESSAGES, sub)
-    return allowed
-
-
-def access_control_policy(run_id: str, in_neighbours: Mapping[int, Sequence[int]]) -> dict:
-    """The router's ``access_control`` section: default deny, one allow rule per (role, flow, message)."""
-    allowed = permissions(run_id, in_neighbours)
-    rules = []
-    roles = sorted({role for role, _, _ in allowed})
-    subjects = [{"id": role, "cert_common_names": [role]} for role in roles]
-    ids: dict[str, list[str]] = {role: [] for role in roles}
-    for (role, flow, message), keys in sorted(allowed.items()):
-        rid = f"{role}:{flow}:{message}"
-        rules.append({"id": rid, "messages": [message], "flows": [flow],
-                      "permission": "allow", "key_exprs": sorted(keys)})
-        ids[role].append(rid)
-    policies = [{"id": role, "rules": ids[role], "subjects": [role]} for role in roles]
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}
+def _agent_of(role: str) -> int | None:
+    head, _, tail = role.partition("-")
+    return int(tail) if head == AGENT and tail.isdigit() else None
 
 
 # --------------------------------------------------------------------------- the bundle
@@ -250,16 +92,19 @@ class SecureBundle:
     directory: Path
     run_id: str
     roles: tuple[str, ...]
-    router_endpoints: tuple[str, ...] = ()  # empty: read from the manifest
-    # the router's access_control section; None: read from the manifest
-    policy: dict | None = field(default=None, repr=False, compare=False)
+    layout: Layout
+    in_neighbours: Mapping[int, tuple[int, ...]] = field(repr=False, compare=False)
+    policies: Mapping[str, dict] = field(default_factory=dict, repr=False, compare=False)  # router role -> policy
 
-    def _from_manifest(self, key: str):
-        try:
-            return json.loads(self.manifest.read_text(encoding="utf-8"))[key]
-        except (OSError, ValueError, KeyError) as exc:
-            raise SecurityError(f"bundle {self.directory}: cannot read {key!r} from manifest.json "
-                                f"({type(exc).__name__}: {exc})") from None
+    @property
+    def router_endpoints(self) -> tuple[str, ...]:
+        """The first (or only) router's endpoints."""
+        return self.layout.endpoints(self.layout.sites[0])
+
+    @property
+    def policy(self) -> dict | None:
+        """The policy of the run's one router (None with one router per site: see ``policies``)."""
+        return self.policies.get(ROUTER)
 
     @property
     def ca(self) -> Path:
@@ -280,64 +125,102 @@ class SecureBundle:
     def config_file(self, role: str) -> Path:
         return self.directory / f"{self._known(role)}.json5"
 
+    def direct_config_file(self, role: str) -> Path:
+        return self.directory / f"{self._known(role)}{DIRECT_SUFFIX}"
+
+    def has_direct(self, role: str) -> bool:
+        return _agent_of(role) in self.layout.direct
+
     @property
     def manifest(self) -> Path:
         return self.directory / "manifest.json"
 
     def files_for(self, role: str) -> tuple[Path, ...]:
         """What a machine that runs only ``role`` needs (copy these, keep the key 0600)."""
-        return (self.ca, self.cert(role), self.key(role), self.config_file(role), self.manifest)
+        direct = (self.direct_config_file(role),) if self.has_direct(role) else ()
+        return (self.ca, self.cert(role), self.key(role), self.config_file(role), *direct, self.manifest)
 
-    def config_entries(self, role: str, *, listen: Sequence[str] = (),
-                       connect: Sequence[str] = ()) -> tuple[tuple[str, str], ...]:
+    def router_of(self, role: str) -> str:
+        """The router a role is a client of (its site's)."""
+        return self.layout.router(self.layout.site_of(self._known(role)))
+
+    def direct_endpoint(self, i: int) -> str:
+        try:
+            return self.layout.direct[i]
+        except KeyError:
+            raise SecurityError(f"the bundle at {self.directory} has no direct endpoint for agent {i}: make it "
+                                "with direct endpoints (`consensus secure init --direct-port`)") from None
+
+    def config_entries(self, role: str, *, listen: Sequence[str] = (), connect: Sequence[str] = (),
+                       direct: bool = False) -> tuple[tuple[str, str], ...]:
         """(zenoh config key, JSON5 value) pairs for ``zenoh.Config.insert_json5``.
 
-        The mode is pinned (router for the router, client for everyone else: a
-        peer could link to another peer directly, around the router's ACL),
-        multicast scouting is off, only TLS links are allowed, and the paths are
+        The mode is pinned (router for a router, client for everyone else, peer
+        for an agent's direct session), multicast scouting is off, only TLS
+        links are allowed, the role's own policy is set, and the paths are
         those of the bundle where it is now.  ``listen``/``connect`` replace the
-        bundle's endpoints when given; otherwise the router listens on, and
-        every client connects to, ``router_endpoints``.
+        bundle's endpoints when given.  Apply these entries **after** any other
+        config option (they must win).
         """
         self._known(role)
-        router = role == ROUTER
-        endpoints = self.router_endpoints or tuple(self._from_manifest("router_endpoints"))
-        tls = {"root_ca_certificate": str(self.ca), "enable_mtls": True,
-               "close_link_on_expiration": True}
-        if router:
+        lay = self.layout
+        tls = {"root_ca_certificate": str(self.ca), "enable_mtls": True, "close_link_on_expiration": True,
+               "connect_certificate": str(self.cert(role)), "connect_private_key": str(self.key(role)),
+               "verify_name_on_connect": True}
+        entries: list[tuple[str, object]] = [("scouting/multicast/enabled", False),
+                                             ("transport/link/protocols", ["tls"])]
+        if is_router(role):
+            site = lay.site_of(role)
             tls |= {"listen_certificate": str(self.cert(role)), "listen_private_key": str(self.key(role))}
+            others = [e for s in lay.sites[:lay.sites.index(site)] for e in lay.endpoints(s)]
+            entries += [("mode", "router"), ("listen/endpoints", list(tuple(listen) or lay.endpoints(site))),
+                        ("connect/endpoints", list(tuple(connect) or others)),
+                        ("access_control", self._router_policy(role))]
+        elif direct:
+            i = _agent_of(role)
+            if i is None:
+                raise SecurityError(f"role {role!r} has no direct session: only agents link directly")
+            tls |= {"listen_certificate": str(self.cert(role)), "listen_private_key": str(self.key(role))}
+            dials = [self.direct_endpoint(j) for j in dial(self.in_neighbours, i)]
+            entries += [("mode", "peer"), ("scouting/gossip/enabled", False),
+                        ("listen/endpoints", list(tuple(listen) or (self.direct_endpoint(i),))),
+                        ("connect/endpoints", list(tuple(connect) or dials)), ("connect/retry", DIRECT_RETRY),
+                        ("transport/unicast/max_links", 1),
+                        ("access_control", direct_policy(self.run_id, self.in_neighbours, i))]
         else:
-            tls |= {"connect_certificate": str(self.cert(role)),
-                    "connect_private_key": str(self.key(role)), "verify_name_on_connect": True}
-        entries: list[tuple[str, object]] = [
-            ("mode", "router" if router else "client"),
-            ("scouting/multicast/enabled", False),
-            ("transport/link/protocols", ["tls"]),
-        ]
+            router = self.router_of(role)
+            entries += [("mode", "client"),
+                        ("connect/endpoints", list(tuple(connect) or lay.endpoints(lay.site_of(role)))),
+                        ("listen/endpoints", list(listen)),
+                        ("access_control", client_policy(self.run_id, self.in_neighbours, role, router))]
         entries += [(f"{_TLS}/{k}", v) for k, v in tls.items()]
-        if router:
-            entries.append(("listen/endpoints", list(tuple(listen) or endpoints)))
-            if connect:
-                entries.append(("connect/endpoints", list(connect)))
-            policy = self.policy if self.policy is not None else self._from_manifest("access_control")
-            entries.append(("access_control", policy))
-        else:
-            entries.append(("connect/endpoints", list(tuple(connect) or endpoints)))
-            entries.append(("listen/endpoints", list(listen)))
         return tuple((k, json.dumps(v)) for k, v in entries)
 
-    def config_json5(self, role: str) -> str:
-        """The ``<role>.json5`` text: a whole zenoh config for that role."""
+    def _router_policy(self, role: str) -> dict:
+        try:
+            return self.policies[role]
+        except KeyError:
+            raise SecurityError(f"bundle {self.directory}: manifest.json holds no policy for {role}") from None
+
+    def config_json5(self, role: str, *, direct: bool = False) -> str:
+        """The ``<role>.json5`` (or ``<role>.direct.json5``) text: a whole zenoh config for that role."""
         tree: dict = {}
-        for key, value in self.config_entries(role):
+        for key, value in self.config_entries(role, direct=direct):
             node = tree
             *parents, leaf = key.split("/")
             for p in parents:
                 node = node.setdefault(p, {})
             node[leaf] = json.loads(value)
-        head = (f"// zenoh config for role {role!r} of run {self.run_id!r}; "
+        what = "the direct session of " if direct else ""
+        head = (f"// zenoh config for {what}role {role!r} of run {self.run_id!r}; "
                 "made by agent_runtime.transport.security (paths are absolute)\n")
         return head + json.dumps(tree, indent=2) + "\n"
+
+    def write_configs(self, roles: Iterable[str]) -> None:
+        for role in roles:
+            _write_public(self.config_file(role), self.config_json5(role))
+            if self.has_direct(role):
+                _write_public(self.direct_config_file(role), self.config_json5(role, direct=True))
 
 
 def _write_private(path: Path, data: bytes) -> None:
@@ -400,7 +283,7 @@ def _issue(subject_cn: str, key, issuer_cert, issuer_key, *, days: int, ca: bool
               .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
               .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(issuer_key.public_key()),
                              critical=False)
-              .add_extension(_san(hosts if server else [subject_cn]), critical=False))
+              .add_extension(_san(hosts or [subject_cn]), critical=False))
     return b.sign(issuer_key if issuer_key is not None else key, hashes.SHA256())
 
 
@@ -417,15 +300,23 @@ def _pem_key(key) -> bytes:
                              serialization.NoEncryption())
 
 
+
 def create_bundle(directory: Path, run_id: str, in_neighbours: Mapping[int, Sequence[int]], *,
                   hosts: Sequence[str] = ("127.0.0.1", "localhost"),
-                  router_endpoints: Sequence[str] | None = None, days: int = 30,
-                  force: bool = False) -> SecureBundle:
-    """A fresh CA and one certificate per role (CN = role); the router's has SANs for ``hosts``.
+                  router_endpoints: Sequence[str] | None = None, days: int = 30, force: bool = False,
+                  sites: Sequence[Site] = (), monitor_site: str | None = None,
+                  direct: Mapping[int, str] | None = None,
+                  direct_port: int | None = DEFAULT_DIRECT_PORT) -> SecureBundle:
+    """A fresh CA and one certificate per role (CN = role), one config per role, each node's policy.
 
-    ``router_endpoints`` default to ``tls/<hosts[0]>:7447``: the router listens
-    there and every client connects there.  Refuses a non-empty ``directory``
-    unless ``force`` (which replaces the bundle files in it).
+    One router (``sites`` empty): it listens on ``router_endpoints`` (default
+    ``tls/<hosts[0]>:7447``), its certificate names ``hosts``.  One router per
+    site (``sites``, see ``layout.py``): router ``router-<site>`` on each site's
+    hosts, the monitor and launcher on ``monitor_site`` (default: the first).
+    Agents' direct sessions listen on ``direct`` (agent -> endpoint) or on
+    ``direct_port + k`` of their site's first host (None: no direct sessions).
+    Agent certificates name their site's hosts too (their neighbours check it).
+    Refuses a non-empty ``directory`` unless ``force`` (which replaces the bundle files in it).
     """
     from cryptography.hazmat.primitives.asymmetric import ec
 
@@ -435,36 +326,40 @@ def create_bundle(directory: Path, run_id: str, in_neighbours: Mapping[int, Sequ
         check_run_id(run_id)
     except ValueError as exc:
         problems.append(str(exc))
-    if not hosts:
+    if not hosts and not sites:
         problems.append("hosts is empty: the router certificate needs at least one host name or address")
     if days < 1:
         problems.append(f"days must be at least 1, got {days}")
-    endpoints = tuple(router_endpoints) if router_endpoints is not None else (
-        (f"tls/{_endpoint_host(hosts[0])}:{DEFAULT_PORT}",) if hosts else ())
-    for e in endpoints:
-        if not e.startswith("tls/"):
-            problems.append(f"router endpoint {e!r} is not a tls/ endpoint")
-    if router_endpoints is not None and not endpoints:
-        problems.append("router_endpoints is empty")
     if directory.exists() and not directory.is_dir():
         problems.append(f"{directory} exists and is not a directory")
     elif directory.is_dir() and any(directory.iterdir()) and not force:
         problems.append(f"{directory} is not empty: refusing to overwrite a bundle "
                         "(pass force=True to replace it)")
+    graph: dict[int, tuple[int, ...]] = {}
+    layout = None
     try:
-        policy = access_control_policy(run_id, in_neighbours) if not problems else None
-    except (SecurityError, ValueError) as exc:
-        problems.extend(getattr(exc, "problems", (str(exc),)))
+        graph = check_graph(in_neighbours)
+        layout = make_layout(sorted(graph), sites=sites, hosts=hosts or ("",), router_endpoints=router_endpoints,
+                             monitor_site=monitor_site, direct=direct, direct_port=direct_port)
+    except SecurityError as exc:
+        problems.extend(exc.problems)
+    policies = {}
+    if not problems:
+        assert layout is not None
+        for s in layout.sites:
+            policies[layout.router(s)] = router_policy(
+                run_id, graph, roles=None if layout.single else layout.roles_of(s),
+                routers=[layout.router(o) for o in layout.sites if o is not s])
     raise_if(problems, SecurityError, header=f"cannot create a security bundle in {directory}")
+    assert layout is not None
 
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
-    roles = roles_for(in_neighbours)
-    bundle = SecureBundle(directory, run_id, roles, endpoints, policy)
-    stale = [bundle.ca, bundle.manifest] + [p for r in roles
-                                           for p in (bundle.cert(r), bundle.key(r), bundle.config_file(r))]
+    roles = roles_for(graph, layout.routers())
+    bundle = SecureBundle(directory, run_id, roles, layout, graph, policies)
     if force:
-        for p in stale:
+        for p in [bundle.ca, bundle.manifest] + [p for r in roles for p in (
+                bundle.cert(r), bundle.key(r), bundle.config_file(r), bundle.direct_config_file(r))]:
             p.unlink(missing_ok=True)
 
     ca_key = ec.generate_private_key(ec.SECP256R1())
@@ -472,27 +367,23 @@ def create_bundle(directory: Path, run_id: str, in_neighbours: Mapping[int, Sequ
     _write_public(bundle.ca, _pem_cert(ca_cert).decode())
     for role in roles:
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = _issue(role, key, ca_cert, ca_key, days=days, server=role == ROUTER,
-                      hosts=hosts, run_id=run_id)
+        listens = is_router(role) or _agent_of(role) is not None
+        names = layout.site_of(role).hosts
+        cert = _issue(role, key, ca_cert, ca_key, days=days, server=listens, run_id=run_id,
+                      hosts=names if is_router(role) else (role, *names) if listens else ())
         _write_private(bundle.key(role), _pem_key(key))
         _write_public(bundle.cert(role), _pem_cert(cert).decode())
-        _write_public(bundle.config_file(role), bundle.config_json5(role))
     del ca_key  # never written: the bundle cannot mint new identities
+    bundle.write_configs(roles)
+    first = layout.sites[0]
     manifest = {"format": MANIFEST_VERSION, "kind": "consensus-runtime security bundle",
-                "run_id": run_id, "roles": list(roles), "router_endpoints": list(endpoints),
-                "hosts": list(hosts), "directory": str(directory),
+                "run_id": run_id, "roles": list(roles), "router_endpoints": list(layout.endpoints(first)),
+                "hosts": list(first.hosts), "directory": str(directory),
                 "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-                "days": days, "in_neighbours": {str(i): list(v) for i, v in in_neighbours.items()},
-                "access_control": policy}
+                "days": days, "in_neighbours": {str(i): list(v) for i, v in graph.items()},
+                "layout": layout.to_json(), "access_control": policies}
     _write_public(bundle.manifest, json.dumps(manifest, indent=2) + "\n")
     return bundle
-
-
-def _endpoint_host(host: str) -> str:
-    try:
-        return f"[{host}]" if ip_address(host).version == 6 else host
-    except ValueError:
-        return host
 
 
 def _key_matches(cert, key_pem: bytes) -> bool:
@@ -530,7 +421,8 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
     problems: list[str] = []
     if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_VERSION:
         found = manifest.get("format") if isinstance(manifest, dict) else manifest
-        raise SecurityError([f"manifest.json: expected format {MANIFEST_VERSION}, found {found!r}"],
+        raise SecurityError([f"manifest.json: expected format {MANIFEST_VERSION}, found {found!r} (a bundle of "
+                             "another version of this runtime: make a new one with `consensus secure init`)"],
                             header=head)
     run_id = manifest.get("run_id")
     all_roles = manifest.get("roles")
@@ -539,16 +431,22 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
     if not (isinstance(all_roles, list) and all(isinstance(r, str) for r in all_roles) and all_roles):
         problems.append(f"manifest.json: roles must be a non-empty list of names, found {all_roles!r}")
         all_roles = []
-    endpoints = manifest.get("router_endpoints")
-    if not (isinstance(endpoints, list) and endpoints):
-        problems.append(f"manifest.json: router_endpoints must be a non-empty list, found {endpoints!r}")
-        endpoints = []
+    layout = graph = None
+    try:
+        layout = Layout.from_json(manifest["layout"])
+        graph = {int(i): tuple(int(j) for j in v) for i, v in manifest["in_neighbours"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        problems.append(f"manifest.json: layout or in_neighbours malformed ({type(exc).__name__}: {exc})")
+    policies = manifest.get("access_control")
+    if not isinstance(policies, dict):
+        policies = {}
     wanted = list(all_roles) if roles is None else list(roles)
     unknown = [r for r in wanted if r not in all_roles]
     if unknown:
         problems.append(f"roles {unknown} are not in the bundle (roles: {', '.join(all_roles)})")
-    if ROUTER in wanted and not isinstance(manifest.get("access_control"), dict):
-        problems.append("manifest.json: the router needs the access_control policy, found none")
+    for r in wanted:
+        if is_router(r) and r in all_roles and not isinstance(policies.get(r), dict):
+            problems.append(f"manifest.json: {r} needs its access_control policy, found none")
 
     mode = directory.stat().st_mode
     if mode & (stat.S_IWGRP | stat.S_IWOTH):
@@ -562,9 +460,13 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
     except ValueError:
         problems.append(f"{directory / 'ca.pem'} is not a PEM certificate")
     now = _dt.datetime.now(_dt.UTC)
+    direct_agents = set(layout.direct) if layout is not None else set()
     for role in (r for r in wanted if r in all_roles):
         cert_path, key_path, conf_path = (directory / f"{role}{s}" for s in (".pem", ".key", ".json5"))
-        for p in (cert_path, key_path, conf_path):
+        files = [cert_path, key_path, conf_path]
+        if _agent_of(role) in direct_agents:
+            files.append(directory / f"{role}{DIRECT_SUFFIX}")
+        for p in files:
             if not p.is_file():
                 problems.append(f"{role}: {p} is missing")
         cert = None
@@ -599,9 +501,9 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
                 except OSError as exc:
                     problems.append(f"{role}: cannot read {key_path} ({exc.strerror})")
     raise_if(problems, SecurityError, header=head)
+    assert layout is not None and graph is not None
 
-    bundle = SecureBundle(directory, run_id, tuple(all_roles), tuple(endpoints),
-                          manifest.get("access_control"))
+    bundle = SecureBundle(directory, run_id, tuple(all_roles), layout, graph, policies)
     if manifest.get("directory") != str(directory):
         _relocate(bundle, manifest, [r for r in wanted if bundle.config_file(r).is_file()])
     return bundle
@@ -610,8 +512,7 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
 def _relocate(bundle: SecureBundle, manifest: dict, roles: Sequence[str]) -> None:
     """The bundle was moved: point its configs at where it is now (best effort)."""
     try:
-        for role in roles:
-            _write_public(bundle.config_file(role), bundle.config_json5(role))
+        bundle.write_configs(roles)
         _write_public(bundle.manifest, json.dumps(manifest | {"directory": str(bundle.directory)},
                                                   indent=2) + "\n")
     except OSError:
@@ -620,13 +521,14 @@ def _relocate(bundle: SecureBundle, manifest: dict, roles: Sequence[str]) -> Non
 
 def secure_init(scenario: str | Path, directory: Path, *, run_id: str,
                 hosts: Sequence[str] = ("127.0.0.1", "localhost"),
-                router_endpoints: Sequence[str] | None = None, days: int = 30,
-                force: bool = False) -> SecureBundle:
+                router_endpoints: Sequence[str] | None = None, days: int = 30, force: bool = False,
+                sites: Sequence[Site] = (), monitor_site: str | None = None,
+                direct_port: int | None = DEFAULT_DIRECT_PORT) -> SecureBundle:
     """A bundle for a scenario: one agent role per agent, in-neighbours from the union graph."""
     from agent_runtime.core.scenario import load_scenario
 
     spec = load_scenario(scenario)
     union = spec.schedule.union()
     in_neighbours = {i: [j for j, _ in union.in_neighbours(i)] for i in spec.ids}
-    return create_bundle(directory, run_id, in_neighbours, hosts=hosts,
-                         router_endpoints=router_endpoints, days=days, force=force)
+    return create_bundle(directory, run_id, in_neighbours, hosts=hosts, router_endpoints=router_endpoints,
+                         days=days, force=force, sites=sites, monitor_site=monitor_site, direct_port=direct_port)
