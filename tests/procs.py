@@ -119,3 +119,25 @@ def pids_with(*words: str) -> list[int]:
         if all(any(w == a for a in args) for w in words):
             found.append(int(entry.name))
     return found
+
+
+def free_port_block(n: int, attempts: int = 200) -> int:
+    """The first of n consecutive TCP ports on 127.0.0.1 that were all free a moment ago."""
+    import random
+    import socket
+
+    for _ in range(attempts):
+        base = random.randrange(20000, 60000 - n)
+        held = []
+        try:
+            for p in range(base, base + n):
+                s = socket.socket()
+                held.append(s)
+                s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in held:
+                s.close()
+    raise RuntimeError(f"no block of {n} free ports found")

@@ -24,19 +24,58 @@ from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
 from agent_runtime.transport.zenoh_session import open_session
-from tests.procs import Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, result, router_cmd
+from tests.procs import (Procs, agent_cmd, consensus, free_port, free_port_block, monitor_cmd, paper_variant, result,
+                         router_cmd)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 
 IDS = (1, 2, 3, 4)
+MODES = ("routed", "direct")  # stage values through the router (clients), or on direct links (peers)
+
+
+class Attacker:
+    """The attacker's raw sessions: a client of the router and, against direct links, a peer that dials
+    every agent's direct listener; stage keys (z/...) go on the direct one, everything else via the router."""
+
+    def __init__(self, router, direct=None) -> None:
+        self.router, self.direct = router, direct
+
+    def _for(self, key: str):
+        return self.direct if self.direct is not None and "/z/" in key else self.router
+
+    def put(self, key: str, payload, **kw) -> None:
+        self._for(key).put(key, payload, **kw)
+
+    def declare_publisher(self, key: str, **kw):
+        return self._for(key).declare_publisher(key, **kw)
+
+    def declare_subscriber(self, key: str, handler, **kw):
+        return self._for(key).declare_subscriber(key, handler, **kw)
+
+    def heard(self, key: str, timeout: float = 30.0, **kw):
+        """A publisher on ``key`` once some subscriber is known to match it (else zenoh would not send at all)."""
+        pub = self.declare_publisher(key, **kw)
+        deadline = time.monotonic() + timeout
+        while not pub.matching_status.matching:
+            assert time.monotonic() < deadline, f"no subscriber of {key} became known to the attacker"
+            time.sleep(0.05)
+        return pub
+
+    def liveliness(self):
+        return self.router.liveliness()
+
+    def close(self) -> None:
+        for s in (self.direct, self.router):
+            if s is not None:
+                s.close()
 
 
 class Run:
-    """A run started by hand: a router, agents (and maybe the monitor), an attacker's raw session."""
+    """A run started by hand: a router, agents (and maybe the monitor), an attacker's raw sessions."""
 
     def __init__(self, tmp: Path, run_id: str, *, t_final: str = "10.0", realtime: str = "2", monitor: bool = False,
-                 secure: Path | None = None) -> None:
-        self.tmp, self.run_id, self.secure = tmp, run_id, secure
+                 secure: Path | None = None, links: str = "routed") -> None:
+        self.tmp, self.run_id, self.secure, self.links = tmp, run_id, secure, links
         self.scen = paper_variant(tmp / f"{run_id}.toml", t_final=t_final)
         self.spec = load_scenario(self.scen)
         scheme = "tls" if secure else "tcp"
@@ -45,7 +84,19 @@ class Run:
         self.monitor = monitor
         self.realtime = realtime
         extra = ["--secure", str(secure)] if secure else []
-        self.procs.start("router", router_cmd(self.endpoint) + extra)
+        self.direct: dict[int, str] = {}
+        if links == "direct":
+            extra += ["--links", "direct"]
+            if secure:
+                from agent_runtime.transport.security import load_bundle
+
+                self.direct = dict(load_bundle(secure).layout.direct)
+            else:  # without a bundle the agents read every direct endpoint from a table
+                self.direct = {i: f"tcp/127.0.0.1:{free_port()}" for i in IDS}
+                table = tmp / f"{run_id}-direct.json"
+                table.write_text(json.dumps({str(i): e for i, e in self.direct.items()}))
+                extra += ["--direct-table", str(table)]
+        self.procs.start("router", router_cmd(self.endpoint) + (["--secure", str(secure)] if secure else []))
         self.extra = extra
         time.sleep(0.8)
 
@@ -56,7 +107,9 @@ class Run:
         self.procs.start(name or f"agent-{i}", agent_cmd(self.scen, i, self.run_id, self.endpoint, *extra))
 
     def start_monitor(self) -> None:
-        self.procs.start("monitor", monitor_cmd(self.scen, self.run_id, self.endpoint, "run.rrd", *self.extra,
+        extra = [a for a in self.extra if a not in ("--links", "direct", "--direct-table")
+                 and not a.endswith("-direct.json")]
+        self.procs.start("monitor", monitor_cmd(self.scen, self.run_id, self.endpoint, "run.rrd", *extra,
                                                 "--barrier-timeout", "30"))
 
     def start_all(self) -> None:
@@ -90,20 +143,37 @@ class Run:
             assert time.monotonic() < deadline, f"agents {sorted(set(ids) - seen)} never reached the barrier"
             time.sleep(0.2)
 
-    def attacker(self, cert_role: str | None = None):
-        role_entries = ()
+    def attacker(self, cert_role: str | None = None) -> Attacker:
+        """Raw sessions on the run; with ``cert_role`` they hold that role's real certificate (and drop its
+        own policy: an attacker controls its own configuration)."""
+        role_entries: tuple = ()
+        direct_entries: tuple = ()
         if cert_role is not None:
             from agent_runtime.transport.security import load_bundle
 
-            role_entries = load_bundle(self.secure).config_entries(cert_role, connect=[self.endpoint])
+            bundle = load_bundle(self.secure)
+            role_entries = bundle.config_entries(cert_role, connect=[self.endpoint])
+            if self.direct:
+                direct_entries = bundle.config_entries(cert_role, direct=True, connect=list(self.direct.values()),
+                                                       listen=[f"tls/127.0.0.1:{free_port()}"])
+        elif self.direct:
+            direct_entries = (("connect/endpoints", json.dumps(list(self.direct.values()))),
+                              ("scouting/gossip/enabled", "false"), ("scouting/multicast/enabled", "false"))
+        strip = [(k, v) for k, v in role_entries if k != "access_control"]
         deadline = time.monotonic() + 30
         while True:  # the router may still be starting
             try:
-                return open_session(ZenohOptions(mode="client", connect=(self.endpoint,), listen=()), role_entries)
+                router = open_session(ZenohOptions(mode="client", connect=(self.endpoint,), listen=()), strip)
+                break
             except ConnectionError:
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.2)
+        direct = None
+        if self.direct:
+            direct = open_session(ZenohOptions(mode="peer", listen=()),
+                                  [(k, v) for k, v in direct_entries if k != "access_control"])
+        return Attacker(router, direct)
 
     def writer(self, sender: int) -> protocol.Writer:
         return protocol.Writer(protocol.Envelope(self.run_id, self.spec.digest), protocol.Origin.new(sender))
@@ -125,12 +195,18 @@ class Run:
             np.testing.assert_array_equal(np.array(r["final_state"]), ref[i])
 
 
+@pytest.fixture(params=MODES)
+def links(request) -> str:
+    """Every attack twice: agents as clients of the router, and agents linked directly to their neighbours."""
+    return request.param
+
+
 @pytest.fixture
-def tmp_run(tmp_path):
+def tmp_run(tmp_path, links):
     runs = []
 
     def make(*args, **kw) -> Run:
-        runs.append(Run(tmp_path, *args, **kw))
+        runs.append(Run(tmp_path, *args, links=links, **kw))
         return runs[-1]
     yield make
     for r in runs:
@@ -148,18 +224,21 @@ def test_forged_stage_values_at_the_barrier_are_a_conflict_naming_the_sender(tmp
     try:
         run.wait_present(session, (2, 3, 4))
         forger = run.writer(1)  # right key, sender, run and digest (readable on the wire without TLS)
+        pub = session.heard(keys.z_key(run.run_id, 1))
         for k in range(15):
             for s in range(4):
-                session.put(keys.z_key(run.run_id, 1), forger.stage(k, s, [0.5]))
+                pub.put(forger.stage(k, s, [0.5]))
         time.sleep(0.3)
         run.agent(1)
         codes = run.wait_agents()
     finally:
         session.close()
-    assert codes[2] == 3, run.procs.log("agent-2")
-    r2 = result(run.tmp, 2)
-    assert (r2["fault"], r2["culprit"]) == ("conflict", 1), r2
-    assert "two processes claim id 1, or an injector" in r2["error"] and r2["conflicts"], r2
+    # agent 1's out-neighbours (2 and 4) both hold forged values; whichever hears the real agent 1 first names it
+    named = {i: result(run.tmp, i) for i in (2, 4) if codes[i] == 3 and result(run.tmp, i)["fault"] == "conflict"}
+    assert named, {i: (codes[i], result(run.tmp, i)["fault"], result(run.tmp, i)["error"]) for i in IDS}
+    for r in named.values():
+        assert r["culprit"] == 1, r
+        assert "two processes claim id 1, or an injector" in r["error"] and r["conflicts"], r
     assert any(result(run.tmp, i)["status"] != "done" for i in IDS)  # the run did not pass the forged values off
 
 
@@ -203,7 +282,19 @@ def test_two_processes_claiming_one_id_are_named(tmp_run):
     run.start_all()
     run.agent(1, "agent-1-twin", "--result", "twin.json")
     codes = run.wait_agents()
-    run.procs.wait("agent-1-twin", 120)
+    twin = run.procs.wait("agent-1-twin", 120)
+    if run.direct:  # agent 1's direct endpoint is one: only one of the two can listen there, the other says so
+        ones = {"agent-1": (codes[1], result(run.tmp, 1)),
+                "twin": (twin, json.loads((run.tmp / "twin.json").read_text()))}
+        lost = [n for n, (c, r) in ones.items() if c != 0]
+        assert len(lost) == 1, ones
+        code, r = ones[lost[0]]
+        assert code == 4 and r["fault"] == "transport", r
+        assert "direct session" in r["error"] and run.direct[1] in r["error"] and "another process" in r["error"], r
+        winner = ones[next(n for n in ones if n not in lost)][1]
+        assert winner["status"] == "done" and all(codes[i] == 0 for i in (2, 3, 4)), (winner, codes)
+        np.testing.assert_array_equal(np.array(winner["final_state"]), run.reference_states()[1])
+        return
     conflicts = [result(run.tmp, i) for i in IDS if result(run.tmp, i)["fault"] == "conflict"]
     assert conflicts, {i: result(run.tmp, i)["status"] for i in IDS}
     assert all(r["culprit"] == 1 and "two processes claim id 1" in r["error"] for r in conflicts), conflicts
@@ -296,7 +387,7 @@ def test_a_flood_of_junk_slows_a_run_but_never_hangs_it(tmp_run):
     run.wait_running()
     session = run.attacker()
     junk = os.urandom(64)
-    pub = session.declare_publisher(keys.z_key(run.run_id, 1))
+    pub = session.heard(keys.z_key(run.run_id, 1))
     t0, sent = time.monotonic(), 0
     try:
         while time.monotonic() - t0 < 1.0 and sent < 300_000:
@@ -326,8 +417,8 @@ def test_a_huge_valid_message_is_refused_without_building_it(tmp_run):
         run.wait_present(session, (2, 3, 4))  # agent 1's out-neighbours wait for it: the message cannot be late
         import zenoh
 
-        session.put(keys.z_key(run.run_id, 1), msgpack.packb(list(range(5_000_000))),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
+        session.heard(keys.z_key(run.run_id, 1), congestion_control=zenoh.CongestionControl.BLOCK).put(
+            msgpack.packb(list(range(5_000_000))))
         time.sleep(2.0)  # 25 MB in fragments: let them leave before the session closes
         run.agent(1)
     finally:
@@ -347,7 +438,8 @@ def test_a_huge_valid_message_is_refused_without_building_it(tmp_run):
 def bundle(tmp_path):
     scen = paper_variant(tmp_path / "securerun.toml", t_final="10.0")
     out = tmp_path / "bundle"
-    proc = subprocess.run(consensus("secure", "init", str(scen), str(out), "--run-id", "securerun"),
+    proc = subprocess.run(consensus("secure", "init", str(scen), str(out), "--run-id", "securerun",
+                                    "--direct-port", str(free_port_block(len(IDS)))),
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     return out
@@ -359,8 +451,17 @@ def test_in_secure_mode_a_stranger_cannot_connect_and_an_agent_cannot_speak_for_
         open_session(ZenohOptions(mode="client", connect=(run.endpoint.replace("tls/", "tcp/"),), listen=()))
     run.start_all()
     run.wait_running()
+    if run.direct:  # plain TCP to an agent's direct listener, no certificate
+        with pytest.raises(ConnectionError):
+            open_session(ZenohOptions(mode="peer", connect=(run.direct[2].replace("tls/", "tcp/"),), listen=()),
+                         [("connect/timeout_ms", "0"), ("connect/exit_on_failure", "true")])
     session = run.attacker(cert_role="agent-3")  # a real certificate of this run, for agent 3
     try:
+        if run.direct:  # its certificate is good: agent 1's out-neighbours let it link to them directly
+            deadline = time.monotonic() + 30
+            while not {"agent-2", "agent-4"} <= {ln.auth_identifier for ln in session.direct.info.links()}:
+                assert time.monotonic() < deadline, session.direct.info.links()
+                time.sleep(0.05)
         forger = run.writer(1)
         stop = time.monotonic() + 2.0
         live = session.liveliness()
@@ -381,5 +482,5 @@ def test_in_secure_mode_a_stranger_cannot_connect_and_an_agent_cannot_speak_for_
     assert mcode == 0
     run.assert_identical_to_reference()
     for i, r in run.results().items():
-        assert r["rejected"] == {}, (i, r["rejected"])  # denied at the router: nothing even arrived
+        assert r["rejected"] == {}, (i, r["rejected"])  # denied by the policies: nothing even arrived
     assert MonitorSummary.read(run.tmp / "monitor.json").complete

@@ -633,3 +633,243 @@ def test_clients_refuse_a_router_they_cannot_verify(bundle, tmp_path):
         zenoh.open(config(bundle.config_entries("agent-1", connect=[ep1]))).close()  # control
     finally:
         r.close()
+
+
+# --------------------------------------------------------------------------- every node's own policy
+
+
+def _subjects(policy: dict) -> dict[str, list[str]]:
+    return {s["id"]: s["cert_common_names"] for s in policy["subjects"]}
+
+
+def test_a_clients_own_policy_mirrors_its_routers_rules_for_it():
+    router = access_control_policy(RUN, IN)
+    flip = {"ingress": "egress", "egress": "ingress"}
+    messages = {m for r in router["rules"] for m in r["messages"]}
+    for role in (MONITOR, LAUNCHER, *(agent_role(i) for i in IN)):
+        own = client_policy(RUN, IN, role, ROUTER)
+        assert own["default_permission"] == "deny" and {r["permission"] for r in own["rules"]} == {"allow"}
+        assert _subjects(own) == {ROUTER: [ROUTER]}  # only the router's certificate may speak to it
+        for flow in flip:
+            for m in messages:
+                assert _rules(own, ROUTER, flow, m) == _rules(router, role, flip[flow], m), (role, flow, m)
+    own1 = client_policy(RUN, IN, "agent-1", ROUTER)
+    assert _rules(own1, ROUTER, "egress", "put") == {f"{P}/z/1", f"{P}/telemetry/1", f"{P}/event/1"}
+    assert _rules(own1, ROUTER, "ingress", "put") == {f"{P}/z/2"}  # only its in-neighbour's values come in
+    assert _subjects(client_policy(RUN, IN, "agent-1", "router-west")) == {"router-west": ["router-west"]}
+
+
+def test_a_direct_policy_names_the_neighbours_and_only_the_stage_keys():
+    pol = direct_policy(RUN, IN, 2)  # agent 2 hears 1 and 3; 1 and 3 hear 2
+    assert pol["default_permission"] == "deny" and {r["permission"] for r in pol["rules"]} == {"allow"}
+    assert _subjects(pol) == {"agent-1": ["agent-1"], "agent-3": ["agent-3"]}
+    for j in (1, 3):
+        role = agent_role(j)
+        assert _rules(pol, role, "ingress", "put") == {f"{P}/z/{j}"}  # z/j from j's certificate, nothing else
+        assert _rules(pol, role, "egress", "put") == {f"{P}/z/2"}
+        assert _rules(pol, role, "ingress", "declare_subscriber") == {f"{P}/z/2"}
+        assert _rules(pol, role, "egress", "declare_subscriber") == {f"{P}/z/{j}"}
+    assert {m for r in pol["rules"] for m in r["messages"]} == {"put", "declare_subscriber"}
+    one_way = direct_policy(RUN, {1: [], 2: [1]}, 1)  # 1 is heard by 2 and hears nobody
+    assert _rules(one_way, "agent-2", "ingress", "put") == set()
+    assert _rules(one_way, "agent-2", "egress", "put") == {f"{P}/z/1"}
+    with pytest.raises(SecurityError, match="agent 9"):
+        direct_policy(RUN, IN, 9)
+    zenoh.Config().insert_json5("access_control", json.dumps(pol))
+
+
+def test_sites_give_each_router_the_policy_of_its_own_site(tmp_path):
+    from agent_runtime.transport.layout import parse_site
+
+    sites = [parse_site("west=127.0.0.1:1,2"), parse_site("east=127.0.0.2,localhost:3-4")]
+    b = create_bundle(tmp_path / "b", RUN, IN, sites=sites)
+    assert b.roles == ("router-west", "router-east", MONITOR, LAUNCHER, *(agent_role(i) for i in IN))
+    west, east = b.policies["router-west"], b.policies["router-east"]
+    assert set(_subjects(west)) == {MONITOR, LAUNCHER, "agent-1", "agent-2", "router-east"}
+    assert set(_subjects(east)) == {"agent-3", "agent-4", "router-west"}
+    full = access_control_policy(RUN, IN)
+    for role in ("agent-3", "agent-4"):  # a site's roles keep every rule the one router had for them
+        for m in ("put", "declare_subscriber", "liveliness_token"):
+            for flow in ("ingress", "egress"):
+                assert _rules(east, role, flow, m) == _rules(full, role, flow, m)
+    assert _rules(east, "router-west", "ingress", "put") == {f"{P}/**"}  # routers trust each other
+    assert json.loads(dict(b.config_entries("agent-3"))["connect/endpoints"]) == ["tls/127.0.0.2:7447"]
+    assert json.loads(dict(b.config_entries("router-east"))["connect/endpoints"]) == ["tls/127.0.0.1:7447"]
+    assert json.loads(dict(b.config_entries("router-west"))["connect/endpoints"]) == []
+    own = json.loads(dict(b.config_entries("agent-3"))["access_control"])
+    assert _subjects(own) == {"router-east": ["router-east"]}
+    assert b.layout.direct == {1: "tls/127.0.0.1:7500", 2: "tls/127.0.0.1:7501", 3: "tls/127.0.0.2:7502",
+                               4: "tls/127.0.0.2:7503"}
+    loaded = load_bundle(b.directory)
+    assert loaded.layout == b.layout and loaded.policies == b.policies
+    with pytest.raises(SecurityError) as e:
+        create_bundle(tmp_path / "c", RUN, IN, sites=[parse_site("west=h:1,2"), parse_site("west=h2:2,7")])
+    text = str(e.value)
+    assert "named twice" in text and "2 on west, west" in text and "[7]" in text and "[3, 4] are on no site" in text
+
+
+def test_every_agent_certificate_names_its_host_for_the_neighbours_that_dial_it(bundle):
+    from cryptography import x509
+
+    for role in ("agent-1", MONITOR):
+        cert = x509.load_pem_x509_certificate(bundle.cert(role).read_bytes())
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        if role == MONITOR:  # never listens
+            assert list(usage) == [x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH]
+            continue
+        assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+        assert x509.oid.ExtendedKeyUsageOID.SERVER_AUTH in list(usage)
+
+
+# --------------------------------------------------------------------------- live: the clients' own policies
+
+
+@pytest.fixture(scope="module")
+def open_router(bundle):
+    """A router of the same CA with no policy of its own: what the clients' own policies alone do."""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    s = zenoh.open(config(without_own_policy(bundle.config_entries(ROUTER, listen=[ep]))))
+    yield Router(s, ep)
+    s.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_clients_own_policy_takes_only_its_keys_and_sends_only_its_own(bundle, open_router):
+    def client(role: str, own: bool = True):
+        entries = bundle.config_entries(role, connect=[open_router.endpoint])
+        return zenoh.open(config(entries if own else without_own_policy(entries)))
+
+    a2, a4, a1, a3 = client("agent-2"), client("agent-4", own=False), client("agent-1", own=False), client("agent-3")
+    try:
+        box, spy = Inbox(), Inbox()
+        for key in (f"{P}/z/1", f"{P}/z/4", f"{P}/telemetry/1", f"{P}/other"):
+            a2.declare_subscriber(key, box)
+        a4.declare_subscriber(f"{P}/z/3", spy)
+        time.sleep(SETTLE)
+        a4.put(f"{P}/z/4", "forbidden")  # 4 is no in-neighbour of 2: agent 2 refuses it though the router sends it
+        a1.put(f"{P}/telemetry/1", "forbidden")
+        a1.put(f"{P}/other", "forbidden")
+        a3.put(f"{P}/z/1", "forbidden")  # agent 3's own policy: nothing but its own keys leaves it
+        a3.put(f"{P}/z/3", "three")
+        time.sleep(NOTHING)
+        a1.put(f"{P}/z/1", "control")
+        assert wait_for(lambda: "control" in box.payloads()), box.items
+        assert wait_for(lambda: "three" in spy.payloads()), spy.items  # its own key does leave it
+        time.sleep(SETTLE)
+        assert box.payloads() == ["control"], box.items
+    finally:
+        for s in (a1, a2, a3, a4):
+            s.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_client_tells_an_impostor_router_nothing(bundle):
+    """A router that holds a real certificate of the run, but not the router's: the client sends it nothing."""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    entries = dict(bundle.config_entries(ROUTER, listen=[ep]))
+    tls = "transport/link/tls/"
+    for k in ("listen_certificate", "connect_certificate"):
+        entries[tls + k] = json.dumps(str(bundle.cert("agent-3")))
+    for k in ("listen_private_key", "connect_private_key"):
+        entries[tls + k] = json.dumps(str(bundle.key("agent-3")))
+    entries.pop("access_control")
+    impostor = zenoh.open(config(entries.items()))
+    seen, tokens = Inbox(), Inbox()
+    impostor.declare_subscriber(f"{P}/**", seen)
+    impostor.liveliness().declare_subscriber(f"{P}/**", tokens, history=True)
+    try:
+        for own in (True, False):  # the control: without its own policy the same client tells it everything
+            c = zenoh.open(config(bundle.config_entries("agent-2", connect=[ep]) if own
+                                  else without_own_policy(bundle.config_entries("agent-2", connect=[ep]))))
+            tok = c.liveliness().declare_token(f"{P}/alive/2/x")
+            time.sleep(SETTLE)
+            c.put(f"{P}/z/2", "secret")
+            c.put(f"{P}/telemetry/2", "secret")
+            if own:
+                time.sleep(NOTHING)
+                assert seen.items == [] and tokens.items == []
+            else:
+                assert wait_for(lambda: seen.keyset() == {f"{P}/z/2", f"{P}/telemetry/2"}), seen.items
+                assert wait_for(lambda: f"{P}/alive/2/x" in tokens.keyset())
+            tok.undeclare()
+            c.close()
+    finally:
+        impostor.close()
+
+
+# --------------------------------------------------------------------------- live: direct links
+
+
+@pytest.mark.timeout(120)
+def test_direct_sessions_link_only_neighbours_and_take_z_only_from_its_owner(tmp_path):
+    """Agents 1-4 (the path G1) on direct sessions: each links to its neighbours only and gets their values;
+    agent 3's and agent 4's real certificates, without their own policies, cannot make agent 2 take a forged z/1."""
+    eps = {i: f"tls/127.0.0.1:{free_port()}" for i in IN}
+    b = create_bundle(tmp_path / "b", RUN, IN, direct=eps)
+
+    opened = []
+
+    def direct(i: int, own: bool = True, connect=()):
+        listen = [f"tls/127.0.0.1:{free_port()}"] if connect else ()  # a second process with i's certificate
+        entries = b.config_entries(agent_role(i), direct=True, connect=connect, listen=listen)
+        opened.append(zenoh.open(config(entries if own else without_own_policy(entries))))
+        return opened[-1]
+
+    a = {i: direct(i) for i in IN}
+    try:
+        boxes = {i: Inbox() for i in IN}
+        for i, ins in IN.items():
+            for j in ins:
+                a[i].declare_subscriber(f"{P}/z/{j}", boxes[i])
+        names = {i: (lambda i=i: sorted(ln.auth_identifier for ln in a[i].info.links())) for i in IN}
+        for i in IN:  # the larger id dials: one link per pair, both ends named by certificate
+            want = sorted(agent_role(j) for j in set(IN[i]) | {k for k in IN if i in IN[k]})
+            assert wait_for(lambda i=i, want=want: names[i]() == want), (i, names[i]())
+        time.sleep(SETTLE)
+        for i in IN:
+            a[i].put(f"{P}/z/{i}", f"z{i}")
+        for i, ins in IN.items():
+            assert wait_for(lambda i=i, ins=ins: sorted(boxes[i].payloads()) == sorted(f"z{j}" for j in ins)), \
+                (i, boxes[i].items)
+        # forgers with real certificates of the run, dialing agent 2 directly, their own policies dropped
+        f3 = direct(3, own=False, connect=[eps[2]])  # a neighbour of 2, but z/1 is not its key
+        f4 = direct(4, own=False, connect=[eps[2]])  # not a neighbour of 2 at all
+        assert wait_for(lambda: {"agent-3", "agent-4"} <= set(names[2]()))
+        time.sleep(SETTLE)
+        for f in (f3, f4):
+            f.put(f"{P}/z/1", "forged")
+            f.declare_publisher(f"{P}/z/1").put("forged")
+        f4.put(f"{P}/z/3", "forged")
+        time.sleep(NOTHING)
+        a[1].put(f"{P}/z/1", "control")
+        assert wait_for(lambda: "control" in boxes[2].payloads()), boxes[2].items
+        time.sleep(SETTLE)
+        assert "forged" not in boxes[2].payloads(), boxes[2].items
+        # the ingress rule alone: a victim that announces z/1 to agent 3 too (so agent 3 does send), still refuses
+        entries = dict(b.config_entries("agent-2", direct=True, listen=[f"tls/127.0.0.1:{free_port()}"],
+                                        connect=[]))
+        acl = json.loads(entries["access_control"])
+        rule = next(r for r in acl["rules"] if r["id"] == "agent-3:egress:declare_subscriber")
+        rule["key_exprs"].append(f"{P}/z/1")
+        entries["access_control"] = json.dumps(acl)
+        victim = zenoh.open(config(entries.items()))
+        opened.append(victim)
+        seen = Inbox()
+        victim.declare_subscriber(f"{P}/z/1", seen)
+        victim.declare_subscriber(f"{P}/z/3", seen)
+        ep = json.loads(entries["listen/endpoints"])
+        f3 = direct(3, own=False, connect=ep)
+        assert wait_for(lambda: "agent-3" in {ln.auth_identifier for ln in victim.info.links()})
+        forged = f3.declare_publisher(f"{P}/z/1")
+        assert wait_for(lambda: forged.matching_status.matching)  # agent 3 knows of the subscription: it sends
+        forged.put("forged")
+        time.sleep(NOTHING)
+        f3.put(f"{P}/z/3", "control")
+        assert wait_for(lambda: "control" in seen.payloads()), seen.items
+        time.sleep(SETTLE)
+        assert seen.payloads() == ["control"], seen.items
+    finally:
+        for s in opened:
+            if not s.is_closed():
+                s.close()

@@ -105,7 +105,7 @@ class Link:
         direct_entries = self._direct_entries(bundle) if self.opts.links == DIRECT else None
         self.session = s = open_session(self.opts.zenoh, role_entries)
         # the direct session takes only its own entries: the --connect/--listen/--mode flags are the router's
-        self.zsession = zs = s if direct_entries is None else open_session(ZenohOptions(mode="peer"), direct_entries)
+        self.zsession = zs = s if direct_entries is None else self._open_direct(direct_entries)
         block = zenoh.CongestionControl.BLOCK
         run = self.env.run
         self.z_pub = zs.declare_publisher(keys.z_key(run, self.i), congestion_control=block, express=self.opts.express)
@@ -129,6 +129,14 @@ class Link:
             return bundle.config_entries(agent_role(self.i), direct=True)
         table = read_direct_table(self.opts.direct_table, sorted(self.union))
         return plain_direct_entries(self.i, table, dial(self.union, self.i))
+
+    def _open_direct(self, entries: Sequence[tuple[str, str]]):
+        try:
+            return open_session(ZenohOptions(mode="peer"), entries)
+        except ConnectionError as exc:
+            listen = dict(entries).get("listen/endpoints", "[]")
+            raise ConnectionError(f"agent {self.i}: cannot open its direct session listening on {listen} "
+                                  f"(another process may already run as agent {self.i} there): {exc}") from None
 
     def links(self) -> dict[str, list[str]]:
         """Who each session is linked to now (the certificate's common name, or the zenoh id without TLS)."""

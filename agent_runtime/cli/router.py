@@ -1,4 +1,4 @@
-"""``consensus router``: a Zenoh router for agents on several machines."""
+"""``consensus router``: a Zenoh router for agents on several machines (one per site with ``--site``)."""
 from __future__ import annotations
 
 import sys
@@ -7,6 +7,7 @@ from pathlib import Path
 from agent_runtime.cli.common import warn_insecure
 from agent_runtime.contract.run_options import add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments, options_from_args
+from agent_runtime.core.errors import ConsensusError
 
 
 def cmd_router(args) -> int:
@@ -17,12 +18,20 @@ def cmd_router(args) -> int:
     opts = options_from_args(args)
     role_entries = ()
     if args.secure:
-        from agent_runtime.transport.security import ROUTER, load_bundle
+        from agent_runtime.transport.security import load_bundle
 
-        role_entries = load_bundle(Path(args.secure)).config_entries(ROUTER, listen=list(opts.listen or ()))
+        bundle = load_bundle(Path(args.secure))
+        lay = bundle.layout
+        if args.site is None and not lay.single:
+            raise ConsensusError(f"the bundle {bundle.directory} has one router per site: say which with --site "
+                                 f"({', '.join(s.name for s in lay.sites)})")
+        role = lay.router(lay.site_named(args.site) if args.site else lay.sites[0])
+        role_entries = bundle.config_entries(role, listen=list(opts.listen or ()), connect=list(opts.connect or ()))
     else:
+        if args.site:
+            raise ConsensusError("--site names a router of a secure bundle: it needs --secure DIR")
         warn_insecure(args, "router")
-    session = open_session(opts, role_entries)
+    session = open_session(opts.override(listen=None, connect=None) if args.secure else opts, role_entries)
     print(f"zenoh router ({opts.describe()}) running; Ctrl-C to stop", file=sys.stderr, flush=True)
     try:
         while True:
@@ -37,8 +46,10 @@ def cmd_router(args) -> int:
 def register(command, common) -> None:
     """Add the subcommand: ``command(name, **kw)`` makes its subparser, ``common`` holds the shared flags."""
     p = command("router", help="a Zenoh router (agents on other machines connect to it)",
-                description="A Zenoh router for a run across machines. With --secure DIR it takes the router "
-                            "certificate and the access-control policy from a bundle of `consensus secure init`.")
+                description="A Zenoh router for a run across machines. With --secure DIR it takes its certificate, "
+                            "endpoints and access-control policy from a bundle of `consensus secure init`; with one "
+                            "router per site, --site NAME says which (it links to the other sites' routers).")
     add_run_arguments(p, ["secure"])
+    p.add_argument("--site", metavar="NAME", help="with a bundle of several sites: run this site's router")
     add_zenoh_arguments(p, default_mode="router")
     p.set_defaults(func=cmd_router)
