@@ -126,8 +126,10 @@ def free_port_block(n: int, attempts: int = 200) -> int:
     import random
     import socket
 
-    for _ in range(attempts):
-        base = random.randrange(20000, 60000 - n)
+    from agent_runtime.system.processes import ephemeral_range
+
+    for _ in range(attempts):  # below the ephemeral range: no outgoing connection takes one before it is bound
+        base = random.randrange(10000, ephemeral_range()[0] - n)
         held = []
         try:
             for p in range(base, base + n):

@@ -23,6 +23,7 @@ from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
+from agent_runtime.system.processes import free_listen_ports
 from agent_runtime.transport.zenoh_session import open_session
 from tests.procs import (Procs, agent_cmd, consensus, free_port, free_port_block, monitor_cmd, paper_variant, result,
                          router_cmd)
@@ -92,7 +93,7 @@ class Run:
 
                 self.direct = dict(load_bundle(secure).layout.direct)
             else:  # without a bundle the agents read every direct endpoint from a table
-                self.direct = {i: f"tcp/127.0.0.1:{free_port()}" for i in IDS}
+                self.direct = {i: f"tcp/127.0.0.1:{port}" for i, port in zip(IDS, free_listen_ports(len(IDS)))}
                 table = tmp / f"{run_id}-direct.json"
                 table.write_text(json.dumps({str(i): e for i, e in self.direct.items()}))
                 extra += ["--direct-table", str(table)]

@@ -1,10 +1,17 @@
 """Several hosts, tested: a secure run across Linux network namespaces, and cuts of the link between them.
 
-Three namespaces stand for three machines on one switch::
+Four namespaces stand for four machines on one switch::
 
-    R  10.77.0.1 (br0)   the router and the monitor
+    R  10.77.0.1 (br0)   the router and the monitor (the one-router tests)
     |-- pA <-veth-> A 10.77.0.2 (eth0)   agents 1 and 2
-    `-- pB <-veth-> B 10.77.0.3 (eth0)   agents 3 and 4
+    |-- pB <-veth-> B 10.77.0.3 (eth0)   agents 3 and 4
+    `-- pC <-veth-> C 10.77.0.4 (eth0)   (only the three-site test)
+
+The three-site test makes A, B and C three sites, each with its own router
+(``consensus secure init --site``), its agents clients of it, the monitor on
+site A, eighteen agents on a ring (six per site, so three ring edges cross
+sites).  A cut *between two sites* drops every packet between A and B with
+nftables inside A (both directions), leaving A-C and B-C up.
 
 The bridge br0 in R is the switch; pA and pB are its ports.  Every interface
 is created inside these namespaces (``ip -n NS link add ...``), none in the
@@ -57,9 +64,9 @@ from tests.procs import ROOT, Procs, consensus, paper_variant, result, wait_for_
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(150)]
 
-ADDR = {"R": "10.77.0.1", "A": "10.77.0.2", "B": "10.77.0.3"}
+ADDR = {"R": "10.77.0.1", "A": "10.77.0.2", "B": "10.77.0.3", "C": "10.77.0.4"}
 PREFIX = 24
-PORT = {"A": "pA", "B": "pB"}  # the switch port in R of each side
+PORT = {"A": "pA", "B": "pB", "C": "pC"}  # the switch port in R of each side
 ENDPOINT = f"tls/{ADDR['R']}:7447"
 SIDE = {1: "A", 2: "A", 3: "B", 4: "B"}
 STAGE_TIMEOUT = 5.0  # the runtime's default, passed explicitly so the bound below stays true
@@ -70,6 +77,17 @@ def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     proc = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30, check=False)
     if check and proc.returncode != 0:
         raise RuntimeError(f"`ip {' '.join(args)}` failed (exit {proc.returncode}): {proc.stderr.strip()}")
+    return proc
+
+
+NFT_TABLE = "cnscut"
+
+
+def nft(ns: str, *args: str, stdin: str | None = None, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(["ip", "netns", "exec", ns, "nft", *args], input=stdin, capture_output=True, text=True,
+                          timeout=30, check=False)
+    if check and proc.returncode != 0:
+        raise RuntimeError(f"`nft {' '.join(args)}` in {ns} failed (exit {proc.returncode}): {proc.stderr.strip()}")
     return proc
 
 
@@ -101,7 +119,7 @@ def _stale_namespaces() -> list[str]:
     """Namespaces of an earlier session of these tests whose pytest process no longer exists."""
     stale = []
     for ns in _netns_names():
-        m = re.fullmatch(rf"{NS_PREFIX}(\d+)-[RAB]", ns)
+        m = re.fullmatch(rf"{NS_PREFIX}(\d+)-[RABC]", ns)
         if m and not Path(f"/proc/{m.group(1)}").exists():
             stale.append(ns)
     return stale
@@ -118,6 +136,19 @@ class Fabric:
 
     def restore(self, side: str) -> None:
         ip("-n", self.names["R"], "link", "set", PORT[side], "up")
+
+    def cut_between(self, side: str, other: str) -> None:
+        """Drop every packet between two sites, both ways, with nftables inside ``side`` (the rest stays up)."""
+        rules = (f"table inet {NFT_TABLE} {{\n"
+                 f"  chain i {{ type filter hook input priority 0; ip saddr {ADDR[other]} drop; }}\n"
+                 f"  chain o {{ type filter hook output priority 0; ip daddr {ADDR[other]} drop; }}\n}}\n")
+        nft(self.names[side], "-f", "-", stdin=rules)
+
+    def uncut(self, side: str) -> None:
+        nft(self.names[side], "delete", "table", "inet", NFT_TABLE, check=False)
+
+    def is_cut(self, side: str) -> bool:
+        return nft(self.names[side], "list", "tables", check=False).stdout.find(NFT_TABLE) >= 0
 
     def is_up(self, side: str) -> bool:
         return ",UP" in ip("-n", self.names["R"], "-o", "link", "show", PORT[side]).stdout.split(">")[0]
@@ -150,14 +181,14 @@ def _why_no_netns() -> str | None:
 
 
 def _build(names: dict[str, str]) -> None:
-    r, a, b = names["R"], names["A"], names["B"]
-    for ns in (r, a, b):
+    r = names["R"]
+    for ns in names.values():
         ip("netns", "add", ns)
         ip("-n", ns, "link", "set", "lo", "up")
     ip("-n", r, "link", "add", "br0", "type", "bridge")
     ip("-n", r, "addr", "add", f"{ADDR['R']}/{PREFIX}", "dev", "br0")
     ip("-n", r, "link", "set", "br0", "up")
-    for side, ns in (("A", a), ("B", b)):
+    for side, ns in ((k, v) for k, v in names.items() if k != "R"):
         # both ends are born inside the namespaces: the host's namespace never holds one
         ip("-n", r, "link", "add", PORT[side], "type", "veth", "peer", "name", "eth0", "netns", ns)
         ip("-n", r, "link", "set", PORT[side], "master", "br0")
@@ -191,12 +222,13 @@ def fabric(request) -> Iterator[Fabric]:
     if why:
         pytest.skip(why)
     _remove(_stale_namespaces())
-    names = {k: f"{NS_PREFIX}{os.getpid()}-{k}" for k in ("R", "A", "B")}
+    names = {k: f"{NS_PREFIX}{os.getpid()}-{k}" for k in ("R", "A", "B", "C")}
     request.addfinalizer(lambda: _remove(list(names.values())))  # before building: a half-built fabric goes too
     _build(names)
     fab = Fabric(names)
     _reach(fab, "A", "R")
     _reach(fab, "B", "R")
+    _reach(fab, "C", "A")
     yield fab
 
 
@@ -213,6 +245,7 @@ def procs(fabric, tmp_path) -> Iterator[Procs]:
             fabric.kill_everything()  # children of our processes (design workers) too
             for side in PORT:
                 fabric.restore(side)
+                fabric.uncut(side)
 
 
 def start_run(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_id: str, *agent_extra: str) -> None:
@@ -357,3 +390,96 @@ def test_long_cut_of_namespace_b_stops_everyone_naming_the_cut(fabric, procs, tm
     problems = _blame_problems(results)
     if problems:
         raise WrongCulprit("the faults do not name the side of the cut:\n  " + "\n  ".join(problems))
+
+
+# --------------------------------------------------------------------------- three sites, a router each
+
+SITES = {"A": range(1, 7), "B": range(7, 13), "C": range(13, 19)}  # eighteen agents on a ring, six per site
+PAPER_PLANTS = (  # the paper's four plants, in turn (agent 3 corrected: scenarios/paper.toml)
+    ("[[1.0]]", "[[1.0]]", "[[1.0]]"),
+    ("[[0.0, 1.0], [-1.0, 0.0]]", "[[0.0], [1.0]]", "[[1.0, 0.0]]"),
+    ("[[0.0, 1.0, 0.0], [-1.0, 0.0, 1.0], [2.0, 0.0, 1.0]]", "[[0.0], [1.0], [1.0]]", "[[0.0, 0.0, 1.0]]"),
+    ("[[0.0, 1.0], [0.0, 0.0]]", "[[0.0], [1.0]]", "[[1.0, 0.0]]"),
+)
+
+
+def paper_ring(path: Path, n: int, t_final: float) -> Path:
+    """n agents on a ring, the paper's plants in turn; x0 drawn from the scenario's seed."""
+    rows = ['name = "sites-ring"', "h = 0.01", f"t_final = {t_final!r}", "seed = 3", 'controller = "state"',
+            "telemetry_every = 50", "", "[defaults.k]", 'method = "lqr"', "q = 1.0", "r = 1.0",
+            "", "[defaults.l]", 'method = "lqr"', "q = 10.0", "r = 1.0"]
+    for i in range(1, n + 1):
+        a, b, c = PAPER_PLANTS[(i - 1) % len(PAPER_PLANTS)]
+        rows += ["", "[[agents]]", f"id = {i}", f"A = {a}", f"B = {b}", f"C = {c}"]
+    rows += ["", "[topology]", 'schedule = "fixed"', "", "[topology.graphs.G]", 'preset = "ring"']
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def start_sites(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_id: str, *agent_extra: str) -> Path:
+    """A bundle with one router per site (A, B, C), each router in its namespace, the agents on their sites."""
+    bundle = folder / "bundle"
+    sites = [f"--site=site{k}={ADDR[k]}:{ids[0]}-{ids[-1]}" for k, ids in SITES.items()]
+    made = subprocess.run(consensus("secure", "init", str(scenario), str(bundle), "--run-id", run_id, *sites),
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert made.returncode == 0, made.stderr
+    for k in SITES:
+        procs.start(f"router-{k}", fabric.cli(k, "router", "--secure", bundle, "--site", f"site{k}"))
+    for k in SITES:
+        wait_site_listening(fabric, procs, k)
+    procs.start("monitor", fabric.cli("A", "monitor", scenario, "--run-id", run_id, "--secure", bundle,
+                                      "--out", "run.rrd", "--summary", "monitor.json", "--barrier-timeout", "120"))
+    cache = folder / "designs"
+    cache.mkdir()
+    for k, ids in SITES.items():
+        for i in ids:
+            procs.start(f"agent-{i}", fabric.cli(k, "agent", scenario, "--id", str(i), "--run-id", run_id,
+                                                 "--secure", bundle, "--result", f"agent-{i}.json",
+                                                 "--design-cache", cache, "--barrier-timeout", "120", *agent_extra))
+    return bundle
+
+
+def wait_site_listening(fabric: Fabric, procs: Procs, site: str, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ss = subprocess.run(["ip", "netns", "exec", fabric.names[site], "ss", "-Hltn", "sport = :7447"],
+                            capture_output=True, text=True, timeout=10, check=False)
+        if ss.stdout.strip():
+            return
+        assert procs.procs[f"router-{site}"].poll() is None, f"router {site} exited:\n{procs.log(f'router-{site}')}"
+        time.sleep(0.1)
+    raise AssertionError(f"the router of site {site} never listened:\n{procs.log(f'router-{site}')}")
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("links", ["routed", "direct"])
+def test_three_sites_of_six_agents_run_bit_identical_through_a_cut_between_two_sites(fabric, procs, tmp_path, links):
+    if shutil.which("nft") is None:
+        pytest.skip("nftables (nft) is not installed: the cut between two sites drops packets with it")
+    n = sum(len(ids) for ids in SITES.values())
+    scen = paper_ring(tmp_path / "ring.toml", n, t_final=12.0)
+    # 12 s of simulated time at 2x the wall clock: at least 6 s of run, room for the cut
+    start_sites(fabric, procs, tmp_path, scen, "sites", "--links", links, "--stage-timeout", "10",
+                "--realtime-factor", "2")
+    for i in range(1, n + 1):
+        wait_for_log(procs, f"agent-{i}", "every agent is ready", timeout=180)
+    time.sleep(1.0)
+    fabric.cut_between("A", "B")
+    try:
+        assert fabric.is_cut("A")
+        time.sleep(2.0)
+    finally:
+        fabric.uncut("A")
+    still = [i for i in range(1, n + 1) if procs.procs[f"agent-{i}"].poll() is None]
+    assert len(still) == n, f"the cut did not fall inside the run: only agents {still} were still running"
+    for i in range(1, n + 1):
+        assert procs.wait(f"agent-{i}", 180) == 0, procs.log(f"agent-{i}")
+    assert procs.wait("monitor", 90) == 0, procs.log("monitor")
+    assert_bit_identical(procs, tmp_path, scen)
+    for k, ids in SITES.items():  # every agent was a client of its own site's router only
+        for i in ids:
+            links_of = result(tmp_path, i)["links"]
+            assert links_of["router"] == [f"router-site{k}"], (i, links_of)
+            if links == "direct":  # and linked directly to its two ring neighbours, across sites too
+                ring = sorted({(i - 2) % n + 1, i % n + 1})
+                assert links_of["direct"] == [f"agent-{j}" for j in ring], (i, links_of)

@@ -805,7 +805,9 @@ def test_a_client_tells_an_impostor_router_nothing(bundle):
 def test_direct_sessions_link_only_neighbours_and_take_z_only_from_its_owner(tmp_path):
     """Agents 1-4 (the path G1) on direct sessions: each links to its neighbours only and gets their values;
     agent 3's and agent 4's real certificates, without their own policies, cannot make agent 2 take a forged z/1."""
-    eps = {i: f"tls/127.0.0.1:{free_port()}" for i in IN}
+    from agent_runtime.system.processes import free_listen_ports
+
+    eps = {i: f"tls/127.0.0.1:{port}" for i, port in zip(IN, free_listen_ports(len(IN)))}
     b = create_bundle(tmp_path / "b", RUN, IN, direct=eps)
 
     opened = []
@@ -873,3 +875,71 @@ def test_direct_sessions_link_only_neighbours_and_take_z_only_from_its_owner(tmp
         for s in opened:
             if not s.is_closed():
                 s.close()
+
+
+# --------------------------------------------------------------------------- live: a router per site
+
+
+@pytest.mark.timeout(120)
+def test_routers_of_three_sites_carry_the_runs_traffic_and_still_deny(tmp_path):
+    """Sites west (agents 1, 2, the monitor), mid (3), east (4) on loopback, a router each, linked to each other:
+    stage values, telemetry and tokens cross sites; a forger on one site is still denied; an agent that
+    connects to another site's router is let in (same CA) but may say nothing there."""
+    from agent_runtime.transport.layout import Site
+
+    sites = [Site("west", ("127.0.0.1",), (1, 2), free_port()), Site("mid", ("127.0.0.1",), (3,), free_port()),
+             Site("east", ("127.0.0.1",), (4,), free_port())]
+    b = create_bundle(tmp_path / "b", RUN, IN, sites=sites)
+    opened = []
+
+    def node(role: str, own: bool = True, **kw):
+        entries = b.config_entries(role, **kw)
+        opened.append(zenoh.open(config(entries if own else without_own_policy(entries))))
+        return opened[-1]
+
+    try:
+        routers = {s.name: node(f"router-{s.name}") for s in sites}
+        assert wait_for(lambda: all(len(r.info.routers_zid()) == 2 for r in routers.values())), \
+            {n: len(r.info.routers_zid()) for n, r in routers.items()}
+        a = {i: node(agent_role(i)) for i in IN}
+        mon = node(MONITOR)
+        z_in = {i: Inbox() for i in IN}
+        for i, ins in IN.items():
+            for j in ins:
+                a[i].declare_subscriber(f"{P}/z/{j}", z_in[i])
+        tel, toks = Inbox(), Inbox()
+        mon.declare_subscriber(f"{P}/telemetry/*", tel)
+        mon.liveliness().declare_subscriber(f"{P}/**", toks, history=True)
+        tokens = [a[i].liveliness().declare_token(f"{P}/alive/{i}/d") for i in IN]
+        pubs = {i: a[i].declare_publisher(f"{P}/z/{i}") for i in IN}
+        for i, p in pubs.items():  # each writer learns of its readers across the sites before it sends
+            assert wait_for(lambda p=p: p.matching_status.matching), i
+        for i in IN:
+            pubs[i].put(f"z{i}")
+            a[i].put(f"{P}/telemetry/{i}", f"t{i}")
+        for i, ins in IN.items():
+            assert wait_for(lambda i=i, ins=ins: sorted(z_in[i].payloads()) == sorted(f"z{j}" for j in ins)), \
+                (i, z_in[i].items)
+        assert wait_for(lambda: tel.keyset() == {f"{P}/telemetry/{i}" for i in IN}), tel.items
+        assert wait_for(lambda: toks.keyset("PUT") == {f"{P}/alive/{i}/d" for i in IN}), toks.items
+        east_sees = {str(r.ok.key_expr) for r in a[4].liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
+        assert east_sees == {f"{P}/alive/{i}/d" for i in IN}
+        # a forger on site mid with agent 3's certificate, its own policy dropped: z/1 reaches nobody
+        forger = node("agent-3", own=False)
+        forger.put(f"{P}/z/1", "forged")
+        # agent 4's certificate at the west router (not its site): admitted by TLS, refused by west's policy
+        stray = node("agent-4", own=False, connect=b.layout.endpoints(sites[0]))
+        stray.put(f"{P}/z/4", "stray")
+        stray.liveliness().declare_token(f"{P}/alive/4/stray")
+        time.sleep(NOTHING)
+        pubs[1].put("control")
+        assert wait_for(lambda: "control" in z_in[2].payloads())
+        time.sleep(SETTLE)
+        assert "forged" not in z_in[2].payloads() + z_in[4].payloads()
+        assert "stray" not in z_in[3].payloads() + z_in[1].payloads()
+        assert f"{P}/alive/4/stray" not in toks.keyset()
+        for t in tokens:
+            t.undeclare()
+    finally:
+        for s in reversed(opened):
+            s.close()

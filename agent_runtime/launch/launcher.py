@@ -39,7 +39,7 @@ from agent_runtime.core import invariant
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.membership import Plan, component_targets, final_components, plan_from_records
 from agent_runtime.core.scenario import ScenarioSpec
-from agent_runtime.system.processes import die_with_parent, free_port
+from agent_runtime.system.processes import die_with_parent, free_listen_ports, free_port
 from agent_runtime.transport.zenoh_session import open_session
 
 log = logging.getLogger("consensus.run")
@@ -190,7 +190,8 @@ def _secure_bundle(opts: LaunchOptions, spec: ScenarioSpec, router_endpoint: str
 
 def _direct_endpoints(spec: ScenarioSpec, scheme: str, out_dir: Path, insecure: bool) -> dict[int, str]:
     """A free loopback port per agent for its direct session; without TLS also the table file the agents read."""
-    table = {i: f"{scheme}/127.0.0.1:{free_port()}" for i in spec.ids}
+    ports = free_listen_ports(len(spec.ids))  # below the ephemeral range: no neighbour's dial takes one first
+    table = {i: f"{scheme}/127.0.0.1:{port}" for i, port in zip(spec.ids, ports)}
     if insecure:
         (out_dir / DIRECT_TABLE).write_text(json.dumps({str(i): e for i, e in table.items()}, indent=1) + "\n")
     return table
