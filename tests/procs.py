@@ -143,3 +143,24 @@ def free_port_block(n: int, attempts: int = 200) -> int:
             for s in held:
                 s.close()
     raise RuntimeError(f"no block of {n} free ports found")
+
+
+def direct_table(folder: Path, ids, name: str = "direct.json") -> tuple[list[str], dict[int, str]]:
+    """Without a bundle: every agent's direct endpoint in a table file, and the agent flags that use it."""
+    from agent_runtime.system.processes import free_listen_ports
+
+    table = {i: f"tcp/127.0.0.1:{port}" for i, port in zip(ids, free_listen_ports(len(ids)))}
+    path = folder / name
+    path.write_text(json.dumps({str(i): e for i, e in table.items()}))
+    return ["--links", "direct", "--direct-table", str(path)], table
+
+
+def injector(router_endpoint: str, direct: dict[int, str] | None = None):
+    """A raw session on a run without TLS: a client of the router, or a peer that dials every direct listener."""
+    from agent_runtime.contract.zenoh_options import ZenohOptions
+    from agent_runtime.transport.zenoh_session import open_session
+
+    if not direct:
+        return open_session(ZenohOptions(mode="client", connect=(router_endpoint,), listen=()))
+    return open_session(ZenohOptions(mode="peer", connect=tuple(direct.values()), listen=()),
+                        [("scouting/gossip/enabled", "false")])

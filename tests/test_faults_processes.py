@@ -14,12 +14,11 @@ import pytest
 
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.protocol import Reject
-from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from agent_runtime.transport.zenoh_session import open_session
-from tests.procs import agent_cmd, consensus, monitor_cmd, paper_variant, pids_with, result, wait_for_log
+from tests.procs import (agent_cmd, consensus, direct_table, injector, monitor_cmd, paper_variant, pids_with, result,
+                         wait_for_log)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(180)]
 
@@ -32,15 +31,21 @@ def wait_until_started(launcher: subprocess.Popen, agent_log: Path, timeout: flo
         time.sleep(0.1)
 
 
-def start_agents(procs, endpoint, scen, run_id, *extra, ids=(1, 2, 3, 4)):
+def start_agents(procs, endpoint, scen, run_id, *extra, ids=(1, 2, 3, 4), links: list[str] = ()):
     for i in ids:
-        procs.start(f"agent-{i}", agent_cmd(scen, i, run_id, endpoint, *extra))
+        procs.start(f"agent-{i}", agent_cmd(scen, i, run_id, endpoint, *extra, *links))
 
 
-def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net):
+@pytest.fixture(params=["routed", "direct"])
+def links(request, tmp_path) -> tuple[list[str], dict[int, str]]:
+    """The agents' flags and direct endpoints: stage values through the router, or on direct links."""
+    return ([], {}) if request.param == "routed" else direct_table(tmp_path, (1, 2, 3, 4))
+
+
+def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net, links):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
-    start_agents(procs, endpoint, scen, "die", "--no-monitor", "--realtime-factor", "2")
+    start_agents(procs, endpoint, scen, "die", "--no-monitor", "--realtime-factor", "2", links=links[0])
     for i in (1, 2, 3, 4):
         wait_for_log(procs, f"agent-{i}", "every agent is ready")
     time.sleep(1.0)
@@ -62,10 +67,11 @@ def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net):
     assert "agent 2 stopped" in r1["error"] and "because of agent 3" in r1["error"], r1["error"]
 
 
-def test_silent_neighbour_times_out_with_step_and_time(tmp_path, net):
+def test_silent_neighbour_times_out_with_step_and_time(tmp_path, net, links):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
-    start_agents(procs, endpoint, scen, "silent", "--no-monitor", "--realtime-factor", "2", "--stage-timeout", "1.0")
+    start_agents(procs, endpoint, scen, "silent", "--no-monitor", "--realtime-factor", "2", "--stage-timeout", "1.0",
+                 links=links[0])
     for i in (1, 2, 3, 4):
         wait_for_log(procs, f"agent-{i}", "every agent is ready")
     time.sleep(1.0)
@@ -125,17 +131,22 @@ def _stage(run, dig, sender, k, s, z, v=protocol.SCHEMA_VERSION, inc=1, seq=10**
                                       sender, inc, seq, k, s, len(z)) + struct.pack(f"<{len(z)}d", *z)
 
 
-def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net):
+def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net, links):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "mid.toml", t_final="20.0")
     spec = load_scenario(scen)
     run, dig = "inject", spec.digest
-    start_agents(procs, endpoint, scen, run, "--no-monitor", "--realtime-factor", "4")
+    start_agents(procs, endpoint, scen, run, "--no-monitor", "--realtime-factor", "4", links=links[0])
     for i in (1, 2, 3, 4):
         wait_for_log(procs, f"agent-{i}", "every agent is ready")
-    session = open_session(ZenohOptions(mode="client", connect=(endpoint,), listen=()))
+    session = injector(endpoint, links[1])  # on direct links: a peer that dials every agent's listener
     try:
         key2 = keys.z_key(run, 2)  # agents 1 and 3 hear agent 2
+        pub = session.declare_publisher(key2)
+        deadline = time.monotonic() + 30
+        while not pub.matching_status.matching:  # zenoh sends nothing before it knows of a subscriber
+            assert time.monotonic() < deadline, "no subscriber of z/2 became known to the injector"
+            time.sleep(0.05)
         bad = [
             b"\xff\x00 not msgpack",                                  # malformed
             _stage(run, dig, 2, 10**6, 0, [0.5], v=99),               # other schema version
@@ -148,7 +159,7 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net):
         ]
         time.sleep(0.5)
         for payload in bad:
-            session.put(key2, payload)
+            pub.put(payload)
             time.sleep(0.05)
     finally:
         session.close()
@@ -168,13 +179,13 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net):
         assert result(tmp_path, i)["rejected"] == {}
 
 
-def test_agent_with_another_scenario_is_ignored_and_named_at_the_barrier(tmp_path, net):
+def test_agent_with_another_scenario_is_ignored_and_named_at_the_barrier(tmp_path, net, links):
     """Without authentication a token can be forged: a foreign digest never counts, and is named."""
     procs, endpoint = net
     a = paper_variant(tmp_path / "a.toml", t_final="5.0")
     b = paper_variant(tmp_path / "b.toml", t_final="6.0")
-    start_agents(procs, endpoint, a, "mixed", "--no-monitor", "--barrier-timeout", "8", ids=(1, 2, 3))
-    start_agents(procs, endpoint, b, "mixed", "--no-monitor", "--barrier-timeout", "8", ids=(4,))
+    start_agents(procs, endpoint, a, "mixed", "--no-monitor", "--barrier-timeout", "8", ids=(1, 2, 3), links=links[0])
+    start_agents(procs, endpoint, b, "mixed", "--no-monitor", "--barrier-timeout", "8", ids=(4,), links=links[0])
     for i in (1, 2, 3, 4):
         assert procs.wait(f"agent-{i}", 60) == 3, procs.log(f"agent-{i}")
     digest_a, digest_b = load_scenario(a).digest, load_scenario(b).digest

@@ -6,7 +6,8 @@ from pathlib import Path
 
 from agent_runtime.cli.common import (check_out, linger_text, load, run_id_arg, run_id_of, run_options, scenario_args,
                                       serving_text)
-from agent_runtime.contract.run_options import AGENT_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
+from agent_runtime.contract.run_options import (AGENT_MODES, AGENT_OPTIONS, DEFAULT_AGENT_MODE, SCENARIO_OPTIONS,
+                                                add_run_arguments)
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
 from agent_runtime.core.errors import ConsensusError
 from viewer.sinks import add_viewer_arguments
@@ -80,12 +81,12 @@ def register(command, common) -> None:
     p.add_argument("--no-check", action="store_true", help="skip the comparison with the in-process reference")
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP without certificates or access control (prints a warning)")
-    p.add_argument("--agent-mode", choices=("peer", "client"), default="client",
-                   help="how the agents exchange their stage values: as clients of the router (default: every "
-                        "message goes through it) or as peers, each linked directly to its neighbours only "
-                        "(with TLS each link is mutually authenticated and each agent's own default-deny policy "
-                        "takes z/j only from agent j's certificate); tokens and telemetry go through the router "
-                        "either way")
+    p.add_argument("--agent-mode", choices=AGENT_MODES, default=DEFAULT_AGENT_MODE,
+                   help="how the agents exchange their stage values: as peers, each linked directly to its "
+                        "neighbours only (with TLS each link is mutually authenticated and each agent's own "
+                        "default-deny policy takes z/j only from agent j's certificate), or as clients of the "
+                        "router (every message goes through it); tokens, telemetry and events go through the "
+                        "router either way (default %(default)s)")
     add_run_arguments(p, [n for n in AGENT_OPTIONS if n not in SCENARIO_OPTIONS
                           and n not in ("secure", "links", "direct_table")])
     add_viewer_arguments(p)

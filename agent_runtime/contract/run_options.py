@@ -19,6 +19,11 @@ from agent_runtime.contract.zenoh_options import ZenohOptions
 CONTROLLER_CHOICES = ("state", "output", "static")
 ROUTED, DIRECT = "routed", "direct"  # how stage values travel: through the router, or on links between neighbours
 LINKS_CHOICES = (ROUTED, DIRECT)
+#: ``consensus run --agent-mode``: peers link directly to their neighbours (DIRECT), clients go through the router
+#: (ROUTED).  Peers are the default: faster (docs/security-policy-notes.md) and every attack-table row holds
+#: (docs/security.md).  ``consensus agent`` keeps ``--links routed``: by hand, a direct link needs endpoints.
+AGENT_MODES = ("peer", "client")
+DEFAULT_AGENT_MODE = "peer"
 
 
 @dataclass(frozen=True)

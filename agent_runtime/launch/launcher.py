@@ -34,7 +34,7 @@ import numpy as np
 
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.protocol import AgentResult, AgentStatus, MonitorSummary
-from agent_runtime.contract.run_options import DIRECT, ROUTED, RunOptions, agent_argv, monitor_argv
+from agent_runtime.contract.run_options import DEFAULT_AGENT_MODE, DIRECT, ROUTED, RunOptions, agent_argv, monitor_argv
 from agent_runtime.core import invariant
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.membership import Plan, component_targets, final_components, plan_from_records
@@ -61,7 +61,7 @@ class LaunchOptions:
     rrd: str | None = None
     viewer_args: tuple[str, ...] = ()
     own_router: bool = True  # False: the agents join the router named by run.zenoh (--connect)
-    agent_mode: str = "client"
+    agent_mode: str = DEFAULT_AGENT_MODE
     insecure: bool = False
     check_reference: bool = True
     progress: bool = True
