@@ -214,7 +214,9 @@ def make_layout(agents: Sequence[int], *, sites: Sequence[Site] = (), hosts: Seq
     if direct is None and direct_port is not None:
         host = {i: s.hosts[0] for s in sites for i in s.agents}
         direct = {i: f"tls/{endpoint_host(host[i])}:{direct_port + k}" for k, i in enumerate(agents)}
-    eps = {s.name: (s.endpoint(),) for s in sites} | ({sites[0].name: tuple(router_endpoints)} if router_endpoints else {})
+    eps = {s.name: (s.endpoint(),) for s in sites}
+    if router_endpoints:
+        eps[sites[0].name] = tuple(router_endpoints)
     return Layout(tuple(sites), monitor_site, dict(direct or {}), eps)
 
 

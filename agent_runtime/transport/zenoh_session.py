@@ -13,12 +13,14 @@ The configuration of a session is built in layers, like zenoh's own examples:
    override anything.
 
 The default topology is a router (started by ``consensus run`` or
-``consensus router``) with every agent and the monitor as its clients: the
-router routes every message and liveliness token, so nothing depends on
-discovery.  Peers (``--mode peer``) learn each other's locators through the
-router's gossip and link directly (one hop less), but since zenoh 1.9 a peer
-does not forward data for other peers and under load a peer was seen to miss
-another's token for seconds.
+``consensus router``, or one per site) with every agent and the monitor as
+its clients: the router routes every liveliness token, telemetry batch and
+event, so nothing depends on discovery.  The stage values go through it too,
+or (``--links direct``) on a second, peer session of each agent linked to its
+neighbours only (``agent.link``, ``transport.layout``): a router does not
+broker between peers (zenoh 1.9+), and gossip peers link to every peer they
+learn of, 2(N-1) links each (docs/security-policy-notes.md).  A peer
+session for the direct links is opened here too, from its own entries only.
 """
 from __future__ import annotations
 
