@@ -481,5 +481,5 @@ def test_three_sites_of_six_agents_run_bit_identical_through_a_cut_between_two_s
             links_of = result(tmp_path, i)["links"]
             assert links_of["router"] == [f"router-site{k}"], (i, links_of)
             if links == "direct":  # and linked directly to its two ring neighbours, across sites too
-                ring = sorted({(i - 2) % n + 1, i % n + 1})
-                assert links_of["direct"] == [f"agent-{j}" for j in ring], (i, links_of)
+                ring = {(i - 2) % n + 1, i % n + 1}
+                assert links_of["direct"] == sorted(f"agent-{j}" for j in ring), (i, links_of)
