@@ -9,12 +9,14 @@ Cases (every trial of every case is a fresh set of processes on 127.0.0.1):
 
   reference          agent_runtime.core.network.simulate on the paper and on ring-16 (designs not
                      timed), and agent_runtime.core.fast_reference.simulate_fast when that module exists
-  paper              consensus run scenarios/paper.toml: the defaults (mutual TLS + access control,
-                     clients of the launcher's router, telemetry on: monitor + .rrd)
+  paper              consensus run scenarios/paper.toml: the defaults (mutual TLS + every node's
+                     access control, agents linked directly to their neighbours (--agent-mode peer,
+                     the default since issue 19), telemetry on: monitor + .rrd)
   paper-tel-off      ... --no-telemetry
   paper-insecure     ... --insecure (plain TCP)
-  paper-peer         ... --insecure --agent-mode peer (peers find each other by gossip; secure mode
-                     refuses peers)
+  paper-peer         ... --insecure --agent-mode peer (direct links without TLS; NOTE: with peers the
+                     default, 'paper' itself is peers now: a '--agent-mode client' case is needed for
+                     the peer/client comparison)
   paper-express      ... --express
   paper-shm-on/off   ... --zenoh-cfg transport/shared_memory/enabled=true|false (true is zenoh's default)
   ring-N             consensus run ring-N --no-telemetry (secure default), N in --ns (4, 16, 64)

@@ -182,7 +182,7 @@ class SecureBundle:
                 raise SecurityError(f"role {role!r} has no direct session: only agents link directly")
             tls |= {"listen_certificate": str(self.cert(role)), "listen_private_key": str(self.key(role))}
             dials = [self.direct_endpoint(j) for j in dial(self.in_neighbours, i)]
-            entries += [("mode", "peer"), ("scouting/gossip/enabled", False),
+            entries += [("mode", "peer"), ("scouting/gossip/enabled", False), ("scouting/delay", 0),
                         ("listen/endpoints", list(tuple(listen) or (self.direct_endpoint(i),))),
                         ("connect/endpoints", list(tuple(connect) or dials)), ("connect/retry", DIRECT_RETRY),
                         ("transport/unicast/max_links", 1),
