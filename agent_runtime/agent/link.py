@@ -70,12 +70,12 @@ class Link:
 
     def __init__(self, opts: RunOptions, env: protocol.Envelope, origin: protocol.Origin, agent_id: int,
                  in_neighbours: Sequence[int], ring_depth: int, inbox: Inbox,
-                 union: Mapping[int, Sequence[int]] | None = None) -> None:
+                 union: Mapping[int, Sequence[int]]) -> None:
         self.opts = opts
         self.env = env
         self.i = agent_id
         self.in_neighbours = tuple(in_neighbours)
-        self.union = union or {agent_id: self.in_neighbours}  # every agent's in-neighbours: whom to dial
+        self.union = union  # every agent's in-neighbours in the union graph: whom the direct session dials
         self.ring_depth = ring_depth
         self.inbox = inbox
         self.session = None

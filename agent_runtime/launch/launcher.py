@@ -260,6 +260,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> int:
         (opts.out_dir / AGENTS_FILE).write_text(json.dumps({str(a.id): procs[f"agent {a.id}"].pid
                                                             for a in spec.agents}))
         security = "plain TCP (--insecure: no authentication)" if bundle is None else "mutual TLS + access control"
+        security += ", agents linked directly to their neighbours" if peers else ", stage values through the router"
         print(f"run {run.run_id}: {len(spec.agents)} agent processes + "
               f"{'monitor' if 'monitor' in procs else 'no monitor'}, {spec.n_steps} RK4 steps of h = {spec.h:g} "
               f"(t_final = {spec.t_final:g}), {security}; logs in {opts.out_dir}", file=sys.stderr, flush=True)
