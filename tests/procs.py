@@ -435,3 +435,48 @@ def pids_with(*words: str) -> list[int]:
         if all(any(w == a for a in args) for w in words):
             found.append(int(entry.name))
     return found
+
+
+def free_port_block(n: int, attempts: int = 200) -> int:
+    """The first of n consecutive TCP ports on 127.0.0.1 that were all free a moment ago."""
+    import random
+    import socket
+
+    from agent_runtime.system.processes import ephemeral_range
+
+    for _ in range(attempts):  # below the ephemeral range: no outgoing connection takes one before it is bound
+        base = random.randrange(10000, ephemeral_range()[0] - n)
+        held = []
+        try:
+            for p in range(base, base + n):
+                s = socket.socket()
+                held.append(s)
+                s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in held:
+                s.close()
+    raise RuntimeError(f"no block of {n} free ports found")
+
+
+def direct_table(folder: Path, ids, name: str = "direct.json") -> tuple[list[str], dict[int, str]]:
+    """Without a bundle: every agent's direct endpoint in a table file, and the agent flags that use it."""
+    from agent_runtime.system.processes import free_listen_ports
+
+    table = {i: f"tcp/127.0.0.1:{port}" for i, port in zip(ids, free_listen_ports(len(ids)))}
+    path = folder / name
+    path.write_text(json.dumps({str(i): e for i, e in table.items()}))
+    return ["--links", "direct", "--direct-table", str(path)], table
+
+
+def injector(router_endpoint: str, direct: dict[int, str] | None = None):
+    """A raw session on a run without TLS: a client of the router, or a peer that dials every direct listener."""
+    from agent_runtime.contract.zenoh_options import ZenohOptions
+    from agent_runtime.transport.zenoh_session import open_session
+
+    if not direct:
+        return open_session(ZenohOptions(mode="client", connect=(router_endpoint,), listen=()))
+    return open_session(ZenohOptions(mode="peer", connect=tuple(direct.values()), listen=()),
+                        [("scouting/gossip/enabled", "false")])

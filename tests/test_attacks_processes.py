@@ -7,6 +7,7 @@ cannot even say it.  docs/security.md has the table of attacks and outcomes.
 """
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import time
@@ -24,20 +25,62 @@ from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
 from agent_runtime.transport.zenoh_session import open_session
-from tests.procs import (Procs, Watch, agent_cmd, client, consensus, free_port, monitor_cmd, paper_variant, poll_until,
-                         result, wait_matching, wait_present, wait_routed, wait_running)
+from tests.procs import (Procs, Watch, agent_cmd, client, consensus, direct_table, free_port, free_port_block,
+                         monitor_cmd, paper_variant, poll_until, result, wait_matching, wait_present, wait_routed,
+                         wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 
 IDS = (1, 2, 3, 4)
+MODES = ("routed", "direct")  # stage values through the router (clients), or on direct links (peers)
+
+
+class Attacker:
+    """The attacker's raw sessions: a client of the router and, against direct links, a peer that dials
+    every agent's direct listener; stage keys (z/...) go on the direct one, everything else via the router."""
+
+    def __init__(self, router, direct=None) -> None:
+        self.router, self.direct = router, direct
+
+    def _for(self, key: str):
+        return self.direct if self.direct is not None and "/z/" in key else self.router
+
+    def put(self, key: str, payload, **kw) -> None:
+        self._for(key).put(key, payload, **kw)
+
+    def declare_publisher(self, key: str, **kw):
+        return self._for(key).declare_publisher(key, **kw)
+
+    def declare_subscriber(self, key: str, handler, **kw):
+        return self._for(key).declare_subscriber(key, handler, **kw)
+
+    def heard(self, key: str, **kw):
+        """A publisher on ``key`` once some subscriber is known to match it (else zenoh would not send at all)."""
+        pub = self.declare_publisher(key, **kw)
+        wait_matching(pub, key)
+        return pub
+
+    def wait_sent(self, observer) -> None:
+        """Through the router: until it has routed every put so far (a marker to ``observer``).  A direct link has
+        no such witness; its session stays open until the agents end, so what it sent still arrives."""
+        if self.direct is None:
+            wait_routed(self.router, observer)
+
+    def liveliness(self):
+        return self.router.liveliness()
+
+    def close(self) -> None:
+        for s in (self.direct, self.router):
+            if s is not None:
+                s.close()
 
 
 class Run:
-    """A run started by hand: a router, agents (and maybe the monitor), an attacker's raw session."""
+    """A run started by hand: a router, agents (and maybe the monitor), an attacker's raw sessions."""
 
     def __init__(self, tmp: Path, run_id: str, *, t_final: str = "10.0", realtime: float = 2.0, monitor: bool = False,
-                 secure: Path | None = None) -> None:
-        self.tmp, self.run_id, self.secure = tmp, run_id, secure
+                 secure: Path | None = None, links: str = "routed") -> None:
+        self.tmp, self.run_id, self.secure, self.links = tmp, run_id, secure, links
         self.scen = paper_variant(tmp / f"{run_id}.toml", t_final=t_final)
         self.spec = load_scenario(self.scen)
         scheme = "tls" if secure else "tcp"
@@ -45,12 +88,24 @@ class Run:
         self.procs = Procs(tmp)
         self.monitor = monitor
         self.realtime = realtime
-        self.options = {"secure": str(secure)} if secure else {}
+        self.options = {"secure": str(secure)} if secure else {}  # the monitor's and the agents'
+        self.agent_options: dict = {}  # the agents' only
+        self.direct: dict[int, str] = {}
+        if links == "direct":
+            if secure:
+                from agent_runtime.transport.security import load_bundle
+
+                self.direct = dict(load_bundle(secure).layout.direct)
+                self.agent_options = {"links": "direct"}
+            else:  # without a bundle the agents read every direct endpoint from a table
+                flags, self.direct = direct_table(tmp, IDS, f"{run_id}-direct.json")
+                self.agent_options = {"links": "direct", "direct_table": flags[-1]}
         self.procs.start_router(self.endpoint, *(["--secure", str(secure)] if secure else []))
 
     def agent(self, i: int, name: str | None = None, result: str | None = None) -> None:
         self.procs.start(name or f"agent-{i}", agent_cmd(self.scen, i, self.run_id, self.endpoint, result=result,
-                                                         realtime=self.realtime, monitor=self.monitor, **self.options))
+                                                         realtime=self.realtime, monitor=self.monitor, **self.options,
+                                                         **self.agent_options))
 
     def start_monitor(self) -> None:
         self.procs.start("monitor", monitor_cmd(self.scen, self.run_id, self.endpoint, "run.rrd", barrier_timeout=30.0,
@@ -83,13 +138,28 @@ class Run:
         self.wait_running()
         watch.wait_under_way(alive=self.alive())
 
-    def attacker(self, cert_role: str | None = None):
-        role_entries = ()
+    def attacker(self, cert_role: str | None = None) -> Attacker:
+        """Raw sessions on the run; with ``cert_role`` they hold that role's real certificate (and drop its
+        own policy: an attacker controls its own configuration)."""
+        role_entries: tuple = ()
+        direct_entries: tuple = ()
         if cert_role is not None:
             from agent_runtime.transport.security import load_bundle
 
-            role_entries = load_bundle(self.secure).config_entries(cert_role, connect=[self.endpoint])
-        return client(self.endpoint, role_entries)  # the router listens already
+            bundle = load_bundle(self.secure)
+            role_entries = bundle.config_entries(cert_role, connect=[self.endpoint])
+            if self.direct:
+                direct_entries = bundle.config_entries(cert_role, direct=True, connect=list(self.direct.values()),
+                                                       listen=[f"tls/127.0.0.1:{free_port()}"])
+        elif self.direct:
+            direct_entries = (("connect/endpoints", json.dumps(list(self.direct.values()))),
+                              ("scouting/gossip/enabled", "false"), ("scouting/multicast/enabled", "false"))
+        router = client(self.endpoint, [(k, v) for k, v in role_entries if k != "access_control"])  # it listens
+        direct = None
+        if self.direct:
+            direct = open_session(ZenohOptions(mode="peer", listen=()),
+                                  [(k, v) for k, v in direct_entries if k != "access_control"])
+        return Attacker(router, direct)
 
     def writer(self, sender: int) -> protocol.Writer:
         return protocol.Writer(protocol.Envelope(self.run_id, self.spec.digest), protocol.Origin.new(sender))
@@ -111,12 +181,18 @@ class Run:
             np.testing.assert_array_equal(np.array(r["final_state"]), ref[i])
 
 
+@pytest.fixture(params=MODES)
+def links(request) -> str:
+    """Every attack twice: agents as clients of the router, and agents linked directly to their neighbours."""
+    return request.param
+
+
 @pytest.fixture
-def tmp_run(tmp_path):
+def tmp_run(tmp_path, links):
     runs = []
 
     def make(*args, **kw) -> Run:
-        runs.append(Run(tmp_path, *args, **kw))
+        runs.append(Run(tmp_path, *args, links=links, **kw))
         return runs[-1]
     yield make
     for r in runs:
@@ -134,21 +210,22 @@ def test_forged_stage_values_at_the_barrier_are_a_conflict_naming_the_sender(tmp
     try:
         run.wait_present(session, (2, 3, 4))
         forger = run.writer(1)  # right key, sender, run and digest (readable on the wire without TLS)
-        pub = session.declare_publisher(keys.z_key(run.run_id, 1))
-        wait_matching(pub, "agent 1's key")  # agents 2 and 4 listen: the session sends rather than drops
+        pub = session.heard(keys.z_key(run.run_id, 1))  # agents 2 and 4 listen: the session sends rather than drops
         for k in range(15):
             for s in range(4):
                 pub.put(forger.stage(k, s, [0.5]))
-        wait_routed(session, observer)  # on their way to agents 2 and 4 before agent 1 exists
+        session.wait_sent(observer)  # routed: on their way to agents 2 and 4 before agent 1 exists
         run.agent(1)
         codes = run.wait_agents()
     finally:
         session.close()
         observer.close()
-    assert codes[2] == 3, run.procs.log("agent-2")
-    r2 = result(run.tmp, 2)
-    assert (r2["fault"], r2["culprit"]) == ("conflict", 1), r2
-    assert "two processes claim id 1, or an injector" in r2["error"] and r2["conflicts"], r2
+    # agent 1's out-neighbours (2 and 4) both hold forged values; whichever hears the real agent 1 first names it
+    named = {i: result(run.tmp, i) for i in (2, 4) if codes[i] == 3 and result(run.tmp, i)["fault"] == "conflict"}
+    assert named, {i: (codes[i], result(run.tmp, i)["fault"], result(run.tmp, i)["error"]) for i in IDS}
+    for r in named.values():
+        assert r["culprit"] == 1, r
+        assert "two processes claim id 1, or an injector" in r["error"] and r["conflicts"], r
     assert any(result(run.tmp, i)["status"] != "done" for i in IDS)  # the run did not pass the forged values off
 
 
@@ -192,7 +269,19 @@ def test_two_processes_claiming_one_id_are_named(tmp_run):
     run.start_all()
     run.agent(1, "agent-1-twin", result="twin.json")
     codes = run.wait_agents()
-    run.procs.wait("agent-1-twin", 120)
+    twin = run.procs.wait("agent-1-twin", 120)
+    if run.direct:  # agent 1's direct endpoint is one: only one of the two can listen there, the other says so
+        ones = {"agent-1": (codes[1], result(run.tmp, 1)),
+                "twin": (twin, json.loads((run.tmp / "twin.json").read_text()))}
+        lost = [n for n, (c, r) in ones.items() if c != 0]
+        assert len(lost) == 1, ones
+        code, r = ones[lost[0]]
+        assert code == 4 and r["fault"] == "transport", r
+        assert "direct session" in r["error"] and run.direct[1] in r["error"] and "another process" in r["error"], r
+        winner = ones[next(n for n in ones if n not in lost)][1]
+        assert winner["status"] == "done" and all(codes[i] == 0 for i in (2, 3, 4)), (winner, codes)
+        np.testing.assert_array_equal(np.array(winner["final_state"]), run.reference_states()[1])
+        return
     conflicts = [result(run.tmp, i) for i in IDS if result(run.tmp, i)["fault"] == "conflict"]
     assert conflicts, {i: result(run.tmp, i)["status"] for i in IDS}
     assert all(r["culprit"] == 1 and "two processes claim id 1" in r["error"] for r in conflicts), conflicts
@@ -328,7 +417,7 @@ def test_a_flood_of_junk_slows_a_run_but_never_hangs_it(tmp_run):
     run.wait_running()
     session = run.attacker()
     junk = os.urandom(64)
-    pub = session.declare_publisher(keys.z_key(run.run_id, 1))
+    pub = session.heard(keys.z_key(run.run_id, 1))
     t0, sent = time.monotonic(), 0
     try:
         while time.monotonic() - t0 < 1.0 and sent < 300_000:
@@ -358,15 +447,15 @@ def test_a_huge_valid_message_is_refused_without_building_it(tmp_run):
         run.wait_present(session, (2, 3, 4))  # agent 1's out-neighbours wait for it: the message cannot be late
         import zenoh
 
-        pub = session.declare_publisher(keys.z_key(run.run_id, 1), congestion_control=zenoh.CongestionControl.BLOCK)
-        wait_matching(pub, "agent 1's key")
-        pub.put(msgpack.packb(list(range(5_000_000))))
-        wait_routed(session, observer)  # 25 MB in fragments: they have left before the session closes
+        session.heard(keys.z_key(run.run_id, 1), congestion_control=zenoh.CongestionControl.BLOCK).put(
+            msgpack.packb(list(range(5_000_000))))
+        session.wait_sent(observer)  # routed: 25 MB in fragments have left (direct: the session stays open)
         run.agent(1)
+        codes = run.wait_agents()
     finally:
         session.close()
         observer.close()
-    assert run.wait_agents() == {i: 0 for i in IDS}
+    assert codes == {i: 0 for i in IDS}
     run.assert_identical_to_reference()
     for i in (2, 4):
         r = result(run.tmp, i)
@@ -381,7 +470,8 @@ def test_a_huge_valid_message_is_refused_without_building_it(tmp_run):
 def bundle(tmp_path):
     scen = paper_variant(tmp_path / "securerun.toml", t_final="10.0")
     out = tmp_path / "bundle"
-    proc = subprocess.run(consensus("secure", "init", str(scen), str(out), "--run-id", "securerun"),
+    proc = subprocess.run(consensus("secure", "init", str(scen), str(out), "--run-id", "securerun",
+                                    "--direct-port", str(free_port_block(len(IDS)))),
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     return out
@@ -393,9 +483,18 @@ def test_in_secure_mode_a_stranger_cannot_connect_and_an_agent_cannot_speak_for_
         open_session(ZenohOptions(mode="client", connect=(run.endpoint.replace("tls/", "tcp/"),), listen=()))
     run.start_all()
     run.wait_running()
+    if run.direct:  # plain TCP to an agent's direct listener, no certificate
+        with pytest.raises(ConnectionError):
+            open_session(ZenohOptions(mode="peer", connect=(run.direct[2].replace("tls/", "tcp/"),), listen=()),
+                         [("connect/timeout_ms", "0"), ("connect/exit_on_failure", "true")])
     session = run.attacker(cert_role="agent-3")  # a real certificate of this run, for agent 3
     watch = run.watch()
     try:
+        if run.direct:  # its certificate is good: agent 1's out-neighbours let it link to them directly
+            deadline = time.monotonic() + 30
+            while not {"agent-2", "agent-4"} <= {ln.auth_identifier for ln in session.direct.info.links()}:
+                assert time.monotonic() < deadline, session.direct.info.links()
+                time.sleep(0.05)
         forger = run.writer(1)
         live = session.liveliness()
         tokens = [live.declare_token(keys.alive_key(run.run_id, 9, run.spec.digest)),
@@ -418,5 +517,5 @@ def test_in_secure_mode_a_stranger_cannot_connect_and_an_agent_cannot_speak_for_
     assert mcode == 0
     run.assert_identical_to_reference()
     for i, r in run.results().items():
-        assert r["rejected"] == {}, (i, r["rejected"])  # denied at the router: nothing even arrived
+        assert r["rejected"] == {}, (i, r["rejected"])  # denied by the policies: nothing even arrived
     assert MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary).complete

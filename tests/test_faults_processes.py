@@ -17,15 +17,20 @@ from agent_runtime.contract.protocol import Reject
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from tests.procs import (Watch, agent_cmd, client, consensus, monitor_cmd, paper_variant, pids_with, result,
-                         wait_matching, wait_routed, wait_running)
+from tests.procs import (Watch, agent_cmd, client, consensus, direct_table, injector, monitor_cmd, paper_variant,
+                         pids_with, result, wait_matching, wait_routed, wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(180)]
 
 IDS = (1, 2, 3, 4)
 
 
-def start_agents(procs, endpoint, scen, run_id, ids=IDS, **options):
+def start_agents(procs, endpoint, scen, run_id, ids=IDS, links: tuple[list[str], dict[int, str]] = ([], {}),
+                 **options):
+    """Agents ``ids`` started by hand; ``links`` (the fixture's) puts them on direct links."""
+    flags, _ = links
+    if flags:  # ["--links", "direct", "--direct-table", PATH]
+        options |= {"links": "direct", "direct_table": flags[-1]}
     for i in ids:
         procs.start(f"agent-{i}", agent_cmd(scen, i, run_id, endpoint, **options))
 
@@ -45,10 +50,16 @@ def launched_under_way(run: subprocess.Popen, folder: Path, scen: Path, run_id: 
         watch.wait_under_way(alive={"consensus run": run})
 
 
-def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net):
+@pytest.fixture(params=["routed", "direct"])
+def links(request, tmp_path) -> tuple[list[str], dict[int, str]]:
+    """The agents' flags and direct endpoints: stage values through the router, or on direct links."""
+    return ([], {}) if request.param == "routed" else direct_table(tmp_path, (1, 2, 3, 4))
+
+
+def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net, links):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
-    start_agents(procs, endpoint, scen, "die", monitor=False, realtime=2.0)
+    start_agents(procs, endpoint, scen, "die", monitor=False, realtime=2.0, links=links)
     under_way(procs, endpoint, tmp_path, scen, "die")
     killed = time.monotonic()
     os.kill(procs.procs["agent-3"].pid, signal.SIGKILL)
@@ -68,10 +79,10 @@ def test_neighbour_that_dies_stops_everyone_with_its_name(tmp_path, net):
     assert "agent 2 stopped" in r1["error"] and "because of agent 3" in r1["error"], r1["error"]
 
 
-def test_silent_neighbour_times_out_with_step_and_time(tmp_path, net):
+def test_silent_neighbour_times_out_with_step_and_time(tmp_path, net, links):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "long.toml", t_final="30.0")
-    start_agents(procs, endpoint, scen, "silent", monitor=False, realtime=2.0, stage_timeout=1.0)
+    start_agents(procs, endpoint, scen, "silent", monitor=False, realtime=2.0, stage_timeout=1.0, links=links)
     under_way(procs, endpoint, tmp_path, scen, "silent")
     os.kill(procs.procs["agent-3"].pid, signal.SIGSTOP)
     try:
@@ -128,14 +139,14 @@ def _stage(run, dig, sender, k, s, z, v=protocol.SCHEMA_VERSION, inc=1, seq=10**
                                       sender, inc, seq, k, s, len(z)) + struct.pack(f"<{len(z)}d", *z)
 
 
-def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net):
+def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net, links):
     procs, endpoint = net
     scen = paper_variant(tmp_path / "mid.toml", t_final="20.0")
     spec = load_scenario(scen)
     run, dig = "inject", spec.digest
-    start_agents(procs, endpoint, scen, run, monitor=False, realtime=4.0)
+    start_agents(procs, endpoint, scen, run, monitor=False, realtime=4.0, links=links)
     wait_running(tmp_path, IDS, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
-    session, observer = client(endpoint), client(endpoint)
+    session, observer = injector(endpoint, links[1]), client(endpoint)  # direct: a peer dialing every listener
     try:
         key2 = keys.z_key(run, 2)  # agents 1 and 3 hear agent 2
         bad = [
@@ -152,7 +163,11 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net):
         wait_matching(pub, key2)  # this session knows that 1 and 3 listen: it sends, it does not drop
         for payload in bad:
             pub.put(payload)
-        wait_routed(session, observer)  # before the session closes: the router has passed them on to 1 and 3
+        if not links[1]:  # routed: the router has passed them on to 1 and 3 before the session closes
+            wait_routed(session, observer)
+        else:  # direct: no such witness; the session stays open until the agents end
+            for i in (1, 2, 3, 4):
+                procs.wait(f"agent-{i}", 90)
     finally:
         session.close()
         observer.close()
@@ -172,13 +187,13 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(tmp_path, net):
         assert result(tmp_path, i)["rejected"] == {}
 
 
-def test_agent_with_another_scenario_is_ignored_and_named_at_the_barrier(tmp_path, net):
+def test_agent_with_another_scenario_is_ignored_and_named_at_the_barrier(tmp_path, net, links):
     """Without authentication a token can be forged: a foreign digest never counts, and is named."""
     procs, endpoint = net
     a = paper_variant(tmp_path / "a.toml", t_final="5.0")
     b = paper_variant(tmp_path / "b.toml", t_final="6.0")
-    start_agents(procs, endpoint, a, "mixed", ids=(1, 2, 3), monitor=False, barrier_timeout=8.0)
-    start_agents(procs, endpoint, b, "mixed", ids=(4,), monitor=False, barrier_timeout=8.0)
+    start_agents(procs, endpoint, a, "mixed", ids=(1, 2, 3), monitor=False, barrier_timeout=8.0, links=links)
+    start_agents(procs, endpoint, b, "mixed", ids=(4,), monitor=False, barrier_timeout=8.0, links=links)
     for i in (1, 2, 3, 4):
         assert procs.wait(f"agent-{i}", 60) == 3, procs.log(f"agent-{i}")
     digest_a, digest_b = load_scenario(a).digest, load_scenario(b).digest

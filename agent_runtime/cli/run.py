@@ -8,7 +8,8 @@ from agent_runtime.cli.common import (check_writable, linger_text, load, run_id_
                                       scenario_args, serving_text)
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder
-from agent_runtime.contract.run_options import AGENT_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
+from agent_runtime.contract.run_options import (AGENT_MODES, AGENT_OPTIONS, DEFAULT_AGENT_MODE, SCENARIO_OPTIONS,
+                                                add_run_arguments)
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.system.outputs import Output
@@ -32,9 +33,6 @@ def cmd_run(args) -> int:
     check_writable([Output(folder.path, "--runs-dir", folder=True),
                     Output(sinks.save, "--out", keep=None if args.force else "pass --force to overwrite it"),
                     Output(args.design_cache, "--design-cache", folder=True)], args.scenario)
-    if args.agent_mode == "peer" and not args.insecure:
-        raise ConsensusError("--agent-mode peer needs --insecure: in secure mode every process is a client of the "
-                             "router, which enforces the access-control policy (peers could link around it)")
     check_sinks(sinks)  # before any process starts: a viewer that cannot work is one line and exit 2
     server = None
     if sinks.serve:  # first thing: the URL works from now on, before the monitor and the agents exist
@@ -84,11 +82,14 @@ def register(command, common) -> None:
     p.add_argument("--no-check", action="store_true", help="skip the comparison with the in-process reference")
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP without certificates or access control (prints a warning)")
-    p.add_argument("--agent-mode", choices=("peer", "client"), default="client",
-                   help="zenoh mode of the agents when the launcher starts the router: clients of the router "
-                        "(default: every message and token goes through it, robust at any N) or peers that find "
-                        "each other by gossip and link directly (one hop less; discovery can lag under load)")
-    add_run_arguments(p, [n for n in AGENT_OPTIONS if n not in SCENARIO_OPTIONS and n != "secure"])
+    p.add_argument("--agent-mode", choices=AGENT_MODES, default=DEFAULT_AGENT_MODE,
+                   help="how the agents exchange their stage values: as peers, each linked directly to its "
+                        "neighbours only (with TLS each link is mutually authenticated and each agent's own "
+                        "default-deny policy takes z/j only from agent j's certificate), or as clients of the "
+                        "router (every message goes through it); tokens, telemetry and events go through the "
+                        "router either way (default %(default)s)")
+    add_run_arguments(p, [n for n in AGENT_OPTIONS if n not in SCENARIO_OPTIONS
+                          and n not in ("secure", "links", "direct_table")])
     add_viewer_arguments(p)
     add_zenoh_arguments(p, default_mode="client")
     p.set_defaults(func=cmd_run)

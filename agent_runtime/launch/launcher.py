@@ -38,11 +38,12 @@ from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.presence import Presence
 from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import AgentProcesses, RunFolder, ViewerReady
-from agent_runtime.contract.run_options import RunOptions, agent_argv, monitor_argv
+from agent_runtime.contract.run_options import DEFAULT_AGENT_MODE, DIRECT, ROUTED, RunOptions, agent_argv, monitor_argv
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.scenario import ScenarioSpec
 from agent_runtime.launch.verdict import Verdict, judge, read_run
-from agent_runtime.system.processes import die_with_parent, free_port, stop_process_groups
+from agent_runtime.system.files import write_json_atomic
+from agent_runtime.system.processes import die_with_parent, free_listen_ports, free_port, stop_process_groups
 from agent_runtime.transport.zenoh_session import open_session
 
 log = logging.getLogger("consensus.run")
@@ -64,7 +65,7 @@ class LaunchOptions:
     rrd: str | None = None
     viewer_args: tuple[str, ...] = ()
     own_router: bool = True  # False: the agents join the router named by run.zenoh (--connect)
-    agent_mode: str = "client"
+    agent_mode: str = DEFAULT_AGENT_MODE
     insecure: bool = False
     check_reference: bool = True
     progress: bool = True
@@ -173,13 +174,24 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-def _secure_bundle(opts: LaunchOptions, spec: ScenarioSpec, router_endpoint: str | None):
-    """The run's own CA, certificates and policy, in ``<run folder>/secure`` (mode 0700, keys 0600)."""
+def _secure_bundle(opts: LaunchOptions, spec: ScenarioSpec, router_endpoint: str | None,
+                   direct: dict[int, str] | None):
+    """The run's own CA, certificates and policies, in ``<run folder>/secure`` (mode 0700, keys 0600)."""
     from agent_runtime.transport.security import create_bundle
 
     in_neighbours = {i: [j for j, _ in spec.schedule.union().in_neighbours(i)] for i in spec.ids}
     return create_bundle(opts.folder.secure, opts.run.run_id, in_neighbours, force=True,
-                         router_endpoints=(router_endpoint,) if router_endpoint else None)
+                         router_endpoints=(router_endpoint,) if router_endpoint else None, direct=direct,
+                         direct_port=None)
+
+
+def _direct_endpoints(spec: ScenarioSpec, scheme: str, folder: RunFolder, insecure: bool) -> dict[int, str]:
+    """A free loopback port per agent for its direct session; without TLS also the table file the agents read."""
+    ports = free_listen_ports(len(spec.ids))  # below the ephemeral range: no neighbour's dial takes one first
+    table = {i: f"{scheme}/127.0.0.1:{port}" for i, port in zip(spec.ids, ports)}
+    if insecure:
+        write_json_atomic(folder.direct_table, {str(i): e for i, e in table.items()})
+    return table
 
 
 def _fresh_design_cache(folder: RunFolder) -> Path:
@@ -203,7 +215,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     run = opts.run
     scheme = "tcp" if opts.insecure else "tls"
     endpoint = f"{scheme}/127.0.0.1:{free_port()}" if opts.own_router else None
-    bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint)
+    peers = opts.agent_mode == "peer"  # direct links between neighbours: every agent's direct endpoint, fixed now
+    direct = _direct_endpoints(spec, scheme, folder, opts.insecure) if peers else None
+    bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint, direct)
     own = None
     if opts.own_router:
         router_entries = ()
@@ -212,8 +226,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
 
             router_entries = bundle.config_entries(ROUTER, listen=[endpoint])
         own = open_session(run.zenoh.override(mode="router", connect=(), listen=(endpoint,)), router_entries)
-        child_z = run.zenoh.override(mode=opts.agent_mode, connect=(endpoint,),
-                                     listen=(f"{scheme}/127.0.0.1:0",) if opts.agent_mode == "peer" else None)
+        child_z = run.zenoh.override(mode="client", connect=(endpoint,), listen=None)
         log.info("zenoh router on %s (loopback only, multicast scouting off)", endpoint)
     else:
         child_z = run.zenoh
@@ -224,7 +237,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
             own_entries = bundle.config_entries(LAUNCHER, connect=list(run.zenoh.connect or ()))
         own = open_session(run.zenoh.override(mode="client", listen=()), own_entries)
     child_run = run.with_(secure=str(bundle.directory) if bundle is not None else None, zenoh=child_z,
-                          design_cache=run.design_cache or str(_fresh_design_cache(folder)))
+                          design_cache=run.design_cache or str(_fresh_design_cache(folder)),
+                          links=DIRECT if peers else ROUTED,
+                          direct_table=str(folder.direct_table.resolve()) if peers and bundle is None else None)
     procs: dict[str, subprocess.Popen] = {}
     t0 = time.monotonic()
     env = protocol.Envelope(run.run_id, spec.digest)
@@ -245,6 +260,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         AgentProcesses.started(run.run_id, {a.id: (procs[f"agent {a.id}"].pid, procs[f"agent {a.id}"].args)
                                             for a in spec.agents}).write(folder.agents)
         security = "plain TCP (--insecure: no authentication)" if bundle is None else "mutual TLS + access control"
+        security += ", agents linked directly to their neighbours" if peers else ", stage values through the router"
         print(f"run {run.run_id}: {len(spec.agents)} agent processes + "
               f"{'monitor' if 'monitor' in procs else 'no monitor'}, {spec.n_steps} RK4 steps of h = {spec.h:g} "
               f"(t_final = {spec.t_final:g}), {security}; logs in {folder.path}", file=sys.stderr, flush=True)
