@@ -21,7 +21,10 @@ from agent_runtime.contract.protocol import FaultKind
 from agent_runtime.core.errors import AgentFault
 
 HELLO_PERIOD = 0.02  # s between barrier hellos
-REFRESH_PERIOD = 0.5  # s between liveliness queries at the barrier (a pushed token can be missed under load)
+REFRESH_PERIOD = 0.5  # s before the first liveliness query at the barrier (a pushed token can be missed under load)
+#: s between later queries: the period doubles up to this.  Each query is answered with every token of the run,
+#: 2N of them, so N agents asking every 0.5 s cost the router O(N^2) replies per second (262 000 at N = 256).
+REFRESH_MAX = 8.0
 
 
 def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], in_neighbours: Sequence[int],
@@ -34,7 +37,8 @@ def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], i
     """
     ready_declared = False
     deadline = time.monotonic() + timeout
-    next_refresh = time.monotonic() + REFRESH_PERIOD
+    refresh_period = REFRESH_PERIOD
+    next_refresh = time.monotonic() + refresh_period
     need = set(need)
     in_set = {j for j in in_neighbours if j in need}
     run = link.env.run
@@ -59,7 +63,8 @@ def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], i
         now = time.monotonic()
         if now > next_refresh:
             link.refresh_tokens()
-            next_refresh = now + REFRESH_PERIOD
+            refresh_period = min(2 * refresh_period, REFRESH_MAX)
+            next_refresh = now + refresh_period
         if now > deadline:
             raise AgentFault(f"agent {agent_id}: start barrier timed out after {timeout:g} s in run {run!r}: "
                              + missing(agent_id, ids, in_neighbours, receiver, want_monitor), FaultKind.BARRIER)

@@ -100,7 +100,8 @@ class Link:
         if self.opts.secure:
             from agent_runtime.transport.security import agent_role, load_bundle
 
-            bundle = load_bundle(Path(self.opts.secure))
+            # only this agent's files: checking every role's certificate in each of N agents was O(N^2) CPU
+            bundle = load_bundle(Path(self.opts.secure), roles=[agent_role(self.i)])
             role_entries = bundle.config_entries(agent_role(self.i))
         direct_entries = self._direct_entries(bundle) if self.opts.links == DIRECT else None
         self.session = s = open_session(self.opts.zenoh, role_entries)

@@ -14,7 +14,7 @@ from agent_runtime.core.errors import ConsensusError
 def cmd_router(args) -> int:
     import time
 
-    from agent_runtime.transport.zenoh_session import open_session
+    from agent_runtime.transport.zenoh_session import open_session, router_capacity
 
     opts = options_from_args(args)
     role_entries = ()
@@ -28,6 +28,7 @@ def cmd_router(args) -> int:
                                  f"({', '.join(s.name for s in lay.sites)})")
         role = lay.router(lay.site_named(args.site) if args.site else lay.sites[0])
         role_entries = bundle.config_entries(role, listen=list(opts.listen or ()), connect=list(opts.connect or ()))
+        role_entries = (*router_capacity(len(bundle.roles)), *role_entries)  # every role of the bundle may dial it
     else:
         if args.site:
             raise ConsensusError("--site names a router of a secure bundle: it needs --secure DIR")

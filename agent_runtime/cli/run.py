@@ -8,8 +8,8 @@ from agent_runtime.cli.common import (check_writable, linger_text, load, run_id_
                                       scenario_args, serving_text)
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder
-from agent_runtime.contract.run_options import (AGENT_MODES, AGENT_OPTIONS, DEFAULT_AGENT_MODE, SCENARIO_OPTIONS,
-                                                add_run_arguments)
+from agent_runtime.contract.run_options import (AGENT_MODES, AGENT_OPTIONS, DEFAULT_AGENT_MODE, DEFAULT_START,
+                                                SCENARIO_OPTIONS, START_MODES, add_run_arguments)
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.system.outputs import Output
@@ -48,7 +48,7 @@ def cmd_run(args) -> int:
         opts = LaunchOptions(run=run_options(args, run_id), folder=folder, rrd=sinks.save,
                              viewer_args=tuple(viewer_argv(sinks)), own_router=not args.connect,
                              agent_mode=args.agent_mode, insecure=args.insecure, check_reference=not args.no_check,
-                             live_viewers=sinks.live())
+                             live_viewers=sinks.live(), start=args.start)
         if args.insecure:
             print("warning: --insecure: plain TCP, no authentication: any process that reaches the router can read "
                   "and forge this run's messages", file=sys.stderr)
@@ -88,6 +88,11 @@ def register(command, common) -> None:
                         "default-deny policy takes z/j only from agent j's certificate), or as clients of the "
                         "router (every message goes through it); tokens, telemetry and events go through the "
                         "router either way (default %(default)s)")
+    p.add_argument("--start", choices=START_MODES, default=DEFAULT_START,
+                   help="how the agent processes start: forked by one fork server that imported their code once "
+                        "(before any certificate or session of the run exists; each child reseeded, its signals, "
+                        "descriptors and logging its own), or each exec'd as a fresh `consensus agent` "
+                        "(default %(default)s)")
     add_run_arguments(p, [n for n in AGENT_OPTIONS if n not in SCENARIO_OPTIONS
                           and n not in ("secure", "links", "direct_table")])
     add_viewer_arguments(p)

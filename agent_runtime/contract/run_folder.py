@@ -169,16 +169,18 @@ class AgentProcesses:
     agents: Mapping[int, ProcessIdentity]
 
     @classmethod
-    def started(cls, run_id: str, started: Mapping[int, tuple[int, Any]]) -> "AgentProcesses":
+    def started(cls, run_id: str, started: Mapping[int, tuple[int, Any]],
+                shown: Any = None) -> "AgentProcesses":
         """From (pid, the command line it was started with) per agent; agents that ended already are left out.
 
         The command line is the one started, not read back: right after ``Popen`` returned,
-        ``/proc/<pid>/cmdline`` was seen empty here (the exec not yet done)."""
+        ``/proc/<pid>/cmdline`` was seen empty here (the exec not yet done).  ``shown``: the command line
+        ``/proc`` shows for agents forked without exec (their fork server's, ``launch/forks.py``)."""
         agents = {}
         for i, (pid, argv) in sorted(started.items()):
             ident = process_identity(pid)
             if ident is not None:
-                agents[i] = ident.with_argv(argv)
+                agents[i] = ident.with_argv(argv, shown)
         return cls(run_id, agents)
 
     def write(self, path: str | Path) -> None:

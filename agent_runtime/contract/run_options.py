@@ -28,6 +28,10 @@ LINKS_CHOICES = (ROUTED, DIRECT)
 #: (docs/security.md).  ``consensus agent`` keeps ``--links routed``: by hand, a direct link needs endpoints.
 AGENT_MODES = ("peer", "client")
 DEFAULT_AGENT_MODE = "peer"
+#: how ``consensus run`` starts its agents: forked by one fork server that imported their code once
+#: (``launch/forks.py``), or each exec'd as its own ``consensus agent`` process
+START_MODES = ("fork", "exec")
+DEFAULT_START = "fork"
 
 
 @dataclass(frozen=True)

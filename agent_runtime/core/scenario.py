@@ -214,12 +214,31 @@ def save_scenario(spec: ScenarioSpec, path: str | Path) -> Path:
     return path
 
 
+#: Specs checked before a fork (``preload_scenario``), by (path, the file's whole text, overrides): a child reads
+#: the file again and gets the spec only if it is still exactly that text.  Checking the 256 plants of a 256-agent
+#: scenario costs about 0.3 s of CPU, which every agent paid again: O(N^2) for the run.
+_PRELOADED: dict[tuple, ScenarioSpec] = {}
+
+
+def preload_scenario(path: str | Path, *, controller: str | None = None, t_final: float | None = None,
+                     timing: str | None = None) -> ScenarioSpec:
+    """Load a scenario and keep it for later ``load_scenario`` calls with the same file text (in forked children)."""
+    spec = load_scenario(path, controller=controller, t_final=t_final, timing=timing)
+    text = Path(path).read_text(encoding="utf-8")
+    _PRELOADED[(str(Path(path)), text, controller, t_final, timing)] = spec
+    return spec
+
+
 def load_scenario(path: str | Path, *, controller: str | None = None,
                   t_final: float | None = None, timing: str | None = None) -> ScenarioSpec:
     """Read and check a scenario file; ``controller``/``t_final``/``timing`` override the file."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
+        if _PRELOADED:
+            kept = _PRELOADED.get((str(path), text, controller, t_final, timing))
+            if kept is not None:
+                return kept
     except OSError as exc:
         from agent_runtime.core.bundled import missing_hint
 

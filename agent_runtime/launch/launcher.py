@@ -38,13 +38,15 @@ from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.presence import Presence
 from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import AgentProcesses, RunFolder, ViewerReady
-from agent_runtime.contract.run_options import DEFAULT_AGENT_MODE, DIRECT, ROUTED, RunOptions, agent_argv, monitor_argv
+from agent_runtime.contract.run_options import (DEFAULT_AGENT_MODE, DEFAULT_START, DIRECT, ROUTED, RunOptions,
+                                                agent_argv, monitor_argv)
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.scenario import ScenarioSpec
+from agent_runtime.launch.forks import ForkServer
 from agent_runtime.launch.verdict import Verdict, judge, read_run
 from agent_runtime.system.files import write_json_atomic
 from agent_runtime.system.processes import die_with_parent, free_listen_ports, free_port, stop_process_groups
-from agent_runtime.transport.zenoh_session import open_session
+from agent_runtime.transport.zenoh_session import open_session, router_capacity
 
 log = logging.getLogger("consensus.run")
 
@@ -71,6 +73,7 @@ class LaunchOptions:
     progress: bool = True
     extra_agent_args: dict[int, tuple[str, ...]] = field(default_factory=dict)
     live_viewers: bool = False  # agents start once the monitor's live viewers took the recording (its ready file)
+    start: str = DEFAULT_START  # "fork": agents forked by one fork server (launch/forks.py); "exec": one exec each
 
 
 @dataclass(frozen=True)
@@ -92,7 +95,7 @@ def spawn(cmd: Sequence[str], log_path: Path) -> subprocess.Popen:
                                 preexec_fn=die_with_parent, start_new_session=True)
 
 
-def stop_all(procs: dict[str, subprocess.Popen], grace: float = STOP_GRACE) -> None:
+def stop_all(procs: dict, grace: float = STOP_GRACE) -> None:
     """SIGTERM every child still running (each leads its own process group), SIGKILL what is left after ``grace``."""
     stop_process_groups(procs.values(), grace)
 
@@ -213,6 +216,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     folder = opts.folder
     folder.path.mkdir(parents=True, exist_ok=True)
     run = opts.run
+    # first, before any certificate, key or session of the run exists: nothing of those can reach a forked agent
+    forks = (ForkServer(folder.path / "fork-server.log", scenario=run.scenario, controller=run.controller,
+                        t_final=run.t_final) if opts.start == "fork" else None)
     scheme = "tcp" if opts.insecure else "tls"
     endpoint = f"{scheme}/127.0.0.1:{free_port()}" if opts.own_router else None
     peers = opts.agent_mode == "peer"  # direct links between neighbours: every agent's direct endpoint, fixed now
@@ -225,6 +231,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
             from agent_runtime.transport.security import ROUTER
 
             router_entries = bundle.config_entries(ROUTER, listen=[endpoint])
+        router_entries = (*router_entries, *router_capacity(len(spec.agents) + 2))  # the monitor, the launcher
         own = open_session(run.zenoh.override(mode="router", connect=(), listen=(endpoint,)), router_entries)
         child_z = run.zenoh.override(mode="client", connect=(endpoint,), listen=None)
         log.info("zenoh router on %s (loopback only, multicast scouting off)", endpoint)
@@ -256,9 +263,12 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
                 wait_for_viewer(procs["monitor"], folder)
         for a in spec.agents:
             cmd = agent_argv(child_run, a.id, result=str(folder.agent_result(a.id)))
-            procs[f"agent {a.id}"] = spawn(cmd + list(opts.extra_agent_args.get(a.id, ())), folder.agent_log(a.id))
+            cmd += list(opts.extra_agent_args.get(a.id, ()))
+            name = f"agent {a.id}"
+            procs[name] = forks.fork(name, cmd, folder.agent_log(a.id)) if forks else spawn(cmd, folder.agent_log(a.id))
         AgentProcesses.started(run.run_id, {a.id: (procs[f"agent {a.id}"].pid, procs[f"agent {a.id}"].args)
-                                            for a in spec.agents}).write(folder.agents)
+                                            for a in spec.agents},
+                               shown=forks.argv if forks else None).write(folder.agents)
         security = "plain TCP (--insecure: no authentication)" if bundle is None else "mutual TLS + access control"
         security += ", agents linked directly to their neighbours" if peers else ", stage values through the router"
         print(f"run {run.run_id}: {len(spec.agents)} agent processes + "
@@ -279,6 +289,8 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
                 own.close()
             except Exception:
                 pass
+        if forks is not None:
+            forks.close()
     exit_codes = {a.id: procs[f"agent {a.id}"].returncode for a in spec.agents}
     verdict = judge(spec, folder, read_run(folder, spec, monitor="monitor" in procs, exit_codes=exit_codes),
                     wall=time.monotonic() - t0, controller=run.controller, recording=opts.rrd,

@@ -122,19 +122,31 @@ class ProcessIdentity:
     ``boot`` the kernel's boot id: together with the pid they name one process for ever (a pid is
     reused only after its process ended, which changes ``start``; the tick count restarts at a
     reboot, which changes ``boot``).  ``argv`` is its command line, what it was started as.
+    ``shown``: what ``/proc`` shows instead, for a process forked without exec (``launch/forks.py``:
+    its fork server's command line); None when it shows ``argv``.
     """
 
     pid: int
     start: int
     boot: str
     argv: tuple[str, ...]
+    shown: tuple[str, ...] | None = None
 
-    def with_argv(self, argv) -> ProcessIdentity:
-        """The same process, with the command line it was started with (what ``/proc`` shows once exec is done)."""
-        return ProcessIdentity(self.pid, self.start, self.boot, tuple(argv))
+    def with_argv(self, argv, shown=None) -> ProcessIdentity:
+        """The same process, with the command line it was started with (what ``/proc`` shows once exec is done);
+        for a child forked without exec, ``shown`` is what ``/proc`` shows (its fork server's command line)."""
+        return ProcessIdentity(self.pid, self.start, self.boot, tuple(argv), tuple(shown) if shown else None)
+
+    @property
+    def proc_argv(self) -> tuple[str, ...]:
+        """The command line ``/proc`` should show for this process."""
+        return self.shown if self.shown is not None else self.argv
 
     def to_json(self) -> dict:
-        return {"pid": self.pid, "start": self.start, "boot": self.boot, "argv": list(self.argv)}
+        out = {"pid": self.pid, "start": self.start, "boot": self.boot, "argv": list(self.argv)}
+        if self.shown is not None:
+            out["shown"] = list(self.shown)
+        return out
 
     @classmethod
     def from_json(cls, data: object) -> ProcessIdentity:
@@ -143,7 +155,11 @@ class ProcessIdentity:
                 and isinstance(data.get("boot"), str) and isinstance(data.get("argv"), list)
                 and all(isinstance(a, str) for a in data["argv"]) and data["pid"] > 0):
             raise ValueError(f"not a process identity: {str(data)[:120]}")
-        return cls(data["pid"], data["start"], data["boot"], tuple(data["argv"]))
+        shown = data.get("shown")
+        if shown is not None and not (isinstance(shown, list) and all(isinstance(a, str) for a in shown)):
+            raise ValueError(f"not a process identity (shown): {str(data)[:120]}")
+        return cls(data["pid"], data["start"], data["boot"], tuple(data["argv"]),
+                   tuple(shown) if shown is not None else None)
 
 
 def _boot_id() -> str:
@@ -189,7 +205,7 @@ def signal_process(expected: ProcessIdentity, sig: int) -> str | None:
             return (f"pid {expected.pid} is another process now (it started at tick {now.start}"
                     f"{'' if now.boot == expected.boot else ' of another boot'}, the recorded one at tick "
                     f"{expected.start}): the recorded process has ended")
-        if now.argv != expected.argv:
+        if now.argv != expected.proc_argv:
             shown = " ".join(now.argv)
             return (f"pid {expected.pid} runs {shown[:80]!r}{'...' if len(shown) > 80 else ''}, not the recorded "
                     "command line")

@@ -39,7 +39,7 @@ was measured.
 """
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 from agent_runtime.contract.keys import PREFIX, check_run_id
@@ -162,11 +162,15 @@ def neighbours(graph: Mapping[int, Sequence[int]], i: int) -> list[int]:
     return sorted(set(graph[i]) | set(out_neighbours(graph)[i]))
 
 
-def permissions(run_id: str, in_neighbours: Mapping[int, Sequence[int]]) -> Rules:
+def permissions(run_id: str, in_neighbours: Mapping[int, Sequence[int]], *,
+                roles: Collection[str] | None = None) -> Rules:
     """The table expanded for a router: (role, flow, message) -> key expressions the router lets through.
 
     ``ingress`` is what the router accepts from that role, ``egress`` what it
-    forwards to it.
+    forwards to it.  ``roles``: only the rules of these roles (the same rules
+    as the full table's for them).  A client needs only its own: expanding
+    every role's for each of N clients made the secure start O(N^2) (70 s of
+    CPU for the bundle at N = 256).
     """
     check_run_id(run_id)
     graph = check_graph(in_neighbours)
@@ -174,8 +178,11 @@ def permissions(run_id: str, in_neighbours: Mapping[int, Sequence[int]]) -> Rule
     out = out_neighbours(graph)
     base = f"{PREFIX}/{run_id}/"
     allowed: Rules = {}
+    keep = None if roles is None else frozenset(roles)
 
     def allow(role: str, flow: str, messages: Sequence[str], key: str) -> None:
+        if keep is not None and role not in keep:
+            return
         for m in messages:
             allowed.setdefault((role, flow, m), set()).add(base + key)
 
@@ -242,10 +249,7 @@ def router_policy(run_id: str, in_neighbours: Mapping[int, Sequence[int]], *,
     run).  ``routers``: the run's other routers, trusted with every message
     kind on the run's keys (each enforces the table at its own edge).
     """
-    allowed = permissions(run_id, in_neighbours)
-    if roles is not None:
-        keep = set(roles)
-        allowed = {k: v for k, v in allowed.items() if k[0] in keep}
+    allowed = permissions(run_id, in_neighbours, roles=roles)
     for r in routers:
         for flow in (INGRESS, EGRESS):
             for m in ROUTER_MESSAGES:
@@ -271,7 +275,7 @@ def client_policy(run_id: str, in_neighbours: Mapping[int, Sequence[int]], role:
     client and can tell it nothing.
     """
     mirrored: Rules = {}
-    for (who, flow, message), keys in permissions(run_id, in_neighbours).items():
+    for (who, flow, message), keys in permissions(run_id, in_neighbours, roles=(role,)).items():
         if who == role:
             mirrored.setdefault((router, _FLIP[flow], message), set()).update(keys)
     return _section(mirrored)

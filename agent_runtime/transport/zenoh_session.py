@@ -29,6 +29,20 @@ from collections.abc import Sequence
 
 from agent_runtime.contract.zenoh_options import DEFAULT_ROUTER, LOOPBACK_ANY_PORT, ZenohOptions
 
+#: How long a client keeps trying its router before ``open`` fails (zenoh's default for a client is one
+#: try).  Seen at 256 agents on two cores: the router's TLS handshakes queue up behind the agents' start, a
+#: first try times out and the agent died with "Unable to connect"; a retry a moment later succeeds.
+CLIENT_CONNECT = {"timeout_ms": {"router": -1, "peer": -1, "client": 30000},
+                  "retry": {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}}
+#: Handshakes a router lets wait at once (zenoh's ``transport/unicast/accept_pending``, 100 by default;
+#: beyond it a connecting client is dropped): a run's router is sized for every process that will dial it.
+ACCEPT_SLACK = 16
+
+
+def router_capacity(n_processes: int) -> tuple[tuple[str, str], ...]:
+    """Entries for a router that ``n_processes`` clients dial at about the same moment."""
+    return (("transport/unicast/accept_pending", json.dumps(max(100, n_processes + ACCEPT_SLACK))),)
+
 
 def resolved_layers(opts: ZenohOptions, role_entries: Sequence[tuple[str, str]] = ()) -> list[tuple[str, str]]:
     """The (key, JSON5) pairs applied on top of the base, in order: later ones win.
@@ -46,6 +60,7 @@ def resolved_layers(opts: ZenohOptions, role_entries: Sequence[tuple[str, str]] 
         listen = {"peer": [LOOPBACK_ANY_PORT], "router": [DEFAULT_ROUTER]}.get(mode, [])
         entries.append(("listen/endpoints", json.dumps(listen)))
         entries.append(("scouting/multicast/enabled", "false"))
+        entries.extend((f"connect/{k}", json.dumps(v)) for k, v in CLIENT_CONNECT.items())
     entries.extend(role_entries)  # layer 2
     if opts.mode is not None:  # layer 3: only what was given
         entries.append(("mode", json.dumps(opts.mode)))
