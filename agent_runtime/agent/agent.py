@@ -33,7 +33,6 @@ import logging
 import os
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -58,6 +57,7 @@ from agent_runtime.core.lockstep import Member, run_lockstep
 from agent_runtime.core.membership import plan_from_scenario
 from agent_runtime.core.network import initial_state, member
 from agent_runtime.core.scenario import ScenarioSpec
+from agent_runtime.system.processes import memory_mb
 from agent_runtime.transport.inbox import Inbox, InboxKind
 
 log = logging.getLogger("consensus.agent")
@@ -76,16 +76,6 @@ class AgentConfig:
 
 class Stopped(AgentFault):
     """SIGTERM or SIGINT: the launcher (or the user) stops the run."""
-
-
-def rss_mb() -> float | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return None
 
 
 class Agent:
@@ -248,7 +238,7 @@ class Agent:
             self.result.t = self.position.t()
             self.result.rejected = self.rejections.by_reason()
             self.result.conflicts = list(self.receiver.conflicts)
-            self.result.rss_mb = rss_mb()
+            self.result.rss_mb, self.result.pss_mb = memory_mb()
             if ms is not None:
                 self.result.membership = ms.record()
             self.result.write(self.cfg.result)

@@ -20,7 +20,11 @@ from agent_runtime.contract import keys
 from agent_runtime.contract.protocol import FaultKind
 from agent_runtime.core.errors import AgentFault
 
-HELLO_PERIOD = 0.02  # s between barrier hellos
+HELLO_PERIOD = 0.02  # s between the first barrier hellos
+#: s between later hellos: the period grows by half each time up to this.  Every agent's telemetry hello
+#: crosses the router to the monitor (and the launcher's progress): at 0.02 s, 256 agents sent 25 600
+#: messages/s through it while the rest of them were still trying to connect.
+HELLO_MAX = 0.25
 REFRESH_PERIOD = 0.5  # s before the first liveliness query at the barrier (a pushed token can be missed under load)
 #: s between later queries: the period doubles up to this.  Each query is answered with every token of the run,
 #: 2N of them, so N agents asking every 0.5 s cost the router O(N^2) replies per second (262 000 at N = 256).
@@ -43,11 +47,13 @@ def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], i
     in_set = {j for j in in_neighbours if j in need}
     run = link.env.run
     p = receiver.presence
+    hello_period = HELLO_PERIOD
     while True:
         link.put_z(link.z_writer.hello())
         if want_monitor:
             link.put_telemetry(link.tel_writer.telemetry_hello())
-        receiver.wait_any(HELLO_PERIOD)
+        receiver.wait_any(hello_period)
+        hello_period = min(1.5 * hello_period, HELLO_MAX)
         if not ready_declared and receiver.slots.hello >= in_set:
             link.declare_token(keys.ready_key(run, agent_id))
             ready_declared = True

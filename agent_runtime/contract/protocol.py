@@ -622,6 +622,7 @@ class AgentResult:
     steps_per_second: float | None = None
     launch_to_first_step: float | None = None
     rss_mb: float | None = None
+    pss_mb: float | None = None  # proportional set size: forked agents share pages RSS counts in each
     cpu_seconds: float | None = None  # user + sys of this process while stepping
     rounds: int = 0  # exchange rounds done (4 per step)
     #: at the start: who each session was linked to ("router": the router's session, "direct": the direct one)

@@ -39,7 +39,7 @@ from agent_runtime.contract.presence import Presence
 from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import AgentProcesses, RunFolder, ViewerReady
 from agent_runtime.contract.run_options import (DEFAULT_AGENT_MODE, DEFAULT_START, DIRECT, ROUTED, RunOptions,
-                                                agent_argv, monitor_argv)
+                                                agent_argv, consensus_argv, monitor_argv)
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.scenario import ScenarioSpec
 from agent_runtime.launch.forks import ForkServer
@@ -225,29 +225,40 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     direct = _direct_endpoints(spec, scheme, folder, opts.insecure) if peers else None
     bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint, direct)
     own = None
+    procs: dict[str, subprocess.Popen] = {}
     if opts.own_router:
-        router_entries = ()
-        if bundle is not None:
-            from agent_runtime.transport.security import ROUTER
-
-            router_entries = bundle.config_entries(ROUTER, listen=[endpoint])
-        router_entries = (*router_entries, *router_capacity(len(spec.agents) + 2))  # the monitor, the launcher
-        own = open_session(run.zenoh.override(mode="router", connect=(), listen=(endpoint,)), router_entries)
+        # The router is a process of its own: in the launcher's process its threads also ran the progress
+        # callbacks (Python, under the GIL), and at 256 agents it accepted the agents' TLS links too slowly
+        # for their connect timeout.
+        router_z = run.zenoh.override(mode="router", connect=(), listen=(endpoint,))
+        capacity = router_capacity(len(spec.agents) + 2)  # the monitor and the launcher dial it too
+        secure = ["--secure", str(bundle.directory)] if bundle is not None else []
+        procs["router"] = spawn(consensus_argv("router", *secure, *router_z.to_args(),
+                                               *(f for k, v in capacity for f in ("--zenoh-cfg", f"{k}={v}"))),
+                                folder.path / "router.log")
         child_z = run.zenoh.override(mode="client", connect=(endpoint,), listen=None)
-        log.info("zenoh router on %s (loopback only, multicast scouting off)", endpoint)
+        own_z = child_z.override(listen=())
+        log.info("zenoh router on %s (loopback only, multicast scouting off), pid %d", endpoint,
+                 procs["router"].pid)
     else:
         child_z = run.zenoh
-        own_entries = ()
-        if bundle is not None:
-            from agent_runtime.transport.security import LAUNCHER
+        own_z = run.zenoh.override(mode="client", listen=())
+    own_entries = ()
+    if bundle is not None:
+        from agent_runtime.transport.security import LAUNCHER
 
-            own_entries = bundle.config_entries(LAUNCHER, connect=list(run.zenoh.connect or ()))
-        own = open_session(run.zenoh.override(mode="client", listen=()), own_entries)
+        own_entries = bundle.config_entries(LAUNCHER, connect=list(own_z.connect or ()))
+    try:
+        own = open_session(own_z, own_entries)
+    except ConnectionError:
+        stop_all(procs)
+        if forks is not None:
+            forks.close()
+        raise
     child_run = run.with_(secure=str(bundle.directory) if bundle is not None else None, zenoh=child_z,
                           design_cache=run.design_cache or str(_fresh_design_cache(folder)),
                           links=DIRECT if peers else ROUTED,
                           direct_table=str(folder.direct_table.resolve()) if peers and bundle is None else None)
-    procs: dict[str, subprocess.Popen] = {}
     t0 = time.monotonic()
     env = protocol.Envelope(run.run_id, spec.digest)
     try:
@@ -282,13 +293,14 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         print(f"the partial recording is kept: {kept}" if kept else "no recording was written", file=sys.stderr)
         return Launched(ExitCode.INTERRUPTED, None)
     finally:
-        stop_all(procs)
+        stop_all({name: p for name, p in procs.items() if name != "router"})
         folder.agents.unlink(missing_ok=True)  # its pids mean nothing now: `consensus leave` must not signal them
         if own is not None:
             try:
                 own.close()
             except Exception:
                 pass
+        stop_all(procs)  # the router last: the launcher's session closes over a live link
         if forks is not None:
             forks.close()
     exit_codes = {a.id: procs[f"agent {a.id}"].returncode for a in spec.agents}
@@ -336,7 +348,7 @@ def _monitor_failure(folder: RunFolder, code: int) -> str:
 
 def _wait(opts: LaunchOptions, spec: ScenarioSpec, procs: dict[str, subprocess.Popen],
           progress: Progress | None) -> None:
-    agents = {name: p for name, p in procs.items() if name != "monitor"}
+    agents = {name: p for name, p in procs.items() if name.startswith("agent ")}
     tty = sys.stderr.isatty()
     last_print = 0.0
     first_failure: float | None = None

@@ -177,9 +177,10 @@ def _agent_checks(spec: ScenarioSpec, folder: RunFolder, record: RunRecord, targ
         err = float(np.abs(y - targets.get(a.id, target)).max())
         rej = sum(r.rejected.values())
         figures.update(final_y=r.final_y, error=err, steps_per_second=r.steps_per_second, rss_mb=r.rss_mb,
-                       rejected=dict(r.rejected))
+                       pss_mb=r.pss_mb, rejected=dict(r.rejected))
+        pss = f" (PSS {r.pss_mb:5.1f})" if r.pss_mb is not None else ""
         line = (f"agent {a.id:>3}: y(T) = {np.array2string(y, precision=6):<16} |e| = {err:.2e}  "
-                f"{r.steps_per_second or 0:8.0f} steps/s  {r.rss_mb or 0:5.1f} MB"
+                f"{r.steps_per_second or 0:8.0f} steps/s  {r.rss_mb or 0:5.1f} MB{pss}"
                 + (f"  rejected {rej} messages {r.rejected}" if rej else ""))
         code = record.exit_codes.get(a.id)
         exited = () if code in (None, ExitCode.OK) else (

@@ -114,6 +114,23 @@ def stop_process_groups(procs: Iterable[subprocess.Popen], grace: float = 3.0, *
         p.wait()
 
 
+def memory_mb(pid: int | str = "self") -> tuple[float | None, float | None]:
+    """(RSS, PSS) of a process in MB (Linux ``/proc``; None where unknown).
+
+    PSS (proportional set size) splits each shared page among the processes that map it: forked
+    agents share their fork server's pages, which RSS counts in full in each of them.
+    """
+    def field(path: str, name: str) -> float | None:
+        try:
+            for line in Path(path).read_text().splitlines():
+                if line.startswith(name):
+                    return int(line.split()[1]) / 1024.0
+        except (OSError, ValueError, IndexError):
+            pass
+        return None
+    return field(f"/proc/{pid}/status", "VmRSS:"), field(f"/proc/{pid}/smaps_rollup", "Pss:")
+
+
 @dataclass(frozen=True)
 class ProcessIdentity:
     """Who a process is, beyond its pid (which the kernel hands to a new process once it ends).
@@ -223,5 +240,5 @@ def signal_process(expected: ProcessIdentity, sig: int) -> str | None:
             os.close(fd)
 
 
-__all__ = ["ProcessIdentity", "die_with_parent", "free_port", "process_identity", "signal_process",
+__all__ = ["ProcessIdentity", "die_with_parent", "free_port", "memory_mb", "process_identity", "signal_process",
            "stop_process_groups"]
