@@ -23,6 +23,7 @@ SIGTERM, then SIGKILL, on Ctrl-C: no orphan survives.
 from __future__ import annotations
 
 import logging
+import os
 import secrets
 import signal
 import subprocess
@@ -56,6 +57,10 @@ MONITOR_READY_TIMEOUT = 90.0  # s the monitor may take to attach its live viewer
 #: s past the stage timeout, after the first agent failed, before the launcher stops the rest: each of them
 #: notices within the stage timeout and stops by itself, then needs a moment to send its abort and write its result
 FAULT_SETTLE = 3.0
+#: agents between their start and the start barrier at once; the next starts when one of them is there.  At 256
+#: agents started together on two cores the router's TLS handshakes fell behind the clients' connect timeout
+#: (each got a sliver of CPU); a bounded number starting at once are each quick.
+START_AT_ONCE = max(16, 8 * (os.cpu_count() or 1))
 
 
 @dataclass(frozen=True)
@@ -262,7 +267,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     t0 = time.monotonic()
     env = protocol.Envelope(run.run_id, spec.digest)
     try:
-        progress = Progress(own, spec, env, run.telemetry) if opts.progress else None
+        # the tokens tell the staggered start who is up; shown only with opts.progress
+        watch = Progress(own, spec, env, run.telemetry and opts.progress)
+        progress = watch if opts.progress else None
         if run.monitor and run.telemetry:
             viewer_args = list(opts.viewer_args)
             if opts.live_viewers:
@@ -272,11 +279,20 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
                                                   viewer_args=viewer_args), folder.monitor_log)
             if opts.live_viewers:
                 wait_for_viewer(procs["monitor"], folder)
+        starting: set[int] = set()  # started, not yet at the barrier (no alive token), still running
         for a in spec.agents:
+            while True:
+                with watch._lock:
+                    starting -= watch.presence.alive
+                starting = {i for i in starting if procs[f"agent {i}"].poll() is None}
+                if len(starting) < START_AT_ONCE:
+                    break
+                time.sleep(0.02)
             cmd = agent_argv(child_run, a.id, result=str(folder.agent_result(a.id)))
             cmd += list(opts.extra_agent_args.get(a.id, ()))
             name = f"agent {a.id}"
             procs[name] = forks.fork(name, cmd, folder.agent_log(a.id)) if forks else spawn(cmd, folder.agent_log(a.id))
+            starting.add(a.id)
         AgentProcesses.started(run.run_id, {a.id: (procs[f"agent {a.id}"].pid, procs[f"agent {a.id}"].args)
                                             for a in spec.agents},
                                shown=forks.argv if forks else None).write(folder.agents)
