@@ -26,8 +26,11 @@ def as_dict(entries):
 
 def test_without_a_file_the_defaults_are_a_loopback_client_without_multicast():
     got = as_dict(resolved_layers(parse()))
+    # a client keeps trying its router for a bounded time (zenoh's default for a client is a single try)
     assert got == {"mode": "client", "connect/endpoints": [DEFAULT_ROUTER], "listen/endpoints": [],
-                   "scouting/multicast/enabled": False}
+                   "scouting/multicast/enabled": False,
+                   "connect/timeout_ms": {"router": -1, "peer": -1, "client": 30000},
+                   "connect/retry": {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}}
     assert as_dict(resolved_layers(parse(default_mode="router")))["listen/endpoints"] == [DEFAULT_ROUTER]
 
 
@@ -90,3 +93,56 @@ def test_a_config_file_that_sets_mode_and_endpoints_is_obeyed(tmp_path):
         del sub
     finally:
         router.close()
+
+
+def test_a_client_retries_its_router_until_it_listens_within_the_connect_timeout():
+    """The connect timeout is real: a client started before its router opens once the router listens."""
+    import threading
+
+    from agent_runtime.contract.zenoh_options import ZenohOptions
+    from agent_runtime.system.processes import free_port
+    from agent_runtime.transport.zenoh_session import open_session, router_capacity
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    opened: list = []
+    trying = threading.Event()
+
+    def connect() -> None:
+        trying.set()
+        opened.append(open_session(ZenohOptions(connect=(endpoint,))))
+    client = threading.Thread(target=connect)
+    client.start()  # no router yet: zenoh's one try would fail at once (below)
+    router = None
+    try:
+        assert trying.wait(timeout=30)
+        router = open_session(ZenohOptions(mode="router", connect=(), listen=(endpoint,)), router_capacity(4))
+        client.join(timeout=30)
+        assert opened and not client.is_alive()
+        assert opened[0].info.routers_zid()  # linked to the router
+    finally:
+        for s in opened + ([router] if router else []):
+            s.close()
+
+
+def test_a_router_is_sized_for_its_clients():
+    assert dict(router_capacity_entries(10)) == {"transport/unicast/accept_pending": "100"}
+    assert dict(router_capacity_entries(300)) == {"transport/unicast/accept_pending": "316"}
+
+
+def router_capacity_entries(n):
+    from agent_runtime.transport.zenoh_session import router_capacity
+
+    return router_capacity(n)
+
+
+def test_with_a_single_try_a_client_without_its_router_fails_at_once():
+    """What the runtime's default replaces: zenoh's own client default, one try."""
+    import pytest
+
+    from agent_runtime.contract.zenoh_options import ZenohOptions
+    from agent_runtime.system.processes import free_port
+    from agent_runtime.transport.zenoh_session import open_session
+
+    one_try = (("connect/timeout_ms", '{"router": -1, "peer": -1, "client": 0}'),)
+    with pytest.raises(ConnectionError, match="Unable to connect"):
+        open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{free_port()}",), settings=one_try))
