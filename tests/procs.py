@@ -23,9 +23,9 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.protocol import AgentStatus, Event, EventKind
+from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.contract.run_options import RunOptions, agent_argv, consensus_argv, monitor_argv
 from agent_runtime.contract.zenoh_options import LOOPBACK_ANY_PORT, ZenohOptions
 from agent_runtime.core.errors import WireError

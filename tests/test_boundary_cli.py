@@ -53,6 +53,9 @@ def test_out_never_overwrites_silently_never_the_scenario_and_is_checked_first(t
     assert "not writable" in refused("run", str(scen), "--out", "/proc/self/x.rrd", "--runs-dir", str(runs),
                                      cwd=tmp_path)
     assert not runs.exists(), "nothing started"
+    # a monitor started by hand keeps an existing recording too, unless told otherwise
+    assert "exists; pass --force" in refused("monitor", str(scen), "--out", str(existing), cwd=tmp_path)
+    assert existing.read_bytes() == b"precious"
 
 
 # /proc and /sys refuse new files whatever the permission bits say, and root passes every os.access check:

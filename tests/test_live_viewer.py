@@ -33,8 +33,8 @@ import pytest
 from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core.errors import ConsensusError
-from agent_runtime.system.processes import stop_process_groups
 from agent_runtime.core.scenario import load_scenario
+from agent_runtime.system.processes import stop_process_groups
 from tests.procs import SCENARIOS, Watch, consensus, free_port, poll_until, wait_for, wait_listening, wait_running
 from tests.shots import AGENT_PIXELS, agent_pixels, drawn, not_blank
 from viewer.sinks import (DEFAULT_CONNECT_URL, ViewerSinks, add_viewer_arguments, check_sinks, parse_grpc_url,

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.contract.run_folder import AgentProcesses, RunFolder
 from agent_runtime.contract.protocol import EventKind
+from agent_runtime.contract.run_folder import AgentProcesses, RunFolder
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.membership import plan_from_records
 from agent_runtime.core.network import simulate

@@ -11,8 +11,8 @@ import pytest
 
 from agent_runtime.contract.protocol import SCHEMA_VERSION, MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, AgentProcesses, RunFolder, ViewerReady
-from agent_runtime.system.processes import ProcessIdentity
 from agent_runtime.core.errors import ConsensusError
+from agent_runtime.system.processes import ProcessIdentity
 
 
 def test_every_file_of_a_run_has_one_name(tmp_path: Path) -> None:

@@ -31,31 +31,10 @@ import rerun.blueprint as rrb
 from rerun.blueprint.archetypes import TimeAxis
 from rerun.encodings import TimeRange, TimeRangeBoundary
 
-from .entities import (
-    ABSTRACTION,
-    ERROR,
-    EVENTS,
-    GRAPH,
-    GRAPH_CAPTION_OFFSET,
-    GRAPH_INFO,
-    INPUT,
-    LOG10_ERROR,
-    LOG10_SIMULATION,
-    NET_LOG10_MAX_ERROR,
-    NET_MAX_ERROR,
-    OUTPUTS,
-    REPORTS,
-    RUN,
-    SIMULATION,
-    SWITCH_ON_ERROR,
-    SWITCH_ON_LOG10_ERROR,
-    SWITCH_ON_OUTPUTS,
-    TIMELINE,
-    TRACKING,
-    AgentInfo,
-    agent_entity,
-    graph_radius,
-)
+from .entities import (ABSTRACTION, ERROR, EVENTS, GRAPH, GRAPH_CAPTION_OFFSET, GRAPH_INFO, INPUT, LOG10_ERROR,
+                       LOG10_SIMULATION, NET_LOG10_MAX_ERROR, NET_MAX_ERROR, OUTPUTS, REPORTS, RUN, SIMULATION,
+                       SWITCH_ON_ERROR, SWITCH_ON_LOG10_ERROR, SWITCH_ON_OUTPUTS, TIMELINE, TRACKING, AgentInfo,
+                       agent_entity, graph_radius)
 
 # Legends only where there is room; colours are the same everywhere, so the
 # outputs' legend names every agent for all views.

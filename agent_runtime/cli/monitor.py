@@ -42,7 +42,8 @@ def _cmd_monitor(args, run_id: str) -> int:
 
     spec = load(args)
     sinks = sinks_from_args(args, run_id)
-    check_writable([Output(sinks.save, "--out"), Output(args.summary, "--summary")], args.scenario)
+    check_writable([Output(sinks.save, "--out", keep=None if args.force else "pass --force to overwrite it"),
+                    Output(args.summary, "--summary")], args.scenario)
     check_sinks(sinks)  # a viewer that cannot work is one line and exit 2, before anything starts
     warn_insecure(args, "monitor")
     opts = run_options(args, run_id)
@@ -118,6 +119,7 @@ def register(command, common) -> None:
                             "is complete and nothing was rejected; 1 otherwise (it says why).")
     scenario_args(p)
     run_id_arg(p, "default: the scenario file's stem")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--summary", metavar="FILE", help="write a JSON summary (rows per agent, completeness)")
     # consensus run waits for this file before it starts the agents: the live viewers took the recording
     p.add_argument("--ready-file", metavar="FILE", help=argparse.SUPPRESS)

@@ -247,6 +247,8 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         progress = Progress(own, spec, env, run.telemetry) if opts.progress else None
         if run.monitor and run.telemetry:
             viewer_args = list(opts.viewer_args)
+            if "--out" in viewer_args:  # whoever launched the run decided about an existing file already
+                viewer_args.append("--force")
             if opts.live_viewers:
                 folder.viewer_ready.unlink(missing_ok=True)
                 viewer_args += ["--ready-file", str(folder.viewer_ready)]
