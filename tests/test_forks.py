@@ -13,9 +13,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from procs import wait_for
 
 from agent_runtime.launch.forks import ForkServer
-from procs import wait_for
 
 PROBE = r'''
 import json, logging, os, random, signal, sys, threading
