@@ -126,3 +126,19 @@ def test_children_die_with_the_server(tmp_path):
              or Path(f"/proc/{hang.pid}/stat").read_text().split(") ")[1][0] in "ZX",
              timeout=30, what=f"the orphaned child {hang.pid} to end")
     assert hang.poll() is not None
+
+
+def test_a_preloaded_scenario_is_used_only_while_its_file_is_unchanged(tmp_path, monkeypatch):
+    """The fork server checks the run's scenario once; a child gets that spec only for the very same text."""
+    from agent_runtime.core import scenario
+
+    monkeypatch.setattr(scenario, "_PRELOADED", {})
+    path = tmp_path / "paper.toml"
+    text = (Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml").read_text()
+    path.write_text(text)
+    spec = scenario.preload_scenario(path)
+    assert scenario.load_scenario(path) is spec
+    assert scenario.load_scenario(path, t_final=1.0) is not spec  # other overrides: loaded and checked anew
+    path.write_text(text.replace("t_final = 30.0", "t_final = 7.0"))
+    changed = scenario.load_scenario(path)
+    assert changed is not spec and changed.t_final == 7.0 and changed.digest != spec.digest
