@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -28,6 +29,8 @@ def probe(argv):
         signal.pause()
     import numpy as np
     from agent_runtime.contract import protocol
+    from agent_runtime.system.processes import process_age
+    age = process_age()
     fds = {}
     for name in os.listdir("/proc/self/fd"):
         try:
@@ -35,6 +38,7 @@ def probe(argv):
         except OSError:
             pass  # the directory listing's own descriptor, closed already
     data = {
+        "started_ticks": int(open("/proc/self/stat", "rb").read().rsplit(b") ", 1)[1].split()[19]),
         "pid": os.getpid(), "ppid": os.getppid(), "pgid": os.getpgid(0), "sid": os.getsid(0),
         "incarnation": protocol.Origin.new(1).incarnation,
         "np_random": float(np.random.random()), "random": random.random(),
@@ -44,7 +48,7 @@ def probe(argv):
         "wakeup_fd": signal.set_wakeup_fd(-1),
         "fds": fds, "threads": len(os.listdir("/proc/self/task")), "py_threads": threading.active_count(),
         "log_handlers": len(logging.root.handlers), "zenoh_loaded": "zenoh" in sys.modules,
-        "argv": sys.argv,
+        "argv": sys.argv, "age": age,
     }
     with open(out + ".tmp", "w") as f:
         json.dump(data, f)
@@ -96,6 +100,12 @@ def test_children_share_no_random_state_no_descriptor_no_signal_state(server, tm
     assert a["incarnation"] != b["incarnation"]  # protocol.Origin.new draws after the fork
     assert a["np_random"] != b["np_random"]  # numpy's global generator reseeded in each child
     assert a["random"] != b["random"]
+    # launch_to_first_step counts from the child's own start (fork), not from the server's imports
+    server_start = int(Path(f"/proc/{server_pid}/stat").read_bytes().rsplit(b") ", 1)[1].split()[19])
+    server_age = time.clock_gettime(time.CLOCK_BOOTTIME) - server_start / os.sysconf("SC_CLK_TCK")
+    for d in (a, b):
+        assert d["started_ticks"] >= server_start
+        assert 0 <= d["age"] < server_age  # the server had imported everything before this child began
     # the server itself runs one thread: it opened no zenoh session (a session starts the runtime's threads)
     assert len(os.listdir(f"/proc/{server_pid}/task")) == 1
 

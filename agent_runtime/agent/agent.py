@@ -57,12 +57,11 @@ from agent_runtime.core.lockstep import Member, run_lockstep
 from agent_runtime.core.membership import plan_from_scenario
 from agent_runtime.core.network import initial_state, member
 from agent_runtime.core.scenario import ScenarioSpec
-from agent_runtime.system.processes import memory_mb
+from agent_runtime.system.processes import memory_mb, process_age
 from agent_runtime.transport.inbox import Inbox, InboxKind
 
 log = logging.getLogger("consensus.agent")
 
-_LAUNCH_TIME = time.monotonic()  # about the process start: the package is imported first thing
 
 
 @dataclass(frozen=True)
@@ -163,7 +162,7 @@ class Agent:
                 if delay > 0:
                     time.sleep(delay)
             if k == first + 1:
-                self.result.launch_to_first_step = time.monotonic() - _LAUNCH_TIME
+                self.result.launch_to_first_step = process_age()
 
         def record(k: int, mem: Member, s: np.ndarray, v: np.ndarray) -> None:
             if tel is not None:

@@ -131,6 +131,19 @@ def memory_mb(pid: int | str = "self") -> tuple[float | None, float | None]:
     return field(f"/proc/{pid}/status", "VmRSS:"), field(f"/proc/{pid}/smaps_rollup", "Pss:")
 
 
+def process_age() -> float | None:
+    """Seconds since this process began (fork or exec alike: its start time in ``/proc``), None if unknown.
+
+    Not the import time of a module: a forked agent imported its modules in the fork server, long before.
+    """
+    try:
+        stat = Path("/proc/self/stat").read_bytes()
+        start_ticks = int(stat[stat.rindex(b")") + 2:].split()[19])
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
 @dataclass(frozen=True)
 class ProcessIdentity:
     """Who a process is, beyond its pid (which the kernel hands to a new process once it ends).
@@ -240,5 +253,5 @@ def signal_process(expected: ProcessIdentity, sig: int) -> str | None:
             os.close(fd)
 
 
-__all__ = ["ProcessIdentity", "die_with_parent", "free_port", "memory_mb", "process_identity", "signal_process",
+__all__ = ["ProcessIdentity", "die_with_parent", "free_port", "memory_mb", "process_age", "process_identity", "signal_process",
            "stop_process_groups"]
