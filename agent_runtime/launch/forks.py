@@ -76,7 +76,7 @@ def preload(scenario: str | None = None, controller: str | None = None, t_final:
             pass
 
 
-def _child(argv: list[str], log: str, run: Callable[[list[str]], int]) -> None:
+def _child(argv: list[str], log: str, run: Callable[[list[str]], int], server: int) -> None:
     """In the forked child: make it look like a fresh exec'd process, then run ``argv``; never returns."""
     code = 1
     try:
@@ -91,6 +91,8 @@ def _child(argv: list[str], log: str, run: Callable[[list[str]], int]) -> None:
         from agent_runtime.system.processes import die_with_parent
 
         die_with_parent()
+        if os.getppid() != server:  # the server died before the death signal was armed: no signal will come
+            os._exit(1)
         fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         null = os.open(os.devnull, os.O_RDONLY)
         os.dup2(null, 0)
@@ -148,6 +150,7 @@ def serve(run: Callable[[list[str]], int], argv: Sequence[str] = ()) -> int:
     sel.register(sys.stdin.fileno(), selectors.EVENT_READ, "in")
     sel.register(rd, selectors.EVENT_READ, "child")
     buf = b""
+    server = os.getpid()
     children: set[int] = set()
     stdin_open = True
 
@@ -196,7 +199,7 @@ def serve(run: Callable[[list[str]], int], argv: Sequence[str] = ()) -> int:
                     say({"name": name, "error": f"fork failed: {exc}"})
                     continue
                 if pid == 0:
-                    _child(argv, log, run)
+                    _child(argv, log, run, server)
                 children.add(pid)
                 say({"name": name, "pid": pid})
         reap()
