@@ -408,18 +408,20 @@ def start_sites(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_
                           capture_output=True, text=True, timeout=120, check=False)
     assert made.returncode == 0, made.stderr
     for k in SITES:
-        procs.start(f"router-{k}", fabric.cli(k, "router", "--secure", bundle, "--site", f"site{k}"))
+        procs.start(f"router-{k}", fabric.inside(k, consensus("router", "--secure", str(bundle), "--site", f"site{k}")))
     for k in SITES:
         wait_site_listening(fabric, procs, k)
-    procs.start("monitor", fabric.cli("A", "monitor", scenario, "--run-id", run_id, "--secure", bundle,
-                                      "--out", "run.rrd", "--summary", "monitor.json", "--barrier-timeout", "120"))
+    procs.start("monitor", fabric.inside("A", consensus("monitor", str(scenario), "--run-id", run_id, "--secure",
+                                                        str(bundle), "--out", "run.rrd", "--summary", "monitor.json",
+                                                        "--barrier-timeout", "120")))
     cache = folder / "designs"
     cache.mkdir()
     for k, ids in SITES.items():
         for i in ids:
-            procs.start(f"agent-{i}", fabric.cli(k, "agent", scenario, "--id", str(i), "--run-id", run_id,
-                                                 "--secure", bundle, "--result", f"agent-{i}.json",
-                                                 "--design-cache", cache, "--barrier-timeout", "120", *agent_extra))
+            procs.start(f"agent-{i}", fabric.inside(k, consensus(
+                "agent", str(scenario), "--id", str(i), "--run-id", run_id, "--secure", str(bundle),
+                "--result", f"agent-{i}.json", "--design-cache", str(cache), "--barrier-timeout", "120",
+                *agent_extra)))
     return bundle
 
 
