@@ -19,6 +19,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -27,7 +28,7 @@ from agent_runtime.contract import keys
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.protocol import AgentResult, MonitorSummary
 from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder
-from agent_runtime.contract.run_options import RunOptions
+from agent_runtime.contract.run_options import RunOptions, faults_of, lockstep_refusals
 from agent_runtime.core.errors import ConsensusError, raise_if
 from agent_runtime.core.scenario import ScenarioSpec, load_scenario, save_scenario, scenario_from_dict
 from agent_runtime.launch.verdict import Verdict
@@ -37,14 +38,14 @@ __all__ = ["RunReport", "design", "read_recording", "run", "scenario", "simulate
 
 
 def scenario(source: ScenarioSpec | Mapping[str, Any] | str | Path, *, controller: str | None = None,
-             t_final: float | None = None) -> ScenarioSpec:
+             t_final: float | None = None, timing: str | None = None) -> ScenarioSpec:
     """A checked scenario from a file (TOML or JSON), a bundled scenario's name (``"paper"``: a file of that
     name wins), a dict of the file's tables, or a spec.
 
     Every problem is reported at once in one ``ScenarioError``, exactly as for a file.
     """
     if isinstance(source, ScenarioSpec):
-        if controller is None and t_final is None:
+        if controller is None and t_final is None and timing is None:
             return source
         source = source.raw
     if isinstance(source, Mapping):
@@ -55,10 +56,12 @@ def scenario(source: ScenarioSpec | Mapping[str, Any] | str | Path, *, controlle
                              for a in raw.get("agents", [])]
         if t_final is not None:
             raw["t_final"] = t_final
+        if timing is not None:
+            raw["timing"] = timing
         return scenario_from_dict(raw, source=str(raw.get("name", "<scenario>")))
     from agent_runtime.core.bundled import resolve_scenario
 
-    return load_scenario(resolve_scenario(str(source)), controller=controller, t_final=t_final)
+    return load_scenario(resolve_scenario(str(source)), controller=controller, t_final=t_final, timing=timing)
 
 
 def design(spec: ScenarioSpec):
@@ -110,18 +113,24 @@ class RunReport:
 def run(spec: ScenarioSpec | Mapping[str, Any] | str | Path, *, runs_dir: str | Path = DEFAULT_RUNS_DIR,
         run_id: str | None = None, insecure: bool = False, viewers: Sequence[str] = ("save",),
         out: str | Path | None = None, check_reference: bool = True, progress: bool = False,
-        controller: str | None = None, t_final: float | None = None, **options: Any) -> RunReport:
+        controller: str | None = None, t_final: float | None = None, timing: str | None = None,
+        **options: Any) -> RunReport:
     """Run ``spec`` as separate processes, like ``consensus run``; block until it ends.
 
     ``options`` are ``RunOptions`` fields (``stage_timeout``, ``realtime``,
-    ``telemetry``, ...).  The scenario the processes read is written to the
+    ``telemetry``, the asynchronous mode's ``loss``, ``delay_ms`` = "LO:HI", ``clock_drift``,
+    ``fault_seed``, ...); ``timing`` overrides the scenario's.  The scenario the processes read is written to the
     run's folder as ``scenario.json``.
     """
     from agent_runtime.core.budget import check_run_budget
     from agent_runtime.launch.launcher import LaunchOptions, launch, new_run_id
 
-    spec = scenario(spec, controller=controller, t_final=t_final)
+    spec = scenario(spec, controller=controller, t_final=t_final, timing=timing)
     check_run_budget(spec, allow_large=bool(options.get("allow_large", False)))
+    if spec.is_async:
+        faults_of(SimpleNamespace(**options), spec.ids)  # every problem at once, before any process starts
+    else:
+        raise_if(lockstep_refusals(SimpleNamespace(**options), spec.source), ConsensusError)
     try:
         run_id = keys.check_run_id(run_id or new_run_id(spec.name))
     except ValueError as exc:

@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         from agent_runtime.core.agent_designs import design_one_body
         from agent_runtime.core.scenario import load_scenario
 
-        spec = load_scenario(args.scenario, controller=args.controller, t_final=args.t_final)
+        spec = load_scenario(args.scenario, controller=args.controller, t_final=args.t_final, timing=args.timing)
         dyn, body = design_one_body(spec.agent(args.id))
     except ConsensusError as err:
         print(str(err), file=sys.stderr)

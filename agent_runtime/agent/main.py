@@ -44,7 +44,8 @@ def run_agent(cfg: AgentConfig) -> ExitCode:
     """Entry point of ``consensus agent``: returns the process exit code."""
     result = AgentResult(agent=cfg.agent_id)
     try:
-        spec = load_scenario(cfg.run.scenario, controller=cfg.run.controller, t_final=cfg.run.t_final)
+        spec = load_scenario(cfg.run.scenario, controller=cfg.run.controller, t_final=cfg.run.t_final,
+                           timing=cfg.run.timing)
         spec.agent(cfg.agent_id)
         dyn, report = own_design(cfg.run, cfg.agent_id, spec)
     except ConsensusError as err:

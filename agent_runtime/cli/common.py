@@ -6,7 +6,8 @@ import logging
 from pathlib import Path
 
 from agent_runtime.contract import keys
-from agent_runtime.contract.run_options import SCENARIO_OPTIONS, RunOptions, add_run_arguments, from_args
+from agent_runtime.contract.run_options import (FAULT_OPTIONS, SCENARIO_OPTIONS, RunOptions, add_run_arguments,
+                                                faults_of, from_args, lockstep_refusals)
 from agent_runtime.contract.zenoh_options import options_from_args
 from agent_runtime.core.errors import ConsensusError, raise_if
 
@@ -28,32 +29,7 @@ def scenario_args(p: argparse.ArgumentParser) -> None:
 
 def fault_args(p: argparse.ArgumentParser) -> None:
     """The injected faults of the asynchronous mode (docs/async.md): off unless asked for, seeded."""
-    g = p.add_argument_group("injected faults (timing async)")
-    g.add_argument("--loss", type=float, default=0.0, metavar="P",
-                   help="drop each message with probability P (default 0)")
-    g.add_argument("--delay-ms", default="0:0", metavar="LO:HI",
-                   help="delay each message uniformly in [LO, HI] milliseconds, which reorders them (default 0:0)")
-    g.add_argument("--clock-drift", type=float, default=0.0, metavar="D",
-                   help="each agent's clock runs at a rate off by up to +-D, e.g. 0.01 (default 0)")
-    g.add_argument("--fault-seed", type=int, default=0, metavar="N",
-                   help="seeds the faults, apart from the scenario's own seed that draws x0 (default 0)")
-
-
-def faults_of(args, ids):
-    """The ``FaultSpec`` the fault flags ask for, every problem listed at once."""
-    from agent_runtime.core.async_faults import FaultSpec, fault_problems, parse_delay_ms
-
-    problems = []
-    try:
-        delay = parse_delay_ms(getattr(args, "delay_ms", "0:0"))
-    except ConsensusError as err:
-        problems.extend(err.problems)
-        delay = (0.0, 0.0)
-    faults = FaultSpec(loss=getattr(args, "loss", 0.0), delay_ms=delay, clock_drift=getattr(args, "clock_drift", 0.0),
-                       fault_seed=getattr(args, "fault_seed", 0))
-    problems += [f"--{p}" for p in fault_problems(faults, ids)]
-    raise_if(problems, ConsensusError, header=f"{len(problems)} problem(s) with the injected faults")
-    return faults
+    add_run_arguments(p, FAULT_OPTIONS, group="injected faults (timing async)")
 
 
 def run_id_of(args, default: str) -> str:
@@ -72,8 +48,13 @@ def load(args):
     from agent_runtime.core.budget import check_run_budget
     from agent_runtime.core.scenario import load_scenario
 
-    spec = load_scenario(args.scenario, controller=args.controller, t_final=args.t_final)
+    spec = load_scenario(args.scenario, controller=args.controller, t_final=args.t_final,
+                         timing=getattr(args, "timing", None))
     check_run_budget(spec, allow_large=getattr(args, "allow_large", False))
+    if spec.is_async:
+        faults_of(args, spec.ids)  # refused now, with every problem, before any process starts
+    else:
+        raise_if(lockstep_refusals(args, spec.source), ConsensusError)
     return spec
 
 

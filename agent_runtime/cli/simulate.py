@@ -28,12 +28,9 @@ def cmd_simulate(args) -> int:
         return _simulate_async(args, spec)
     from agent_runtime.core.errors import ConsensusError, raise_if
 
-    asked = [flag for flag, given in (("--loss", getattr(args, "loss", 0.0)),
-                                      ("--delay-ms", getattr(args, "delay_ms", "0:0") not in ("0:0", "0")),
-                                      ("--clock-drift", getattr(args, "clock_drift", 0.0)),
-                                      ("--naive", getattr(args, "naive", False))) if given]
-    raise_if([f"{flag}: for timing = \"async\" only; {spec.source} has timing = \"lockstep\", whose every "
-              "stage is a barrier with nothing lost or late" for flag in asked], ConsensusError)
+    if getattr(args, "naive", False):
+        raise_if([f"--naive: for timing = \"async\" only; {spec.source} has timing = \"lockstep\", whose every "
+                  "stage is a barrier with nothing lost or late"], ConsensusError)
     dyn = dynamics_of(spec)
     res = (simulate_fast if fast else simulate)(spec, dyn)
     err = np.abs(res.error())

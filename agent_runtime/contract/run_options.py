@@ -18,9 +18,13 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from agent_runtime.contract.zenoh_options import ZenohOptions
+from agent_runtime.core.async_faults import FaultSpec, fault_problems, parse_delay_ms
 from agent_runtime.core.control_law import CONTROLLERS
+from agent_runtime.core.errors import ConsensusError, raise_if
+from agent_runtime.core.scenario_schema import TIMINGS
 
 CONTROLLER_CHOICES = CONTROLLERS  # core/control_law.py: the laws an agent can run
+TIMING_CHOICES = TIMINGS  # core/scenario_schema.py
 
 
 @dataclass(frozen=True)
@@ -40,6 +44,12 @@ class RunOptions:
     allow_large: bool = False  # accept runs beyond the size bounds of scenario.run_budget
     secure: str | None = None  # a secure bundle directory (security.py); None: plain TCP
     design_cache: str | None = None  # a directory the agents share identical designs in (design_cache.py)
+    timing: str | None = None  # override the scenario's timing ("lockstep" | "async"); it changes the digest
+    # the asynchronous mode's injected faults (docs/async.md): off unless asked for, seeded apart from x0
+    loss: float = 0.0
+    delay_ms: str = "0:0"  # "LO:HI" milliseconds (of the run's virtual time), checked by faults_of
+    clock_drift: float = 0.0
+    fault_seed: int = 0
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def with_(self, **changes: Any) -> "RunOptions":
@@ -107,14 +117,26 @@ OPTIONS: dict[str, Flag] = {f.name: f for f in (
          "refusing it up front", kind="true"),
     Flag("secure", "--secure", "a secure bundle directory (`consensus secure init`): mutual TLS with this "
          "process's certificate and the run's access-control policy", metavar="DIR"),
+    Flag("timing", "--timing", "override the scenario's timing: lockstep (every RK4 stage a barrier, bit-identical to "
+         "the in-process reference) or async (own clocks, own steps, never waiting; cumulative flows keep the exact "
+         "average: docs/async.md)", choices=TIMING_CHOICES),
+    Flag("loss", "--loss", "timing async: drop each message with probability P (default {default:g})", type=float,
+         metavar="P"),
+    Flag("delay_ms", "--delay-ms", "timing async: delay each message uniformly in [LO, HI] milliseconds, which "
+         "reorders them (default {default})", metavar="LO:HI"),
+    Flag("clock_drift", "--clock-drift", "timing async: each agent's clock runs at a rate off by up to +-D, e.g. "
+         "0.01 (default {default:g})", type=float, metavar="D"),
+    Flag("fault_seed", "--fault-seed", "timing async: seeds the faults, apart from the scenario's own seed that "
+         "draws x0 (default {default})", type=int, metavar="N"),
     Flag("design_cache", "--design-cache", "agents with the same plant and design options compute their design "
          "once, sharing it in DIR, and at most one design process per core runs at once (consensus run gives "
          "<run folder>/designs)", metavar="DIR"),
 )}
 
-SCENARIO_OPTIONS = ("controller", "t_final", "allow_large")
+SCENARIO_OPTIONS = ("controller", "t_final", "timing", "allow_large")
+FAULT_OPTIONS = ("loss", "delay_ms", "clock_drift", "fault_seed")
 AGENT_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "realtime", "telemetry", "monitor",
-                                    "express", "secure", "design_cache")
+                                    "express", "secure", "design_cache") + FAULT_OPTIONS
 MONITOR_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "secure")
 _DEFAULTS = {f.name: f.default for f in fields(RunOptions) if f.name in OPTIONS}
 
@@ -170,3 +192,30 @@ def design_argv(opts: RunOptions, agent_id: int) -> list[str]:
     """The command line of the short-lived design process of one agent."""
     return [sys.executable, "-m", "agent_runtime.agent.design_process", opts.scenario, "--id", str(agent_id),
             *option_argv(opts, SCENARIO_OPTIONS)]
+
+
+def faults_of(opts: Any, ids: Iterable[int] | None = None) -> FaultSpec:
+    """The ``FaultSpec`` the fault options ask for (a ``RunOptions`` or parsed arguments), every problem at once."""
+    problems = []
+    try:
+        delay = parse_delay_ms(getattr(opts, "delay_ms", "0:0"))
+    except ConsensusError as err:
+        problems.extend(err.problems)
+        delay = (0.0, 0.0)
+    faults = FaultSpec(loss=getattr(opts, "loss", 0.0), delay_ms=delay, clock_drift=getattr(opts, "clock_drift", 0.0),
+                       fault_seed=getattr(opts, "fault_seed", 0))
+    problems += [f"--{p}" for p in fault_problems(faults, ids)]
+    raise_if(problems, ConsensusError, header=f"{len(problems)} problem(s) with the injected faults")
+    return faults
+
+
+def faults_asked(opts: Any) -> list[str]:
+    """The fault flags given with a value other than their default (each meaningless in a lockstep run)."""
+    return [OPTIONS[name].flag for name in FAULT_OPTIONS
+            if getattr(opts, name, _DEFAULTS[name]) not in (_DEFAULTS[name], *(("0",) if name == "delay_ms" else ()))]
+
+
+def lockstep_refusals(opts: Any, source: str) -> list[str]:
+    """Why the fault options cannot apply to a lockstep scenario (empty: none was given)."""
+    return [f'{flag}: for timing = "async" only; {source} has timing = "lockstep", whose every stage is a barrier '
+            "with nothing lost or late (pass --timing async to run it asynchronously)" for flag in faults_asked(opts)]
