@@ -7,8 +7,8 @@ import struct
 import pytest
 
 from agent_runtime.contract import async_wire, protocol
-from agent_runtime.contract.async_wire import (ACK_TYPE, FLOW_TYPE, AckPacket, FlowPacket, decode_async, encode_ack,
-                                               encode_flow, flow_size)
+from agent_runtime.contract.async_wire import (ACK_TYPE, BROADCAST, FLOW_TYPE, AckPacket, FlowPacket, decode_async,
+                                               encode_ack, encode_flow, flow_size)
 from agent_runtime.contract.protocol import Reject
 from agent_runtime.core.async_flows import Ack, FlowMessage
 from agent_runtime.core.errors import WireError
@@ -34,13 +34,15 @@ def decode(payload, m=1, h=H, key_sender=2):
 def test_a_flow_message_round_trips_to_the_last_bit():
     w = writer()
     msg = flow(final=True)
-    first = decode(encode_flow(w, msg, attempt=3))
+    first = decode(encode_flow(w, msg, attempt=3, to=5))
     second = decode(encode_flow(w, msg))
     assert type(first) is FlowPacket
     assert first.message == msg  # every float's bits, the incarnations of the flows, the final flag
     assert first.message.same_value(msg) and first.message.final
     assert (first.attempt, second.attempt) == (3, 0)
     assert (first.header_seq, second.header_seq) == (0, 1)  # the header counts every message on the key
+    assert (first.to, second.to) == (5, BROADCAST)
+    assert first.is_for(5) and not first.is_for(3) and second.is_for(3)
     assert len(encode_flow(w, msg)) == flow_size(1, 2)
 
 
@@ -95,7 +97,7 @@ def _at(payload: bytes, offset: int, fmt: str, *values) -> bytes:
 
 GOOD = encode_flow(writer(), flow())
 H0 = protocol.STAGE_HEADER_SIZE
-FIRST_FLOW = H0 + 8 + 8 + 6  # t, z, attempt + count
+FIRST_FLOW = H0 + 8 + 8 + 10  # t, z, attempt, to, count
 OTHER_RUN = protocol.Envelope("run-other", ENV.digest)
 OTHER_DIGEST = protocol.Envelope(ENV.run, "ffffffffffffffff")
 
@@ -115,7 +117,8 @@ OTHER_DIGEST = protocol.Envelope(ENV.run, "ffffffffffffffff")
     (GOOD[:H0 + 8], Reject.FIELD, "at least"),
     (GOOD + b"\x00", Reject.FIELD, "with 2 flows"),
     (GOOD[:-1], Reject.FIELD, "with 2 flows"),
-    (_at(GOOD, H0 + 16, "<IH", 0, 3), Reject.FIELD, "with 3 flows"),
+    (_at(GOOD, H0 + 16, "<IIH", 0, BROADCAST, 3), Reject.FIELD, "with 3 flows"),
+    (_at(GOOD, H0 + 20, "<I", 4), Reject.NOT_NEIGHBOUR, "a copy to agent 4"),
     (_at(GOOD, H0, "<d", math.nan), Reject.NON_FINITE, "nan"),
     (_at(GOOD, H0 + 8, "<d", math.inf), Reject.NON_FINITE, "inf"),
     (_at(GOOD, FIRST_FLOW + 12, "<d", -math.inf), Reject.NON_FINITE, "-inf"),

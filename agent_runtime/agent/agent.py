@@ -72,6 +72,7 @@ class AgentConfig:
     run: RunOptions
     agent_id: int
     result: str | None = None
+    steps_log: str | None = None  # timing async: where the step log goes (contract/async_log.py)
 
 
 class Stopped(AgentFault):

@@ -22,10 +22,11 @@ def cmd_agent(args) -> int:
     from agent_runtime.agent.main import run_agent
 
     run_id = run_id_of(args, default_run_id(args))
-    check_writable([Output(args.result, "--result"), Output(args.design_cache, "--design-cache", folder=True)],
+    check_writable([Output(args.result, "--result"), Output(args.steps_log, "--steps-log"), Output(args.design_cache, "--design-cache", folder=True)],
                    args.scenario)
     warn_insecure(args, f"agent {args.id}")
-    code = run_agent(AgentConfig(run=run_options(args, run_id), agent_id=args.id, result=args.result))
+    code = run_agent(AgentConfig(run=run_options(args, run_id), agent_id=args.id, result=args.result,
+                                 steps_log=args.steps_log))
     # The session is closed and the result written: leave at once. A normal interpreter exit
     # was measured to add about a second (tearing down zenoh's threads).
     logging.shutdown()
@@ -45,6 +46,8 @@ def register(command, common) -> None:
     p.add_argument("--id", type=int, required=True, help="the agent id in the scenario")
     run_id_arg(p, "default: the scenario file's stem; every agent of a run must use the same")
     p.add_argument("--result", metavar="FILE", help="write a JSON result (status, final state, counters)")
+    p.add_argument("--steps-log", metavar="FILE", help="timing async: write the step log (what the agent computed and "
+                                                       "which neighbour values it used), which `consensus run` replays")
     add_run_arguments(p, [n for n in AGENT_OPTIONS if n not in SCENARIO_OPTIONS])
     add_zenoh_arguments(p, default_mode="client")
     p.set_defaults(func=cmd_agent)

@@ -5,13 +5,16 @@ hash, digest, sender, incarnation, header sequence, then a step field, a stage b
 type codes of their own, fixed on the wire::
 
     flow (8):  header (step = the flow sequence k, stage byte = flags: bit 0 final, m)
-               | t f64 | z m x f64 | attempt u32 | n u16 | n x (neighbour u32 | its incarnation u64 | m x f64)
+               | t f64 | z m x f64 | attempt u32 | to u32 | n u16 | n x (neighbour u32 | its incarnation u64 | m x f64)
     ack  (9):  header (step = the sequence acknowledged, stage byte 0, m 0) | to u32 | to's incarnation u64
 
 The header's sequence counts every message the process put on its key (hellos, flows, acks,
 aborts alike), so a receiver sees a gap when a message never reached it; the flow sequence k is
 the sender's step count (a retransmission repeats it, with ``attempt`` 1, 2, ...: the injected
-faults draw a retransmission's fate from it, ``core/async_faults.py``).  A flow message states,
+faults draw a retransmission's fate from it, ``core/async_faults.py``).  ``to`` is the neighbour the
+copy is for (``BROADCAST``: every neighbour): with injected faults each neighbour's copy meets its
+own fate at the sender (lost, or put after its own delay), and a receiver ignores the copies meant
+for others.  A flow message states,
 for each neighbour j of the sender, the cumulative mass P_sender,j it has sent to that life of j.
 
 ``decode_async`` checks everything once, here, and raises ``WireError`` with a ``Reject`` reason:
@@ -34,19 +37,24 @@ from agent_runtime.core.errors import WireError
 
 FLOW_TYPE, ACK_TYPE = 8, 9
 FINAL_FLAG = 1
+BROADCAST = 0xFFFFFFFF  # a flow copy for every neighbour (no injected faults: one put per step)
 MAX_FLOW_BYTES = 64 * 1024  # a flow message of a sender with about 2 700 neighbours (m = 1): nothing larger is read
-_ATTEMPT_COUNT = struct.Struct("<IH")
+_ATTEMPT_COUNT = struct.Struct("<IIH")  # attempt, to, number of flows
 _PEER = struct.Struct("<IQ")
 _T = struct.Struct("<d")
 
 
 @dataclass(frozen=True, slots=True)
 class FlowPacket:
-    """A decoded flow message and what the wire adds: the header sequence, the retransmission attempt."""
+    """A decoded flow message and what the wire adds: the header sequence, the attempt, the addressee."""
 
     message: FlowMessage
     header_seq: int
     attempt: int
+    to: int = BROADCAST
+
+    def is_for(self, agent: int) -> bool:
+        return self.to == BROADCAST or self.to == agent
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,14 +71,14 @@ def _head(writer: Writer, typ: int, step: int, stage: int, m: int) -> bytes:
                              writer.origin.incarnation, seq, step, stage, m)
 
 
-def encode_flow(writer: Writer, msg: FlowMessage, attempt: int = 0) -> bytes:
-    """``msg`` in the flow layout; the writer's origin must be the message's sender and life."""
+def encode_flow(writer: Writer, msg: FlowMessage, attempt: int = 0, to: int = BROADCAST) -> bytes:
+    """``msg`` in the flow layout, the copy for ``to``; the writer's origin must be the message's sender and life."""
     if (msg.sender, msg.incarnation) != (writer.origin.sender, writer.origin.incarnation):
         raise ValueError(f"agent {writer.origin.sender} cannot write the message of agent {msg.sender}")
     m = len(msg.z)
     floats = struct.Struct(f"<{m}d")
     parts = [_head(writer, FLOW_TYPE, msg.seq, FINAL_FLAG if msg.final else 0, m), _T.pack(msg.t), floats.pack(*msg.z),
-             _ATTEMPT_COUNT.pack(attempt, len(msg.flows))]
+             _ATTEMPT_COUNT.pack(attempt, to, len(msg.flows))]
     for j, inc, p in msg.flows:
         parts += [_PEER.pack(j, inc), floats.pack(*p)]
     return b"".join(parts)
@@ -135,7 +143,7 @@ def decode_async(payload: bytes, env: Envelope, *, key_sender: int, m: int, neig
     at = STAGE_HEADER_SIZE
     (t,) = _T.unpack_from(payload, at)
     z = floats.unpack_from(payload, at + 8)
-    attempt, n = _ATTEMPT_COUNT.unpack_from(payload, at + 8 + 8 * m)
+    attempt, to, n = _ATTEMPT_COUNT.unpack_from(payload, at + 8 + 8 * m)
     if len(payload) != flow_size(m, n):
         raise _fail(Reject.FIELD, f"a flow message of {len(payload)} bytes with {n} flows, expected "
                     f"{flow_size(m, n)} bytes")
@@ -155,11 +163,13 @@ def decode_async(payload: bytes, env: Envelope, *, key_sender: int, m: int, neig
                     "neighbours")
     if len(set(named)) != len(named):
         raise _fail(Reject.FIELD, f"agent {key_sender} names a neighbour twice in its flows {brief(named)}")
+    if to != BROADCAST and to not in neighbours:
+        raise _fail(Reject.NOT_NEIGHBOUR, f"agent {key_sender} addresses a copy to agent {to}, not its neighbour")
     if h is not None and t != k * h:
         raise _fail(Reject.FIELD, f"agent {key_sender}'s message {k} says t = {t!r}, expected k h = {k * h!r}")
     msg = FlowMessage(sender=key_sender, incarnation=inc, seq=k, t=t, z=z, flows=tuple(flows),
                       final=bool(flags & FINAL_FLAG))
-    return FlowPacket(msg, seq, attempt)
+    return FlowPacket(msg, seq, attempt, to)
 
 
 def _ack(payload: bytes, key_sender: int, inc: int, seq: int, k: int, stage: int, mm: int,
@@ -174,5 +184,5 @@ def _ack(payload: bytes, key_sender: int, inc: int, seq: int, k: int, stage: int
     return AckPacket(Ack(sender=key_sender, to=to, to_incarnation=to_inc, seq=k), seq)
 
 
-__all__ = ["ACK_TYPE", "FLOW_TYPE", "MAX_FLOW_BYTES", "AckPacket", "FlowPacket", "decode_async", "encode_ack",
+__all__ = ["ACK_TYPE", "BROADCAST", "FLOW_TYPE", "MAX_FLOW_BYTES", "AckPacket", "FlowPacket", "decode_async", "encode_ack",
            "encode_flow", "flow_size"]

@@ -626,6 +626,9 @@ class AgentResult:
     rounds: int = 0  # exchange rounds done (4 per step)
     #: open membership: {"first", "last": steps computed, "edges": EdgeBook.records(), "flows": {j: [...]}}
     membership: dict | None = None
+    #: timing async: {"h", "steps", "rate", "incarnation", "flushed", "unflushed": {j: size}, "dropped": [j...],
+    #: "counters": {name: n}, "links": {j: {name: n}}} (agent/async_loop.py)
+    asynchronous: dict | None = None
 
     def write(self, path: str | Path | None) -> None:
         if path:

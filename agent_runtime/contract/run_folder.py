@@ -4,6 +4,7 @@
 
     agent-<i>.json      agent i's result (``protocol.AgentResult``)
     agent-<i>.log       agent i's stdout and stderr
+    agent-<i>.steps     timing async: agent i's step log, what it computed and used (``async_log.py``)
     monitor.json        the monitor's summary (``protocol.MonitorSummary``), its failure included
     monitor.log         the monitor's stdout and stderr
     summary.txt         the summary as the launcher printed it (the verdict, ``launch/verdict.py``)
@@ -67,6 +68,10 @@ class RunFolder:
 
     def agent_log(self, agent: int) -> Path:
         return self.path / f"agent-{agent}.log"
+
+    def async_log(self, agent: int) -> Path:
+        """Timing async: agent i's step log (``contract/async_log.py``), which the launcher replays."""
+        return self.path / f"agent-{agent}.steps"
 
     @property
     def monitor_summary(self) -> Path:

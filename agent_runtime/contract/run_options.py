@@ -172,10 +172,10 @@ def consensus_argv(command: str, *args: str) -> list[str]:
     return [sys.executable, "-m", "agent_runtime.cli", command, *args]
 
 
-def agent_argv(opts: RunOptions, agent_id: int, *, result: str | None = None,
+def agent_argv(opts: RunOptions, agent_id: int, *, result: str | None = None, steps_log: str | None = None,
                zenoh: ZenohOptions | None = None) -> list[str]:
-    """The command line of agent ``agent_id`` of this run."""
-    extra = ["--result", result] if result else []
+    """The command line of agent ``agent_id`` of this run (``steps_log``: timing async, its step log)."""
+    extra = (["--result", result] if result else []) + (["--steps-log", steps_log] if steps_log else [])
     return consensus_argv("agent", opts.scenario, "--id", str(agent_id), "--run-id", opts.run_id, *extra,
                           *option_argv(opts, AGENT_OPTIONS), *(zenoh or opts.zenoh).to_args())
 
