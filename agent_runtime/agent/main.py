@@ -9,6 +9,7 @@ from agent_runtime.agent.agent import Agent, AgentConfig, Stopped
 from agent_runtime.agent.own_design import own_design
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.protocol import AgentResult, AgentStatus, FaultKind
+from agent_runtime.contract.run_options import faults_of
 from agent_runtime.core.errors import AgentFault, ConsensusError
 from agent_runtime.core.scenario import load_scenario
 
@@ -47,13 +48,20 @@ def run_agent(cfg: AgentConfig) -> ExitCode:
         spec = load_scenario(cfg.run.scenario, controller=cfg.run.controller, t_final=cfg.run.t_final,
                            timing=cfg.run.timing)
         spec.agent(cfg.agent_id)
+        if spec.is_async:
+            faults_of(cfg.run, spec.ids)  # every problem with the fault options, before anything starts
         dyn, report = own_design(cfg.run, cfg.agent_id, spec)
     except ConsensusError as err:
         log.error("%s", err)
         result.status, result.error = AgentStatus.INVALID, str(err)
         result.write(cfg.result)
         return ExitCode.INVALID
-    agent = Agent(cfg, spec, dyn, report)
+    if spec.is_async:
+        from agent_runtime.agent.async_loop import AsyncAgentProcess
+
+        agent = AsyncAgentProcess(cfg, spec, dyn, report)
+    else:
+        agent = Agent(cfg, spec, dyn, report)
     stop_on_signals(agent)
     try:
         agent.run()

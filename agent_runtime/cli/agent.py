@@ -22,8 +22,8 @@ def cmd_agent(args) -> int:
     from agent_runtime.agent.main import run_agent
 
     run_id = run_id_of(args, default_run_id(args))
-    check_writable([Output(args.result, "--result"), Output(args.steps_log, "--steps-log"), Output(args.design_cache, "--design-cache", folder=True)],
-                   args.scenario)
+    check_writable([Output(args.result, "--result"), Output(args.steps_log, "--steps-log"),
+                    Output(args.design_cache, "--design-cache", folder=True)], args.scenario)
     warn_insecure(args, f"agent {args.id}")
     code = run_agent(AgentConfig(run=run_options(args, run_id), agent_id=args.id, result=args.result,
                                  steps_log=args.steps_log))

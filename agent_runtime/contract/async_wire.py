@@ -113,7 +113,8 @@ def decode_async(payload: bytes, env: Envelope, *, key_sender: int, m: int, neig
     if typ in (STAGE_TYPE, ABORT_TYPE):
         msg = protocol.decode_z(payload, env, key_sender=key_sender, m=m)
         if type(msg) is StageMessage and not msg.is_hello:
-            raise _fail(Reject.TYPE, f"a lockstep stage value (step {msg.step} stage {msg.stage}) in an asynchronous run")
+            raise _fail(Reject.TYPE, f"a lockstep stage value (step {msg.step} stage {msg.stage}) in an "
+                        "asynchronous run")
         return msg
     magic, ver, typ, run, dig, sender, inc, seq, k, flags, mm = STAGE_HEADER.unpack_from(payload)
     if ver != SCHEMA_VERSION:
@@ -184,5 +185,5 @@ def _ack(payload: bytes, key_sender: int, inc: int, seq: int, k: int, stage: int
     return AckPacket(Ack(sender=key_sender, to=to, to_incarnation=to_inc, seq=k), seq)
 
 
-__all__ = ["ACK_TYPE", "BROADCAST", "FLOW_TYPE", "MAX_FLOW_BYTES", "AckPacket", "FlowPacket", "decode_async", "encode_ack",
-           "encode_flow", "flow_size"]
+__all__ = ["ACK_TYPE", "BROADCAST", "FLOW_TYPE", "MAX_FLOW_BYTES", "AckPacket", "FlowPacket", "decode_async",
+           "encode_ack", "encode_flow", "flow_size"]

@@ -343,6 +343,12 @@ class AsyncAgent:
         self._prepare()
         self._set_z()
 
+    def consensus_input(self) -> np.ndarray:
+        """v_i = (u_i - b_i z_i) / w_i with the values held now: what the lower level is fed (for telemetry)."""
+        _, edges, u = self._inputs
+        b = math.fsum(g for _, g, _ in edges)
+        return (np.asarray(u, dtype=float).reshape(self.m) - b * np.asarray(self.z)) / self.setup.weight
+
     def has_news(self) -> bool:
         """Is something in the inbox that is not held yet (a take-in would change the values used)?"""
         return any(self.held.get(j) is not msg for j, msg in self.inbox.items())

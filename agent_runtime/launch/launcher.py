@@ -240,7 +240,8 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
             if opts.live_viewers:
                 wait_for_viewer(procs["monitor"], folder)
         for a in spec.agents:
-            cmd = agent_argv(child_run, a.id, result=str(folder.agent_result(a.id)))
+            cmd = agent_argv(child_run, a.id, result=str(folder.agent_result(a.id)),
+                             steps_log=str(folder.async_log(a.id)) if spec.is_async else None)
             procs[f"agent {a.id}"] = spawn(cmd + list(opts.extra_agent_args.get(a.id, ())), folder.agent_log(a.id))
         AgentProcesses.started(run.run_id, {a.id: (procs[f"agent {a.id}"].pid, procs[f"agent {a.id}"].args)
                                             for a in spec.agents}).write(folder.agents)
