@@ -20,7 +20,6 @@ scheduled joins and leaves, and ``api.RunReport.verdict`` is this object.
 """
 from __future__ import annotations
 
-import enum
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,35 +33,11 @@ from agent_runtime.core import invariant
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.membership import Plan, component_targets, final_components, plan_from_records
 from agent_runtime.core.scenario import ScenarioSpec
+from agent_runtime.launch.checks import Check, CheckKind
 
 #: the largest state deviation from the reference that still "agrees" (0 is "identical")
 REFERENCE_TOLERANCE = 1e-12
 LOG_TAIL_LINES = 3  # lines of a failed agent's log quoted in the summary
-
-
-class CheckKind(enum.StrEnum):
-    AGENT = "agent"
-    MESSAGES = "messages"
-    COMPONENT = "component"
-    INVARIANT = "invariant"
-    RECORDING = "recording"
-    VIEWER = "viewer"
-    REFERENCE = "reference"
-
-
-@dataclass(frozen=True)
-class Check:
-    """One check of a run: what it is about, its figures, the lines it shows, and why it failed (if it did)."""
-
-    kind: CheckKind
-    name: str  # what it is about: "agent 3", "component [1, 2]", "recording runs/r.rrd", ...
-    figures: Mapping[str, Any] = field(default_factory=dict)
-    shown: tuple[str, ...] = ()  # its lines in the summary, above FAILED
-    failures: tuple[str, ...] = ()  # why it failed, one entry per cause; empty when it passed
-
-    @property
-    def passed(self) -> bool:
-        return not self.failures
 
 
 @dataclass(frozen=True)
@@ -297,12 +272,22 @@ def judge(spec: ScenarioSpec, folder: RunFolder, record: RunRecord, *, wall: flo
     """Every check of a run, once.  ``recording``: where the .rrd went (None: a live viewer only)."""
     target = spec.target()
     results = record.results
+    header = (f"run {folder.run_id} ({spec.name}, {len(spec.agents)} agents, {controller or 'scenario'} controllers"
+              + (", timing async" if spec.is_async else "") + f") finished in {wall:.1f} s",
+              f"  target {spec.target_label} = {np.array2string(target, precision=6)}")
+    if spec.is_async:  # no centralized reference: the flows and the replay (async_checks.py)
+        from agent_runtime.launch.async_checks import async_checks, async_targets
+
+        targets = async_targets(spec, results)
+        checks = _agent_checks(spec, folder, record, targets, target)
+        checks += async_checks(spec, folder, results, targets)
+        if record.monitor is not None:
+            checks += _recording_checks(folder, record.monitor, recording or "(viewer only)", live_viewer)
+        return Verdict(header=header, checks=tuple(checks))
     # open membership: who computed what, edge by edge, from what the agents recorded (once for every check)
     plan = plan_from_records(spec, _records(results)) if spec.open_membership else None
     comps = final_components(spec, plan) if plan is not None else []
     targets = component_targets(spec, comps)
-    header = (f"run {folder.run_id} ({spec.name}, {len(spec.agents)} agents, {controller or 'scenario'} controllers) "
-              f"finished in {wall:.1f} s", f"  target {spec.target_label} = {np.array2string(target, precision=6)}")
     checks = _agent_checks(spec, folder, record, targets, target)
     finished = {i: r for i, r in results.items() if isinstance(r, AgentResult) and r.status == AgentStatus.DONE}
     # the reference replays what every agent computed: those that finished, and those that left as planned

@@ -5,6 +5,7 @@ batches and hands what it returns to the recording.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,7 +62,11 @@ class TelemetryLedger:
         self.ids = spec.ids
         self.index = {i: n for n, i in enumerate(self.ids)}
         self.m = spec.agents[0].plant.m
-        n = spec.n_steps + 1
+        # timing async: each agent its own h and number of steps (rows keyed by (agent, own step))
+        self.is_async = spec.is_async
+        self.h_of = {i: spec.h_of(i) for i in self.ids}
+        self.n_of = {i: spec.n_steps_of(i) for i in self.ids}
+        n = max(self.n_of.values()) + 1
         self.y = np.full((n, len(self.ids), self.m), np.nan)
         self.z = np.full_like(self.y, np.nan)
         self.u = np.full_like(self.y, np.nan)
@@ -72,12 +77,20 @@ class TelemetryLedger:
         self.target = spec.target()
         self.z0 = spec.initial_outputs()  # z_i(0) = y_i(0) = C_i x_i(0), also a joiner's entry value
         self.open = spec.open_membership
-        self.lives: dict[int, list[Life]] = {i: [Life(*spec.window(i))] for i in self.ids}
+        self.lives: dict[int, list[Life]] = {i: [Life(0, self.n_of[i]) if self.is_async else Life(*spec.window(i))]
+                                             for i in self.ids}
         self.neighbours = neighbour_map(spec)
         self.done_upto = min(life.first for lives in self.lives.values() for life in lives)
         self.last_seq: dict[int, int] = {}
         self.conflicts: list[str] = []
         self.membership_log: list[str] = []
+        # timing async: the network's figures on the grid of the largest step (every h_i divides it, or the
+        # nearest row before), each agent's rows handed out as they come
+        self.grid_h = max(self.h_of.values())
+        self.grid_n = int(round(spec.t_final / self.grid_h)) + 1
+        self.grid_done = 0
+        self.rows_done = {i: 0 for i in self.ids}
+        self.w = np.array([spec.weight(i) for i in self.ids])
 
     # --- who is expected when ---------------------------------------------------------------
     @property
@@ -160,10 +173,10 @@ class TelemetryLedger:
         if batch.seq <= self.last_seq.get(j, -1):
             raise self._refuse(Reject.SEQUENCE, f"agent {j} batch sequence number {batch.seq} after "
                                f"{self.last_seq[j]} (a replay or a second writer)")
-        n = self.have.shape[0]
+        n = self.n_of[j] + 1
         if k0 < 0 or k0 + rows > n:
             raise self._refuse(Reject.OUT_OF_RANGE, f"agent {j} rows {k0}..{k0 + rows - 1} outside steps 0..{n - 1}")
-        h = self.spec.h
+        h = self.h_of[j]
         if any(t != (k0 + r) * h for r, t in enumerate(batch.t)):
             raise self._refuse(Reject.FIELD, f"agent {j} batch from step {k0}: times are not k h")
         a = self.index[j]
@@ -197,6 +210,8 @@ class TelemetryLedger:
 
     def complete_rows(self) -> Rows | None:
         """The steps every expected member has reported since the last call, with their figures, or None."""
+        if self.is_async:
+            return self._async_rows()
         upto = self.done_upto
         n = self.have.shape[0]
         while upto < n and all(self.have[upto, self.index[i]] for i in self.ids if self._expected(i, upto)):
@@ -226,8 +241,51 @@ class TelemetryLedger:
         return Rows(t=np.asarray(steps, dtype=float) * self.spec.h, max_abs_error=err, drift=drift,
                     agents={i: (np.asarray(ks), np.asarray(ts)) for i, (ks, ts) in per_agent.items()})
 
+    def _row_at(self, i: int, t: float) -> int:
+        """Agent i's row at time t of the grid: its step at t, or the last before it."""
+        return min(int(np.floor(t / self.h_of[i] + 1e-9)), self.n_of[i])
+
+    def _async_rows(self) -> Rows | None:
+        """Timing async: each agent's rows contiguous from its last handed out; the network's figures at the grid
+        times every agent has reached: max_i |y_i - target| and the mass in flight, (sum w_i z_i(0) - sum w_i
+        z_i) / sum w_i |z_i(0)| (``math.fsum``; zero after the flush)."""
+        per_agent: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for i, a in self.index.items():
+            col, at = self.have[:, a], self.rows_done[i]
+            upto = at
+            while upto <= self.n_of[i] and col[upto]:
+                upto += 1
+            if upto > at:
+                per_agent[i] = (np.arange(at, upto), np.tile(self.target, (upto - at, 1)))
+                self.rows_done[i] = upto
+        g0, g = self.grid_done, self.grid_done
+        while g < self.grid_n and all(self._row_at(i, g * self.grid_h) < self.rows_done[i]
+                                      or not self._expected(i, self._row_at(i, g * self.grid_h)) for i in self.ids):
+            g += 1
+        self.grid_done = g
+        self.done_upto = min(self.rows_done.values())
+        if not per_agent and g == g0:
+            return None
+        ts = np.arange(g0, g) * self.grid_h
+        err, flight = np.zeros(len(ts)), np.zeros(len(ts))
+        wz0 = [self.w[n] * self.z0[n] for n in range(len(self.ids))]
+        scale = max(math.fsum(abs(float(v[c])) for v in wz0) for c in range(self.m)) or 1.0
+        for r, t in enumerate(ts):
+            # the members at t (a departure's rows end where they arrived): its survivors' sum is their own
+            ks = {n: k for n, i in enumerate(self.ids) if self.have[(k := self._row_at(i, t)), n]}
+            if not ks:
+                continue
+            err[r] = max(float(np.abs(self.y[k, n] - self.target).max()) for n, k in ks.items())
+            flight[r] = max(abs(math.fsum([float(wz0[n][c]) for n in ks]
+                                          + [-self.w[n] * float(self.z[k, n, c]) for n, k in ks.items()]))
+                            for c in range(self.m)) / scale
+        return Rows(t=ts, max_abs_error=err, drift=flight, agents=per_agent)
+
     def leftover_rows(self) -> dict[int, np.ndarray]:
         """Rows held but never handed out (steps that never completed): logged at the end as they are."""
+        if self.is_async:
+            return {i: np.flatnonzero(self.have[self.rows_done[i]:, n]) + self.rows_done[i]
+                    for i, n in self.index.items() if self.have[self.rows_done[i]:, n].any()}
         return {i: np.flatnonzero(self.have[self.done_upto:, n]) + self.done_upto for i, n in self.index.items()
                 if self.have[self.done_upto:, n].any()}
 

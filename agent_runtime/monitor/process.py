@@ -98,7 +98,7 @@ class Monitor:
         self.cfg = cfg
         self.env = protocol.Envelope(cfg.run_id, spec.digest)
         self.sink_factory = sink_factory
-        self.summary = MonitorSummary(run=cfg.run_id, expected_rows=spec.n_steps + 1,
+        self.summary = MonitorSummary(run=cfg.run_id, expected_rows=spec.most_steps + 1,
                                       target=spec.target().tolist())
         self.ledger = TelemetryLedger(spec)
         self.inbox = Inbox()
@@ -264,7 +264,7 @@ class Monitor:
         led, a = self.ledger, self.ledger.index[i]
         V = led.V[steps, a]
         gv = led.gv[steps, a]
-        self.sink.log_steps(i, steps * self.spec.h, led.y[steps, a], led.z[steps, a], led.u[steps, a],
+        self.sink.log_steps(i, steps * led.h_of[i], led.y[steps, a], led.z[steps, a], led.u[steps, a],
                             None if np.isnan(V).all() else V, None if np.isnan(gv).all() else gv, target=targets)
 
     def _log_network(self) -> None:
@@ -279,8 +279,10 @@ class Monitor:
         for i, (steps, targets) in sorted(rows.agents.items()):
             # closed membership: every target is the run's average, already its own line
             self._log_rows(i, steps, targets if self.ledger.open else None)
-        if self.ledger.open:
+        if self.ledger.open and not self.ledger.is_async:  # async: each agent's rows at its own times
             self._log_membership(rows.t)
+        if not len(rows.t):  # timing async: agents' rows, no grid time every agent reached yet
+            return
         self.sink.log_network(rows.t, rows.max_abs_error, rows.drift)
         self.summary.max_abs_error_final = float(rows.max_abs_error[-1])
         self.summary.sum_drift_max = max(float(rows.drift.max()), self.summary.sum_drift_max or 0.0)
@@ -369,7 +371,7 @@ class Monitor:
         s.complete = self.ledger.complete and not s.conflicts
         s.clean = s.complete and not s.rejected  # anything refused: someone else spoke on the run's keys
         s.membership = list(self.ledger.membership_log)
-        if self.ledger.open:
+        if self.ledger.open and not self.ledger.is_async:
             last = min(self.spec.n_steps, max(self.ledger.done_upto - 1, 0))
             targets = self.ledger.targets_at(last)
             s.components = [{"members": comp, "target": targets[comp[0]].tolist(),
