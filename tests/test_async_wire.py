@@ -161,3 +161,11 @@ def test_without_h_the_time_is_not_checked_but_everything_else_is():
     assert decode(odd, h=None).message.t == 0.123
     with pytest.raises(WireError):
         decode(odd)
+
+
+def test_the_addressee_is_read_without_decoding_and_only_from_a_flow_message():
+    assert async_wire.addressee(encode_flow(writer(), flow(), to=3), 1) == 3
+    assert async_wire.addressee(encode_flow(writer(), flow()), 1) == BROADCAST
+    assert async_wire.addressee(ACK, 1) is None  # an ack names its addressee in its own field
+    assert async_wire.addressee(writer().hello(), 1) is None
+    assert async_wire.addressee(GOOD[:H0 + 20], 1) is None  # too short to hold one

@@ -97,6 +97,8 @@ class AsyncAgentProcess:
         self.dropped: list[int] = []
         self._handled: set[int] = set()  # neighbours whose departure was acted on
         self._t0 = 0.0
+        self.late = 0.0  # wall s: the most a step came after its time on the agent's clock
+        self.late_at = 0  # at which step
 
     @property
     def step(self) -> int:
@@ -189,8 +191,12 @@ class AsyncAgentProcess:
         row(0)
         started = time.monotonic()
         cpu = time.process_time()
+        late = 0.0
         while not agent.stopped:
-            self._idle_until(self._wall((agent.k + 1) * h))
+            due = self._wall((agent.k + 1) * h)
+            self._idle_until(due)
+            if time.monotonic() - due > late:  # behind its own clock: the machine cannot keep the pace
+                late, self.late_at = time.monotonic() - due, agent.k + 1
             self._departures()
             msg = agent.step()
             if steps_log is not None:
@@ -202,6 +208,7 @@ class AsyncAgentProcess:
         elapsed = time.monotonic() - started
         self.result.cpu_seconds = time.process_time() - cpu
         self.result.steps_per_second = n / elapsed if elapsed > 0 else None
+        self.late = late
 
     def _flush(self) -> None:
         """Until every neighbour holds our final and we hold theirs, or the flush timeout of our clock."""
@@ -295,6 +302,7 @@ class AsyncAgentProcess:
         counters["undelivered"] = undelivered
         r.asynchronous = {
             "h": self.h, "steps": agent.k, "n_steps": self.setup.n_steps, "rate": self.rate,
+            "late_s": self.late, "late_at": self.late_at,
             "incarnation": self.setup.incarnation, "flushed": agent.flushed(),
             "unflushed": {str(j): size for j, size in agent.unflushed().items()}, "dropped": list(self.dropped),
             "counters": dict(counters),

@@ -14,7 +14,7 @@ from collections.abc import Callable, Mapping
 
 from agent_runtime.agent.receive import Receiver
 from agent_runtime.agent.state import Phase
-from agent_runtime.contract.async_wire import AckPacket, FlowPacket, decode_async
+from agent_runtime.contract.async_wire import BROADCAST, AckPacket, FlowPacket, addressee, decode_async
 from agent_runtime.contract.protocol import StageMessage
 from agent_runtime.core.errors import WireError
 
@@ -33,6 +33,9 @@ class AsyncReceiver(Receiver):
     def take(self, j: int, sample) -> None:
         payload = sample.payload.to_bytes()
         if payload == self.link.wake:
+            return
+        if addressee(payload, self.m) not in (BROADCAST, self.i, None):
+            self.counts["others"] += 1  # a copy for another neighbour: not ours to use, so not decoded
             return
         try:
             msg = decode_async(payload, self.env, key_sender=j, m=self.m, neighbours=self.neighbours_of[j],

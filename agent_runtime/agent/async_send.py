@@ -55,14 +55,14 @@ class FaultySender:
                 self.per_link[j]["sent"] += 1
             self._put(encode_flow(self.writer, msg, 0, BROADCAST))
             return
+        # per link: a step's message counts as sent/lost/delayed, a flush retransmission as resent/resent lost
         for j in targets:
             attempt = 0
             if retransmit:
                 self._attempts[(j, False)] += 1
                 attempt = self._attempts[(j, False)]
             fate, delay = self.links[j].fate(t, msg.seq, attempt)
-            self.per_link[j]["sent"] += 1
-            self._send(j, fate, delay, lambda: encode_flow(self.writer, msg, attempt, j), "lost")
+            self._send(j, fate, delay, lambda: encode_flow(self.writer, msg, attempt, j), "lost", retransmit)
 
     def ack(self, ack: Ack, t: float) -> None:
         self._attempts[(ack.to, True)] += 1
@@ -70,10 +70,14 @@ class FaultySender:
         self.counts["acks_sent"] += 1
         self._send(ack.to, fate, delay, lambda: encode_ack(self.writer, ack), "acks_lost")
 
-    def _send(self, j: int, fate: Fate, delay: float, encode: Callable[[], bytes], lost: str) -> None:
+    def _send(self, j: int, fate: Fate, delay: float, encode: Callable[[], bytes], lost: str,
+              retransmit: bool = False) -> None:
+        link, prefix = self.per_link[j], "resent " if retransmit else ""
+        if lost == "lost":
+            link[prefix + "sent"] += 1
         if fate is not Fate.SENT:
             self.counts[lost if fate is Fate.LOST else "cut"] += 1
-            self.per_link[j][lost if fate is Fate.LOST else "cut"] += 1
+            link[prefix + (lost if fate is Fate.LOST else "cut")] += 1
             return
         payload = encode()
         if delay <= 0:
@@ -81,7 +85,7 @@ class FaultySender:
             return
         if lost == "lost":
             self.counts["delayed"] += 1
-            self.per_link[j]["delayed"] += 1
+            link[prefix + "delayed"] += 1
         with self._cv:
             self._order += 1
             heapq.heappush(self._heap, (time.monotonic() + delay / self.speed, self._order, payload))

@@ -88,6 +88,16 @@ def encode_ack(writer: Writer, ack: Ack) -> bytes:
     return _head(writer, ACK_TYPE, ack.seq, 0, 0) + _PEER.pack(ack.to, ack.to_incarnation)
 
 
+def addressee(payload: bytes, m: int) -> int | None:
+    """The ``to`` of a flow copy, read without decoding it (None: not a flow message of m channels).
+
+    Only to skip the copies meant for other neighbours; whatever is used is decoded in full."""
+    at = STAGE_HEADER_SIZE + 8 + 8 * m + 4
+    if len(payload) < at + 4 or payload[:2] != STAGE_MAGIC or payload[3] != FLOW_TYPE:
+        return None
+    return int.from_bytes(payload[at:at + 4], "little")
+
+
 def flow_size(m: int, n_flows: int) -> int:
     """The bytes of a flow message with m channels and ``n_flows`` neighbours."""
     return STAGE_HEADER_SIZE + 8 + 8 * m + _ATTEMPT_COUNT.size + n_flows * (_PEER.size + 8 * m)
@@ -185,5 +195,5 @@ def _ack(payload: bytes, key_sender: int, inc: int, seq: int, k: int, stage: int
     return AckPacket(Ack(sender=key_sender, to=to, to_incarnation=to_inc, seq=k), seq)
 
 
-__all__ = ["ACK_TYPE", "BROADCAST", "FLOW_TYPE", "MAX_FLOW_BYTES", "AckPacket", "FlowPacket", "decode_async",
+__all__ = ["ACK_TYPE", "BROADCAST", "FLOW_TYPE", "MAX_FLOW_BYTES", "AckPacket", "FlowPacket", "addressee", "decode_async",
            "encode_ack", "encode_flow", "flow_size"]

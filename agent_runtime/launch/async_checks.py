@@ -154,6 +154,10 @@ def flows_check(spec: ScenarioSpec, results: Mapping[int, AgentResult | str], ta
         if drift > DRIFT_LIMIT:
             failures.append(f"{label}the sum w_i z_i drifted by {drift:.3e} after the flush, beyond {DRIFT_LIMIT:.0e}")
     lines.append("messages: " + ", ".join(f"{counters.get(k, 0)} {k.replace('_', ' ')}" for k in COUNTERS_SHOWN))
+    late = max(((r.asynchronous or {}).get("late_s", 0.0) for r in done.values()), default=0.0)
+    lines.append(f"pace: the latest step came {late * 1000:.1f} ms (wall) after its time on its agent's clock"
+                 + ("" if late < 0.05 else ": the machine did not keep the pace (a lower --realtime-factor helps)"))
+    figures["late_s"] = late
     figures["counters"] = dict(counters)
     if len(comps) == 1 and figures["components"]:
         figures.update({k: figures["components"][0][k] for k in ("max_abs_error", "drift", "in_flight")})
