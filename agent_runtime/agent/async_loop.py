@@ -69,6 +69,7 @@ class AsyncAgentProcess:
         self.rate = clock_rate(self.faults, i)
         g = spec.schedule.modes[spec.schedule.used_modes[0]]
         self.neighbours = tuple(j for j, _ in g.in_neighbours(i))
+        self._neighbour_set = frozenset(self.neighbours)
         self.env = protocol.Envelope(opts.run_id, spec.digest)
         origin = protocol.Origin.new(i)
         self.h = spec.h_of(i)
@@ -142,11 +143,11 @@ class AsyncAgentProcess:
                 self._depart(j, f"it stopped ({abort.fault}"
                              + (f" because of agent {abort.culprit})" if abort.culprit is not None else ")"),
                              FaultKind.ABORTED)
-        for j in list(r.gone_at):
+        for j in [j for j in r.gone_at if j in self._neighbour_set]:  # any agent's token: only neighbours matter
             if j in self._handled:
                 continue
             held = agent.inbox.get(j)
-            if held is not None and held.final:  # it finished: its last word is here, nothing left it
+            if (held is not None and held.final) or j in r.presence.finished:  # it finished: nothing left it
                 self._handled.add(j)
                 continue
             if r.still_gone(j):
