@@ -10,6 +10,8 @@ Opening an .rrd with no further clicks tells the convergence story:
   the inputs u_i and the simulation function V_i with gamma(|v_i|) on a log10
   scale (only when some agent runs state feedback; V_i(0) would flatten the
   rest of a linear plot);
+* timing async: below, the mass in flight (sent, not yet taken in), 0 after the flush; each agent's rows
+  at its own times k h_i on the one timeline;
 * right: the communication graph with the agents on a circle in their
   colours and the active graph's name as a caption (scrub time to see which
   graph was active; the weights are in the next tab), the run events, and the
@@ -31,31 +33,10 @@ import rerun.blueprint as rrb
 from rerun.blueprint.archetypes import TimeAxis
 from rerun.encodings import TimeRange, TimeRangeBoundary
 
-from .entities import (
-    ABSTRACTION,
-    ERROR,
-    EVENTS,
-    GRAPH,
-    GRAPH_CAPTION_OFFSET,
-    GRAPH_INFO,
-    INPUT,
-    LOG10_ERROR,
-    LOG10_SIMULATION,
-    NET_LOG10_MAX_ERROR,
-    NET_MAX_ERROR,
-    OUTPUTS,
-    REPORTS,
-    RUN,
-    SIMULATION,
-    SWITCH_ON_ERROR,
-    SWITCH_ON_LOG10_ERROR,
-    SWITCH_ON_OUTPUTS,
-    TIMELINE,
-    TRACKING,
-    AgentInfo,
-    agent_entity,
-    graph_radius,
-)
+from .entities import (ABSTRACTION, ERROR, EVENTS, GRAPH, GRAPH_CAPTION_OFFSET, GRAPH_INFO, INPUT, LOG10_ERROR,
+                       LOG10_SIMULATION, NET_IN_FLIGHT, NET_LOG10_IN_FLIGHT, NET_LOG10_MAX_ERROR, NET_MAX_ERROR,
+                       OUTPUTS, REPORTS, RUN, SIMULATION, SWITCH_ON_ERROR, SWITCH_ON_LOG10_ERROR, SWITCH_ON_OUTPUTS,
+                       TIMELINE, TRACKING, AgentInfo, agent_entity, graph_radius)
 
 # Legends only where there is room; colours are the same everywhere, so the
 # outputs' legend names every agent for all views.
@@ -87,8 +68,12 @@ def _time_axis(t_final: float | None) -> TimeAxis | None:
 
 
 def build_blueprint(agents: Sequence[AgentInfo], *, has_simulation_function: bool = True,
-                    t_final: float | None = None) -> rrb.Blueprint:
-    """The default blueprint for a run with these agents (``t_final`` in seconds, if known)."""
+                    t_final: float | None = None, asynchronous: bool = False) -> rrb.Blueprint:
+    """The default blueprint for a run with these agents (``t_final`` in seconds, if known).
+
+    ``asynchronous`` (timing async): one more panel below, the mass in flight (what was sent and not yet
+    taken in, relative to the sum): it is what the cumulative flows keep exact, and it is 0 after the flush.
+    """
     ax = _time_axis(t_final)
     # A legend with dozens of entries would cover the plot; hover still names lines.
     n_series = sum(a.m for a in agents)
@@ -104,6 +89,13 @@ def build_blueprint(agents: Sequence[AgentInfo], *, has_simulation_function: boo
         _series("tracking error |y_i − z_i|", [f"{TRACKING}/**"], axis_x=ax),
         _series("inputs u_i", [f"{INPUT}/**"], axis_x=ax),
     ]
+    if asynchronous:
+        lower.append(rrb.Tabs(
+            _series("log10 |mass in flight| (relative)", [NET_LOG10_IN_FLIGHT], axis_x=ax),
+            _series("mass in flight (relative)", [NET_IN_FLIGHT], axis_x=ax),
+            active_tab=0,
+            name="mass in flight",
+        ))
     if has_simulation_function:
         lower.append(rrb.Tabs(
             _series("log10 V_i, γ(|v_i|)", [f"{LOG10_SIMULATION}/**"], axis_x=ax),

@@ -29,10 +29,10 @@ from viewer.blueprint import build_blueprint
 # The schema lives in viewer.entities; its names stay importable from here.
 from viewer.entities import (ABSTRACTION, AVERAGE, CONTROLLERS, ERROR, EVENTS, GRAPH,  # noqa: F401  (re-exported)
                              GRAPH_CAPTION_NODE, GRAPH_INFO, INPUT, LOG10_ERROR, LOG10_FLOOR, LOG10_SIMULATION,
-                             NET_LOG10_MAX_ERROR, NET_LOG10_SUM_DRIFT, NET_MAX_ERROR, NET_SUM_DRIFT, NETWORK, OUTPUTS,
-                             REPORTS, RUN, SIMULATION, SWITCH_ON_ERROR, SWITCH_ON_LOG10_ERROR, SWITCH_ON_OUTPUTS,
-                             SWITCHES, TARGET, TIMELINE, TRACKING, AgentInfo, agent_entity, caption_position,
-                             circle_positions, graph_radius)
+                             NET_IN_FLIGHT, NET_LOG10_IN_FLIGHT, NET_LOG10_MAX_ERROR, NET_LOG10_SUM_DRIFT,
+                             NET_MAX_ERROR, NET_SUM_DRIFT, NETWORK, OUTPUTS, REPORTS, RUN, SIMULATION, SWITCH_ON_ERROR,
+                             SWITCH_ON_LOG10_ERROR, SWITCH_ON_OUTPUTS, SWITCHES, TARGET, TIMELINE, TRACKING, AgentInfo,
+                             agent_entity, caption_position, circle_positions, graph_radius)
 from viewer.server import spawn_native_viewer
 from viewer.sinks import (DEFAULT_CONNECT_URL, NATIVE_VIEWER_PORT, VIEWER_MODES,  # noqa: F401  (re-exported)
                           WEB_VIEWER_PORT, ViewerSinks, add_viewer_arguments, check_sinks, sinks_from_args)
@@ -156,8 +156,10 @@ class Recording:
         sinks: ViewerSinks,
         strict: bool = False,
         t_final: float | None = None,
+        asynchronous: bool = False,
     ) -> None:
-        """``t_final`` (seconds), when known, fixes the plots' time axis to the whole run."""
+        """``t_final`` (seconds), when known, fixes the plots' time axis to the whole run; ``asynchronous``:
+        timing async (each agent's rows at its own times, and a panel of the mass in flight)."""
         self._validate_agents(agents)
         avg = np.atleast_1d(np.asarray(average, dtype=float))
         ms = sorted({a.m for a in agents})
@@ -194,7 +196,9 @@ class Recording:
         self._max_abs_drift: float | None = None
 
         has_v = any(a.controller == "state" for a in agents)
-        self.blueprint = build_blueprint(list(agents), has_simulation_function=has_v, t_final=t_final)
+        self.asynchronous = asynchronous
+        self.blueprint = build_blueprint(list(agents), has_simulation_function=has_v, t_final=t_final,
+                                         asynchronous=asynchronous)
 
         self._rec = rr.RecordingStream(f"output_consensus_{_slug(scenario_name)}", recording_id=run_id)
         # Only sim_time: a wall-clock log_time timeline would be offered to users too.
@@ -340,6 +344,11 @@ class Recording:
             rr.SeriesLines(colors=NETWORK_COLOR, widths=1.5, names="log10 |sum drift|"),
             static=True,
         )
+        if self.asynchronous:
+            rec.log(NET_IN_FLIGHT, rr.SeriesLines(colors=NETWORK_COLOR, widths=2.0, names="mass in flight"),
+                    static=True)
+            rec.log(NET_LOG10_IN_FLIGHT, rr.SeriesLines(colors=NETWORK_COLOR, widths=2.0,
+                                                        names="log10 |mass in flight|"), static=True)
 
     def _log_report(self, a: AgentInfo) -> None:
         self._rec.log(
@@ -586,6 +595,19 @@ class Recording:
             self._send(NET_SUM_DRIFT, t_ns, dr)
             self._send(NET_LOG10_SUM_DRIFT, t_ns, _log10_abs(dr))
             self._advance_average(tt)
+            self._maybe_flush()
+
+    def log_in_flight(self, t: np.ndarray, in_flight: np.ndarray) -> None:
+        """Timing async: the mass sent and not yet taken in, relative to sum w_i |z_i(0)|, at the network's times."""
+        tt = self._times(t, "network")
+        k = tt.shape[0]
+        if k == 0:
+            return
+        fl = self._matrix(in_flight, k, 1, "in_flight")
+        t_ns = _to_ns(tt)
+        with self._op():
+            self._send(NET_IN_FLIGHT, t_ns, fl)
+            self._send(NET_LOG10_IN_FLIGHT, t_ns, _log10_abs(fl))
             self._maybe_flush()
 
     def log_switch(self, t: float, name: str) -> None:

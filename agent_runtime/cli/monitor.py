@@ -85,7 +85,8 @@ def _monitor(args, spec, run_id, sinks, opts, role_entries, mlog, server) -> int
         infos = [AgentInfo(id=a.id, name=a.name, m=a.plant.m, controller=a.controller,
                            report=reports.get(a.id, "(design report not received yet)")) for a in spec.agents]
         rec = Recording(run_id=run_id, scenario_name=spec.name, agents=infos, average=target,
-                        average_label=spec.target_label, sinks=sinks, t_final=spec.t_final)
+                        average_label=spec.target_label, sinks=sinks, t_final=spec.t_final,
+                        asynchronous=spec.is_async)
         for what, url in rec.urls.items():
             mlog.info("monitor: live viewer (%s): %s", what, url)
         if args.ready_file:  # the launcher starts the agents once this file exists

@@ -247,8 +247,8 @@ class TelemetryLedger:
 
     def _async_rows(self) -> Rows | None:
         """Timing async: each agent's rows contiguous from its last handed out; the network's figures at the grid
-        times every agent has reached: max_i |y_i - target| and the mass in flight, (sum w_i z_i(0) - sum w_i
-        z_i) / sum w_i |z_i(0)| (``math.fsum``; zero after the flush)."""
+        times every agent has reached: max_i |y_i - target| and (as ``drift``) the mass in flight, (sum w_i
+        z_i(0) - sum w_i z_i) / sum w_i |z_i(0)| (``math.fsum``, signed, the largest channel)."""
         per_agent: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for i, a in self.index.items():
             col, at = self.have[:, a], self.rows_done[i]
@@ -276,9 +276,9 @@ class TelemetryLedger:
             if not ks:
                 continue
             err[r] = max(float(np.abs(self.y[k, n] - self.target).max()) for n, k in ks.items())
-            flight[r] = max(abs(math.fsum([float(wz0[n][c]) for n in ks]
-                                          + [-self.w[n] * float(self.z[k, n, c]) for n, k in ks.items()]))
-                            for c in range(self.m)) / scale
+            flight[r] = max((math.fsum([float(wz0[n][c]) for n in ks]
+                                       + [-self.w[n] * float(self.z[k, n, c]) for n, k in ks.items()])
+                             for c in range(self.m)), key=abs) / scale
         return Rows(t=ts, max_abs_error=err, drift=flight, agents=per_agent)
 
     def leftover_rows(self) -> dict[int, np.ndarray]:

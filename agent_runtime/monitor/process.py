@@ -62,6 +62,7 @@ class Sink(Protocol):
     def log_steps(self, agent_id: int, t, y, z, u, V, gamma_v, target=None) -> None: ...
     def log_network(self, t, max_abs_error, sum_drift) -> None: ...
     def log_switch(self, t: float, name: str) -> None: ...
+    def log_in_flight(self, t, in_flight) -> None: ...  # timing async only
     def log_event(self, t: float, level: str, text: str) -> None: ...
     def close(self) -> str | None: ...  # what failed (a live viewer that went away), or None
 
@@ -283,7 +284,11 @@ class Monitor:
             self._log_membership(rows.t)
         if not len(rows.t):  # timing async: agents' rows, no grid time every agent reached yet
             return
-        self.sink.log_network(rows.t, rows.max_abs_error, rows.drift)
+        if self.ledger.is_async:  # the sum differs from its entry value by the mass in flight (docs/async.md)
+            self.sink.log_network(rows.t, rows.max_abs_error, -rows.drift)
+            self.sink.log_in_flight(rows.t, rows.drift)
+        else:
+            self.sink.log_network(rows.t, rows.max_abs_error, rows.drift)
         self.summary.max_abs_error_final = float(rows.max_abs_error[-1])
         self.summary.sum_drift_max = max(float(rows.drift.max()), self.summary.sum_drift_max or 0.0)
 
