@@ -266,8 +266,12 @@ class AsyncAgentProcess:
             self._flush()
             self._linger()
             self.result.status = AgentStatus.DONE
-            self.events.send(EventKind.DONE, agent.k, f"agent {self.i} done at step {agent.k}"
-                             + ("" if agent.flushed() else f", unflushed {agent.unflushed()}"))
+            c = self.sender.counts
+            self.events.send(EventKind.DONE, agent.k, f"agent {self.i} done at step {agent.k} (t = {agent.k * self.h:g}"
+                             f"): sent {c['sent']} copies, {c['lost']} lost, {c['delayed']} delayed, "
+                             f"{c['retransmitted']} in the flush; received {self.received['new']} new, "
+                             f"{self.received['superseded']} superseded"
+                             + ("" if agent.flushed() else f"; NOT FLUSHED {agent.unflushed()}"))
         except AgentFault as fault:
             stopped = isinstance(fault, Stopped)
             self.result.status = AgentStatus.STOPPED if stopped else AgentStatus.FAULT

@@ -1,0 +1,224 @@
+"""Timing async for real: agent processes on their own clocks over Zenoh, injected loss and delay, the .rrd read back.
+
+The oracles are computed here, apart from the code under test: the target from the scenario's
+matrices and weights alone (sum w_i C_i x_i(0) / sum w_i), the sum after the flush with
+``math.fsum``, the trajectories replayed from the agents' step logs (``replay_network``), every
+row of the recording against those logs, and the losses against the fates the fault seed gives.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import time
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agent_runtime.contract import keys, protocol
+from agent_runtime.contract.async_log import read_async_log
+from agent_runtime.contract.async_wire import encode_flow
+from agent_runtime.contract.run_folder import AgentProcesses, RunFolder
+from agent_runtime.contract.zenoh_options import ZenohOptions
+from agent_runtime.core.agent_designs import dynamics_of
+from agent_runtime.core.async_faults import Fate, FaultSpec, LinkFaults, clock_rate
+from agent_runtime.core.async_flows import FlowMessage
+from agent_runtime.core.async_network import async_setups, initial_states
+from agent_runtime.core.async_replay import replay_network, same_bits
+from agent_runtime.core.scenario import load_scenario
+from agent_runtime.transport.zenoh_session import open_session
+from tests.procs import ROOT, Procs, consensus, free_port, router_cmd
+from viewer.readback import read_trajectories
+
+pytestmark = [pytest.mark.processes, pytest.mark.timeout(300)]
+
+SMALL = ROOT / "tests" / "data" / "async-small.toml"
+T_FINAL = "20"  # the simulator reaches |e| ~ 1e-9 here under these faults; 1e-6 leaves room for a loaded machine
+FAULTS = ("--loss", "0.2", "--delay-ms", "0:20", "--clock-drift", "0.01")
+SPEED = ("--realtime-factor", "1")  # at 2 a machine at load 10 left steps seconds late (|e| 5e-5 at T = 20)
+
+
+def independent_target(path: Path, members=None) -> float:
+    """sum w_i C_i x_i(0) / sum w_i from the file's tables and the scenario's drawn x0 (y_i(0) = C_i x_i(0))."""
+    spec = load_scenario(path)
+    raw = tomllib.loads(path.read_text())
+    w = dict(zip([a["id"] for a in raw["agents"]], raw["weights"]))
+    members = members or [a.id for a in spec.agents]
+    y0 = {a.id: float((np.asarray(a.plant.C) @ np.asarray(a.x0)).item()) for a in spec.agents}
+    return math.fsum(w[i] * y0[i] for i in members) / math.fsum(w[i] for i in members), w, y0
+
+
+def run(tmp: Path, run_id: str, scenario: Path, *extra: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(consensus("run", str(scenario), "--t-final", T_FINAL, *SPEED, "--runs-dir", str(tmp),
+                                    "--run-id", run_id, "--out", str(tmp / f"{run_id}.rrd"), *extra),
+                          capture_output=True, text=True, timeout=timeout, cwd=tmp)
+
+
+@pytest.fixture(scope="module")
+def lossy_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("async")
+    proc = run(tmp, "lossy", SMALL, *FAULTS, "--fault-seed", "3")
+    return tmp, RunFolder(tmp, "lossy"), proc
+
+
+def test_an_async_run_reaches_the_target_of_its_initial_outputs_with_its_sum_exact(lossy_run):
+    tmp, folder, proc = lossy_run
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    target, w, y0 = independent_target(SMALL)
+    results = {i: json.loads(folder.agent_result(i).read_text()) for i in w}
+    for i, r in results.items():
+        assert r["status"] == "done", r
+        assert abs(r["final_y"][0] - target) <= 1e-6, f"agent {i}: y(T) = {r['final_y']}, target {target}"
+        assert r["asynchronous"]["flushed"] and r["asynchronous"]["unflushed"] == {}
+        assert sum(r["rejected"].values()) == 0 and r["conflicts"] == []
+    start = math.fsum(w[i] * y0[i] for i in w)
+    end = math.fsum(w[i] * results[i]["final_z"][0] for i in w)
+    assert abs(end - start) / math.fsum(abs(w[i] * y0[i]) for i in w) <= 1e-12
+    assert "bit-identical" in proc.stdout and "timing async" in proc.stdout
+
+
+def test_every_trajectory_replays_bit_for_bit_from_the_step_logs(lossy_run):
+    tmp, folder, proc = lossy_run
+    spec = load_scenario(SMALL, t_final=float(T_FINAL))
+    logs = {i: read_async_log(folder.async_log(i)) for i in spec.ids}
+    dyn = dynamics_of(spec)
+    setups = {i: replace(s, incarnation=logs[i].incarnation) for i, s in async_setups(spec, dyn).items()}
+    replayed = replay_network(setups, initial_states(spec, dyn), {i: lg.record for i, lg in logs.items()})
+    for i in spec.ids:
+        assert logs[i].states.shape[0] == spec.n_steps_of(i) + 1 and not logs[i].torn
+        assert same_bits(replayed[i].states, logs[i].states), f"agent {i}"
+        final = json.loads(folder.agent_result(i).read_text())
+        assert final["final_z"] == list(replayed[i].final_z)
+        # every neighbour value it used was a real message of its sender, some of them late or superseded
+        assert any(u for u in logs[i].record.steps)
+
+
+def test_the_recording_holds_every_step_of_every_agent_at_its_own_times(lossy_run):
+    tmp, folder, proc = lossy_run
+    spec = load_scenario(SMALL, t_final=float(T_FINAL))
+    tab = read_trajectories(str(tmp / "lossy.rrd"))
+    for i in spec.ids:
+        rows = tab["agent"] == i
+        n, h = spec.n_steps_of(i), spec.h_of(i)
+        assert rows.sum() == n + 1, f"agent {i}: {rows.sum()} rows, expected {n + 1} (its own steps)"
+        np.testing.assert_allclose(tab["t"][rows], np.arange(n + 1) * h, rtol=0, atol=1e-9)
+        z_logged = read_async_log(folder.async_log(i)).states[:, -1]
+        np.testing.assert_array_equal(tab["z"][rows], z_logged)  # the rows are what the agent computed
+
+
+def test_the_losses_are_the_fates_the_fault_seed_gives_and_the_counters_add_up(lossy_run):
+    tmp, folder, proc = lossy_run
+    spec = load_scenario(SMALL, t_final=float(T_FINAL))
+    f = FaultSpec(loss=0.2, delay_ms=(0.0, 20.0), clock_drift=0.01, fault_seed=3)
+    total = {"sent": 0, "lost": 0}
+    for i in spec.ids:
+        a = json.loads(folder.agent_result(i).read_text())["asynchronous"]
+        n, h = spec.n_steps_of(i), spec.h_of(i)
+        assert a["rate"] == clock_rate(f, i) and a["rate"] != 1.0
+        for j, link in a["links"].items():
+            fates = [LinkFaults(f, i, int(j)).fate(k * h, k)[0] for k in range(n + 1)]
+            assert link["sent"] == n + 1, f"link {i}->{j}"
+            assert link.get("lost", 0) == fates.count(Fate.LOST), f"link {i}->{j}"
+            assert link.get("delayed", 0) == fates.count(Fate.SENT)  # every delivered copy waited in [0, 20] ms
+            total["sent"] += link["sent"] + link.get("resent sent", 0)
+            total["lost"] += link.get("lost", 0) + link.get("resent lost", 0)
+        c = a["counters"]
+        assert c["sent"] == sum(x["sent"] + x.get("resent sent", 0) for x in a["links"].values())
+        assert c["new"] > 0 and c.get("superseded", 0) > 0  # reordering really happened on the wire
+        assert c["undelivered"] == 0
+    assert 0.15 < total["lost"] / total["sent"] < 0.25
+    assert f"{total['sent']} sent, {total['lost']} lost" in proc.stdout
+
+
+def _steps_logged(folder: RunFolder, agent: int) -> int:
+    try:
+        return read_async_log(folder.async_log(agent)).states.shape[0] - 1
+    except Exception:  # not there yet, or its header not written yet
+        return -1
+
+
+def _wait_for(what: str, cond, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    """Until ``cond()`` (a file the run writes); fails if the run ends first or it never comes."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert proc.poll() is None, f"the run ended before {what}"
+        assert time.monotonic() < deadline, f"no {what} within {timeout:g} s"
+        time.sleep(0.05)
+
+
+def test_a_crash_with_continue_leaves_the_survivors_at_their_own_average(tmp_path):
+    text = SMALL.read_text().replace('timing = "async"', 'timing = "async"\non_departure = "continue"', 1)
+    scenario = tmp_path / "async-continue.toml"
+    scenario.write_text(text)
+    folder = RunFolder(tmp_path, "crash")
+    proc = subprocess.Popen(consensus("run", str(scenario), "--t-final", T_FINAL, *SPEED, *FAULTS, "--fault-seed",
+                                      "5", "--runs-dir", str(tmp_path), "--run-id", "crash", "--out",
+                                      str(tmp_path / "crash.rrd")),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    try:
+        _wait_for("agent 3's step 400 (t = 2 s)", lambda: _steps_logged(folder, 3) >= 400, proc)
+        pid = AgentProcesses.read(folder.agents, "crash").agents[3].pid
+        os.kill(pid, signal.SIGKILL)  # a crash: no last word, its token vanishes with its session
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    survivors = [1, 2, 4, 5]
+    target, w, y0 = independent_target(scenario, survivors)
+    results = {i: json.loads(folder.agent_result(i).read_text()) for i in survivors}
+    for i, r in results.items():
+        assert r["status"] == "done"
+        assert abs(r["final_y"][0] - target) <= 1e-6, f"agent {i}: y(T) = {r['final_y']}, survivors' {target}"
+        assert r["asynchronous"]["dropped"] == ([3] if i in (2, 4) else []), f"agent {i}"  # 3's neighbours: 2, 4
+        assert r["asynchronous"]["flushed"]
+    start = math.fsum(w[i] * y0[i] for i in survivors)
+    end = math.fsum(w[i] * results[i]["final_z"][0] for i in survivors)
+    assert abs(end - start) / math.fsum(abs(w[i] * y0[i]) for i in survivors) <= 1e-12
+    crashed = read_async_log(folder.async_log(3))
+    assert 400 <= crashed.states.shape[0] - 1 < 4000  # it stepped, then stopped for good
+    assert "bit-identical" in out  # the survivors' and the crashed agent's logs replay, whatever it held
+
+
+def test_a_forged_flow_message_is_a_conflict_naming_its_sender(tmp_path):
+    spec = load_scenario(SMALL, t_final=float(T_FINAL))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = Procs(tmp_path)
+    folder = RunFolder(tmp_path, "forged")
+    try:
+        procs.start("router", router_cmd(endpoint))
+        run_proc = procs.start("run", consensus("run", str(SMALL), "--t-final", T_FINAL, *SPEED, "--insecure",
+                                                "--connect", endpoint, "--no-monitor", "--runs-dir", str(tmp_path),
+                                                "--run-id", "forged"))
+        _wait_for("agent 1's step 100", lambda: _steps_logged(folder, 1) >= 100, run_proc)
+        env = protocol.Envelope("forged", spec.digest)
+        writer = protocol.Writer(env, protocol.Origin(2, 2**62))
+        h = spec.h_of(2)
+        # the same sequence with two values, "from" a life of agent 2 newer than any real one (incarnations are
+        # 48-bit): without TLS anyone can put on its key
+        forged = [encode_flow(writer, FlowMessage(sender=2, incarnation=2**62, seq=7, t=7 * h, z=(z,), flows=()))
+                  for z in (123.0, 456.0)]
+        with open_session(ZenohOptions(mode="client", connect=(endpoint,), listen=())) as s:
+            key = keys.z_key("forged", 2)
+
+            def found() -> bool:
+                return any("sent two different values" in folder.agent_log(i).read_text(errors="replace")
+                           for i in (1, 3, 4) if folder.agent_log(i).exists())
+            while not found():  # a put from a fresh session may precede its routes: put again until it lands
+                assert run_proc.poll() is None, "the run ended before the forged messages arrived"
+                for payload in forged:
+                    s.put(key, payload)
+                time.sleep(0.1)
+        assert run_proc.wait(timeout=120) == 1  # the conflict stops the run: it cannot be trusted
+        summary = folder.summary.read_text()
+        assert "agent 2 sent two different values with sequence 7" in summary
+        victims = [json.loads(folder.agent_result(i).read_text()) for i in (1, 3, 4)]
+        named = [r for r in victims if r["fault"] == "conflict"]
+        assert named and all(r["culprit"] == 2 for r in named)
+    finally:
+        procs.kill_all()
