@@ -24,15 +24,13 @@ from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.async_log import read_async_log
 from agent_runtime.contract.async_wire import encode_flow
 from agent_runtime.contract.run_folder import AgentProcesses, RunFolder
-from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.async_faults import Fate, FaultSpec, LinkFaults, clock_rate
 from agent_runtime.core.async_flows import FlowMessage
 from agent_runtime.core.async_network import async_setups, initial_states
 from agent_runtime.core.async_replay import replay_network, same_bits
 from agent_runtime.core.scenario import load_scenario
-from agent_runtime.transport.zenoh_session import open_session
-from tests.procs import ROOT, Procs, consensus, free_port, router_cmd
+from tests.procs import ROOT, Procs, consensus, free_port, injector, wait_for
 from viewer.readback import read_trajectories
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(300)]
@@ -144,11 +142,7 @@ def _steps_logged(folder: RunFolder, agent: int) -> int:
 
 def _wait_for(what: str, cond, proc: subprocess.Popen, timeout: float = 120.0) -> None:
     """Until ``cond()`` (a file the run writes); fails if the run ends first or it never comes."""
-    deadline = time.monotonic() + timeout
-    while not cond():
-        assert proc.poll() is None, f"the run ended before {what}"
-        assert time.monotonic() < deadline, f"no {what} within {timeout:g} s"
-        time.sleep(0.05)
+    wait_for(cond, what, timeout, alive={"the run": proc})
 
 
 def test_a_crash_with_continue_leaves_the_survivors_at_their_own_average(tmp_path):
@@ -191,10 +185,11 @@ def test_a_forged_flow_message_is_a_conflict_naming_its_sender(tmp_path):
     procs = Procs(tmp_path)
     folder = RunFolder(tmp_path, "forged")
     try:
-        procs.start("router", router_cmd(endpoint))
+        procs.start_router(endpoint)
+        # clients: the stage values travel through the router, where the injector puts its own
         run_proc = procs.start("run", consensus("run", str(SMALL), "--t-final", T_FINAL, *SPEED, "--insecure",
-                                                "--connect", endpoint, "--no-monitor", "--runs-dir", str(tmp_path),
-                                                "--run-id", "forged"))
+                                                "--connect", endpoint, "--agent-mode", "client", "--no-monitor",
+                                                "--runs-dir", str(tmp_path), "--run-id", "forged"))
         _wait_for("agent 1's step 100", lambda: _steps_logged(folder, 1) >= 100, run_proc)
         env = protocol.Envelope("forged", spec.digest)
         writer = protocol.Writer(env, protocol.Origin(2, 2**62))
@@ -203,7 +198,7 @@ def test_a_forged_flow_message_is_a_conflict_naming_its_sender(tmp_path):
         # 48-bit): without TLS anyone can put on its key
         forged = [encode_flow(writer, FlowMessage(sender=2, incarnation=2**62, seq=7, t=7 * h, z=(z,), flows=()))
                   for z in (123.0, 456.0)]
-        with open_session(ZenohOptions(mode="client", connect=(endpoint,), listen=())) as s:
+        with injector(endpoint) as s:
             key = keys.z_key("forged", 2)
 
             def found() -> bool:

@@ -25,19 +25,62 @@ from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
 from agent_runtime.transport.zenoh_session import open_session
-from tests.procs import Procs, agent_cmd, consensus, free_port, monitor_cmd, paper_variant, result, router_cmd
+from tests.procs import (Procs, Watch, agent_cmd, client, consensus, direct_table, free_port, free_port_block,
+                         monitor_cmd, paper_variant, poll_until, result, wait_matching, wait_present, wait_routed,
+                         wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 
 IDS = (1, 2, 3, 4)
+MODES = ("routed", "direct")  # stage values through the router (clients), or on direct links (peers)
+
+
+class Attacker:
+    """The attacker's raw sessions: a client of the router and, against direct links, a peer that dials
+    every agent's direct listener; stage keys (z/...) go on the direct one, everything else via the router."""
+
+    def __init__(self, router, direct=None) -> None:
+        self.router, self.direct = router, direct
+
+    def _for(self, key: str):
+        return self.direct if self.direct is not None and "/z/" in key else self.router
+
+    def put(self, key: str, payload, **kw) -> None:
+        self._for(key).put(key, payload, **kw)
+
+    def declare_publisher(self, key: str, **kw):
+        return self._for(key).declare_publisher(key, **kw)
+
+    def declare_subscriber(self, key: str, handler, **kw):
+        return self._for(key).declare_subscriber(key, handler, **kw)
+
+    def heard(self, key: str, **kw):
+        """A publisher on ``key`` once some subscriber is known to match it (else zenoh would not send at all)."""
+        pub = self.declare_publisher(key, **kw)
+        wait_matching(pub, key)
+        return pub
+
+    def wait_sent(self, observer) -> None:
+        """Through the router: until it has routed every put so far (a marker to ``observer``).  A direct link has
+        no such witness; its session stays open until the agents end, so what it sent still arrives."""
+        if self.direct is None:
+            wait_routed(self.router, observer)
+
+    def liveliness(self):
+        return self.router.liveliness()
+
+    def close(self) -> None:
+        for s in (self.direct, self.router):
+            if s is not None:
+                s.close()
 
 
 class Run:
-    """A run started by hand: a router, agents (and maybe the monitor), an attacker's raw session."""
+    """A run started by hand: a router, agents (and maybe the monitor), an attacker's raw sessions."""
 
-    def __init__(self, tmp: Path, run_id: str, *, t_final: str = "10.0", realtime: str = "2", monitor: bool = False,
-                 secure: Path | None = None) -> None:
-        self.tmp, self.run_id, self.secure = tmp, run_id, secure
+    def __init__(self, tmp: Path, run_id: str, *, t_final: str = "10.0", realtime: float = 2.0, monitor: bool = False,
+                 secure: Path | None = None, links: str = "routed") -> None:
+        self.tmp, self.run_id, self.secure, self.links = tmp, run_id, secure, links
         self.scen = paper_variant(tmp / f"{run_id}.toml", t_final=t_final)
         self.spec = load_scenario(self.scen)
         scheme = "tls" if secure else "tcp"
@@ -45,20 +88,28 @@ class Run:
         self.procs = Procs(tmp)
         self.monitor = monitor
         self.realtime = realtime
-        extra = ["--secure", str(secure)] if secure else []
-        self.procs.start("router", router_cmd(self.endpoint) + extra)
-        self.extra = extra
-        time.sleep(0.8)
+        self.options = {"secure": str(secure)} if secure else {}  # the monitor's and the agents'
+        self.agent_options: dict = {}  # the agents' only
+        self.direct: dict[int, str] = {}
+        if links == "direct":
+            if secure:
+                from agent_runtime.transport.security import load_bundle
 
-    def agent(self, i: int, name: str | None = None, *more: str) -> None:
-        extra = [*self.extra, "--realtime-factor", self.realtime, *more]
-        if not self.monitor:
-            extra.append("--no-monitor")
-        self.procs.start(name or f"agent-{i}", agent_cmd(self.scen, i, self.run_id, self.endpoint, *extra))
+                self.direct = dict(load_bundle(secure).layout.direct)
+                self.agent_options = {"links": "direct"}
+            else:  # without a bundle the agents read every direct endpoint from a table
+                flags, self.direct = direct_table(tmp, IDS, f"{run_id}-direct.json")
+                self.agent_options = {"links": "direct", "direct_table": flags[-1]}
+        self.procs.start_router(self.endpoint, *(["--secure", str(secure)] if secure else []))
+
+    def agent(self, i: int, name: str | None = None, result: str | None = None) -> None:
+        self.procs.start(name or f"agent-{i}", agent_cmd(self.scen, i, self.run_id, self.endpoint, result=result,
+                                                         realtime=self.realtime, monitor=self.monitor, **self.options,
+                                                         **self.agent_options))
 
     def start_monitor(self) -> None:
-        self.procs.start("monitor", monitor_cmd(self.scen, self.run_id, self.endpoint, "run.rrd", *self.extra,
-                                                "--barrier-timeout", "30"))
+        self.procs.start("monitor", monitor_cmd(self.scen, self.run_id, self.endpoint, "run.rrd", barrier_timeout=30.0,
+                                                **self.options))
 
     def start_all(self) -> None:
         if self.monitor:
@@ -66,45 +117,49 @@ class Run:
         for i in IDS:
             self.agent(i)
 
-    def wait_running(self, ids=IDS, timeout: float = 90.0) -> None:
-        deadline = time.monotonic() + timeout
-        for i in ids:
-            path = RunFolder.at(self.tmp).agent_result(i)
-            while True:
-                try:
-                    if json.loads(path.read_text())["status"] in ("running", "done"):
-                        break
-                except (OSError, ValueError, KeyError):
-                    pass
-                assert time.monotonic() < deadline, f"agent {i} never started:\n{self.procs.log(f'agent-{i}')}"
-                time.sleep(0.05)
+    def alive(self) -> dict[str, subprocess.Popen]:
+        return dict(self.procs.procs)
 
-    def wait_present(self, session, ids, timeout: float = 90.0) -> None:
-        """Until the agents ``ids`` wait at the barrier (their alive tokens answer a liveliness query)."""
-        deadline = time.monotonic() + timeout
-        while True:
-            seen = {t.agent for r in session.liveliness().get(keys.tokens_all(self.run_id), timeout=1.0)
-                    if r.ok is not None and (t := keys.parse_token(str(r.ok.key_expr), self.run_id)) is not None
-                    and t.kind == keys.TokenKind.ALIVE}
-            if set(ids) <= seen:
-                return
-            assert time.monotonic() < deadline, f"agents {sorted(set(ids) - seen)} never reached the barrier"
-            time.sleep(0.2)
+    def wait_running(self, ids=IDS) -> None:
+        wait_running(self.tmp, ids, alive=self.alive(), log=lambda i: self.procs.log(f"agent-{i}"))
 
-    def attacker(self, cert_role: str | None = None):
-        role_entries = ()
+    def wait_present(self, session, ids) -> None:
+        wait_present(session, self.run_id, ids, alive=self.alive())
+
+    def watch(self) -> Watch:
+        """A session of the test's own that follows the agents' telemetry (with the launcher's certificate when
+        secure)."""
+        if self.secure:
+            return Watch.secure(self.spec, self.run_id, self.secure, self.endpoint)
+        return Watch(self.spec, self.run_id, self.endpoint)
+
+    def wait_under_way(self, watch: Watch) -> None:
+        """Until every agent has reported step UNDER_WAY: the attack that follows comes mid-run."""
+        self.wait_running()
+        watch.wait_under_way(alive=self.alive())
+
+    def attacker(self, cert_role: str | None = None) -> Attacker:
+        """Raw sessions on the run; with ``cert_role`` they hold that role's real certificate (and drop its
+        own policy: an attacker controls its own configuration)."""
+        role_entries: tuple = ()
+        direct_entries: tuple = ()
         if cert_role is not None:
             from agent_runtime.transport.security import load_bundle
 
-            role_entries = load_bundle(self.secure).config_entries(cert_role, connect=[self.endpoint])
-        deadline = time.monotonic() + 30
-        while True:  # the router may still be starting
-            try:
-                return open_session(ZenohOptions(mode="client", connect=(self.endpoint,), listen=()), role_entries)
-            except ConnectionError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
+            bundle = load_bundle(self.secure)
+            role_entries = bundle.config_entries(cert_role, connect=[self.endpoint])
+            if self.direct:
+                direct_entries = bundle.config_entries(cert_role, direct=True, connect=list(self.direct.values()),
+                                                       listen=[f"tls/127.0.0.1:{free_port()}"])
+        elif self.direct:
+            direct_entries = (("connect/endpoints", json.dumps(list(self.direct.values()))),
+                              ("scouting/gossip/enabled", "false"), ("scouting/multicast/enabled", "false"))
+        router = client(self.endpoint, [(k, v) for k, v in role_entries if k != "access_control"])  # it listens
+        direct = None
+        if self.direct:
+            direct = open_session(ZenohOptions(mode="peer", listen=()),
+                                  [(k, v) for k, v in direct_entries if k != "access_control"])
+        return Attacker(router, direct)
 
     def writer(self, sender: int) -> protocol.Writer:
         return protocol.Writer(protocol.Envelope(self.run_id, self.spec.digest), protocol.Origin.new(sender))
@@ -126,12 +181,18 @@ class Run:
             np.testing.assert_array_equal(np.array(r["final_state"]), ref[i])
 
 
+@pytest.fixture(params=MODES)
+def links(request) -> str:
+    """Every attack twice: agents as clients of the router, and agents linked directly to their neighbours."""
+    return request.param
+
+
 @pytest.fixture
-def tmp_run(tmp_path):
+def tmp_run(tmp_path, links):
     runs = []
 
     def make(*args, **kw) -> Run:
-        runs.append(Run(tmp_path, *args, **kw))
+        runs.append(Run(tmp_path, *args, links=links, **kw))
         return runs[-1]
     yield make
     for r in runs:
@@ -145,22 +206,26 @@ def test_forged_stage_values_at_the_barrier_are_a_conflict_naming_the_sender(tmp
     run = tmp_run("forge0")
     for i in (2, 3, 4):
         run.agent(i)
-    session = run.attacker()
+    session, observer = run.attacker(), client(run.endpoint)
     try:
         run.wait_present(session, (2, 3, 4))
         forger = run.writer(1)  # right key, sender, run and digest (readable on the wire without TLS)
+        pub = session.heard(keys.z_key(run.run_id, 1))  # agents 2 and 4 listen: the session sends rather than drops
         for k in range(15):
             for s in range(4):
-                session.put(keys.z_key(run.run_id, 1), forger.stage(k, s, [0.5]))
-        time.sleep(0.3)
+                pub.put(forger.stage(k, s, [0.5]))
+        session.wait_sent(observer)  # routed: on their way to agents 2 and 4 before agent 1 exists
         run.agent(1)
         codes = run.wait_agents()
     finally:
         session.close()
-    assert codes[2] == 3, run.procs.log("agent-2")
-    r2 = result(run.tmp, 2)
-    assert (r2["fault"], r2["culprit"]) == ("conflict", 1), r2
-    assert "two processes claim id 1, or an injector" in r2["error"] and r2["conflicts"], r2
+        observer.close()
+    # agent 1's out-neighbours (2 and 4) both hold forged values; whichever hears the real agent 1 first names it
+    named = {i: result(run.tmp, i) for i in (2, 4) if codes[i] == 3 and result(run.tmp, i)["fault"] == "conflict"}
+    assert named, {i: (codes[i], result(run.tmp, i)["fault"], result(run.tmp, i)["error"]) for i in IDS}
+    for r in named.values():
+        assert r["culprit"] == 1, r
+        assert "two processes claim id 1, or an injector" in r["error"] and r["conflicts"], r
     assert any(result(run.tmp, i)["status"] != "done" for i in IDS)  # the run did not pass the forged values off
 
 
@@ -200,11 +265,23 @@ def test_forged_answers_racing_the_real_ones_are_a_conflict(tmp_run):
 
 
 def test_two_processes_claiming_one_id_are_named(tmp_run):
-    run = tmp_run("twins", realtime="4")
+    run = tmp_run("twins", realtime=4.0)
     run.start_all()
-    run.agent(1, "agent-1-twin", "--result", "twin.json")
+    run.agent(1, "agent-1-twin", result="twin.json")
     codes = run.wait_agents()
-    run.procs.wait("agent-1-twin", 120)
+    twin = run.procs.wait("agent-1-twin", 120)
+    if run.direct:  # agent 1's direct endpoint is one: only one of the two can listen there, the other says so
+        ones = {"agent-1": (codes[1], result(run.tmp, 1)),
+                "twin": (twin, json.loads((run.tmp / "twin.json").read_text()))}
+        lost = [n for n, (c, r) in ones.items() if c != 0]
+        assert len(lost) == 1, ones
+        code, r = ones[lost[0]]
+        assert code == 4 and r["fault"] == "transport", r
+        assert "direct session" in r["error"] and run.direct[1] in r["error"] and "another process" in r["error"], r
+        winner = ones[next(n for n in ones if n not in lost)][1]
+        assert winner["status"] == "done" and all(codes[i] == 0 for i in (2, 3, 4)), (winner, codes)
+        np.testing.assert_array_equal(np.array(winner["final_state"]), run.reference_states()[1])
+        return
     conflicts = [result(run.tmp, i) for i in IDS if result(run.tmp, i)["fault"] == "conflict"]
     assert conflicts, {i: result(run.tmp, i)["status"] for i in IDS}
     assert all(r["culprit"] == 1 and "two processes claim id 1" in r["error"] for r in conflicts), conflicts
@@ -222,8 +299,8 @@ def test_tokens_of_strangers_and_forged_departures_change_nothing(tmp_run):
         strangers = [live.declare_token(keys.alive_key(run.run_id, 9, "deadbeef")),
                      live.declare_token(keys.alive_key(run.run_id, 2, "zz"))]  # another digest
         run.start_all()
-        run.wait_running()
-        time.sleep(1.0)
+        with run.watch() as watch:
+            run.wait_under_way(watch)
         for i in IDS:  # declare, then delete, each agent's own token key (the digest is public without TLS)
             live.declare_token(keys.alive_key(run.run_id, i, run.spec.digest)).undeclare()
         codes = run.wait_agents()
@@ -236,14 +313,16 @@ def test_tokens_of_strangers_and_forged_departures_change_nothing(tmp_run):
 
 
 def test_a_fake_monitor_token_leaves_an_incomplete_recording_that_says_so(tmp_run):
-    run = tmp_run("fakemon", t_final="10.0", realtime="1", monitor=True)
+    # 20 s at the wall clock's pace: the real monitor, started late (seconds to start on a loaded machine), must
+    # still find the run going, or it hears no agent at all and gives up at its barrier
+    run = tmp_run("fakemon", t_final="20.0", realtime=1.0, monitor=True)
     session = run.attacker()
     try:
         tok = session.liveliness().declare_token(keys.monitor_key(run.run_id, run.spec.digest))
         for i in IDS:
             run.agent(i)
-        run.wait_running()
-        time.sleep(1.5)
+        with run.watch() as watch:
+            run.wait_under_way(watch)  # the telemetry of steps 0 to UNDER_WAY is gone by
         run.start_monitor()  # the real monitor, late: it records what is left
         codes = run.wait_agents()
         mcode = run.procs.wait("monitor", 60)
@@ -266,13 +345,17 @@ def test_forged_events_and_telemetry_are_refused_counted_and_fail_the_recording(
     session = run.attacker()
     try:
         w3, w2 = run.writer(3), run.writer(2)
-        session.put(keys.event_key(run.run_id, 3), w3.event(EventKind.DONE, 2000, 20.0, "agent 3 done at step 2000"))
-        session.put(keys.event_key(run.run_id, 3), w3.event(EventKind.FAULT, 100, 1.0, "agent 3 died"))
+        events, telemetry = (session.declare_publisher(keys.event_key(run.run_id, 3)),
+                             session.declare_publisher(keys.telemetry_key(run.run_id, 2)))
+        for pub in (events, telemetry):
+            wait_matching(pub, "the monitor's subscriptions")  # every forged message goes out
+        events.put(w3.event(EventKind.DONE, 2000, 20.0, "agent 3 done at step 2000"))
+        events.put(w3.event(EventKind.FAULT, 100, 1.0, "agent 3 died"))
         h = run.spec.h
-        for k0 in range(300, 2000, 50):
+        batches = range(300, 2000, 50)
+        for k0 in batches:
             rows = list(range(k0, k0 + 50))
-            session.put(keys.telemetry_key(run.run_id, 2),
-                        w2.telemetry(k0, [k * h for k in rows], [9.0] * 50, [9.0] * 50, [0.0] * 50, None, None))
+            telemetry.put(w2.telemetry(k0, [k * h for k in rows], [9.0] * 50, [9.0] * 50, [0.0] * 50, None, None))
         codes = run.wait_agents()
         mcode = run.procs.wait("monitor", 60)
     finally:
@@ -285,7 +368,8 @@ def test_forged_events_and_telemetry_are_refused_counted_and_fail_the_recording(
     assert any("telemetry from two incarnations of agent 2" in c for c in summary.conflicts), summary.conflicts
     assert any("an event from another incarnation of agent 3" in c for c in summary.conflicts)
     assert mcode == 1 and not summary.complete, "a recording with forged rows offered is not called complete"
-    assert not any("agent 3 died" in e for e in summary.events)
+    # each forged message refused for its incarnation, the fault event ("agent 3 died") among them, and nothing else
+    assert summary.rejected == {str(Reject.INCARNATION): 2 + len(batches)}, summary.rejected
 
 
 def test_a_monitor_that_rejected_anything_exits_1_and_says_why(tmp_run):
@@ -313,7 +397,7 @@ def test_a_monitor_that_rejected_anything_exits_1_and_says_why(tmp_run):
         session.close()
     assert codes == {i: 0 for i in IDS}
     run.assert_identical_to_reference()
-    summary = MonitorSummary.read(run.tmp / "monitor.json")
+    summary = MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary)
     assert summary.rows == {str(i): run.spec.n_steps + 1 for i in IDS} and summary.complete, summary
     assert summary.rejected == {str(Reject.MALFORMED): 1, str(Reject.DIGEST): 1, str(Reject.RUN): 1}, summary.rejected
     assert not summary.clean and summary.status == "rejected" and not summary.conflicts
@@ -328,12 +412,12 @@ def test_a_monitor_that_rejected_anything_exits_1_and_says_why(tmp_run):
 
 
 def test_a_flood_of_junk_slows_a_run_but_never_hangs_it(tmp_run):
-    run = tmp_run("flood", realtime="4")
+    run = tmp_run("flood", realtime=4.0)
     run.start_all()
     run.wait_running()
     session = run.attacker()
     junk = os.urandom(64)
-    pub = session.declare_publisher(keys.z_key(run.run_id, 1))
+    pub = session.heard(keys.z_key(run.run_id, 1))
     t0, sent = time.monotonic(), 0
     try:
         while time.monotonic() - t0 < 1.0 and sent < 300_000:
@@ -355,21 +439,23 @@ def test_a_flood_of_junk_slows_a_run_but_never_hangs_it(tmp_run):
 
 
 def test_a_huge_valid_message_is_refused_without_building_it(tmp_run):
-    run = tmp_run("huge", realtime="4")
+    run = tmp_run("huge", realtime=4.0)
     for i in (2, 3, 4):
         run.agent(i)
-    session = run.attacker()
+    session, observer = run.attacker(), client(run.endpoint)
     try:
         run.wait_present(session, (2, 3, 4))  # agent 1's out-neighbours wait for it: the message cannot be late
         import zenoh
 
-        session.put(keys.z_key(run.run_id, 1), msgpack.packb(list(range(5_000_000))),
-                    congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(2.0)  # 25 MB in fragments: let them leave before the session closes
+        session.heard(keys.z_key(run.run_id, 1), congestion_control=zenoh.CongestionControl.BLOCK).put(
+            msgpack.packb(list(range(5_000_000))))
+        session.wait_sent(observer)  # routed: 25 MB in fragments have left (direct: the session stays open)
         run.agent(1)
+        codes = run.wait_agents()
     finally:
         session.close()
-    assert run.wait_agents() == {i: 0 for i in IDS}
+        observer.close()
+    assert codes == {i: 0 for i in IDS}
     run.assert_identical_to_reference()
     for i in (2, 4):
         r = result(run.tmp, i)
@@ -384,7 +470,8 @@ def test_a_huge_valid_message_is_refused_without_building_it(tmp_run):
 def bundle(tmp_path):
     scen = paper_variant(tmp_path / "securerun.toml", t_final="10.0")
     out = tmp_path / "bundle"
-    proc = subprocess.run(consensus("secure", "init", str(scen), str(out), "--run-id", "securerun"),
+    proc = subprocess.run(consensus("secure", "init", str(scen), str(out), "--run-id", "securerun",
+                                    "--direct-port", str(free_port_block(len(IDS)))),
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     return out
@@ -396,27 +483,39 @@ def test_in_secure_mode_a_stranger_cannot_connect_and_an_agent_cannot_speak_for_
         open_session(ZenohOptions(mode="client", connect=(run.endpoint.replace("tls/", "tcp/"),), listen=()))
     run.start_all()
     run.wait_running()
+    if run.direct:  # plain TCP to an agent's direct listener, no certificate
+        with pytest.raises(ConnectionError):
+            open_session(ZenohOptions(mode="peer", connect=(run.direct[2].replace("tls/", "tcp/"),), listen=()),
+                         [("connect/timeout_ms", "0"), ("connect/exit_on_failure", "true")])
     session = run.attacker(cert_role="agent-3")  # a real certificate of this run, for agent 3
+    watch = run.watch()
     try:
+        if run.direct:  # its certificate is good: agent 1's out-neighbours let it link to them directly
+            deadline = time.monotonic() + 30
+            while not {"agent-2", "agent-4"} <= {ln.auth_identifier for ln in session.direct.info.links()}:
+                assert time.monotonic() < deadline, session.direct.info.links()
+                time.sleep(0.05)
         forger = run.writer(1)
-        stop = time.monotonic() + 2.0
         live = session.liveliness()
         tokens = [live.declare_token(keys.alive_key(run.run_id, 9, run.spec.digest)),
                   live.declare_token(keys.monitor_key(run.run_id, run.spec.digest))]
-        while time.monotonic() < stop:
+
+        def forge() -> bool:  # step 500's values for agent 1, until every agent has gone past step 500
             for s in range(4):
                 session.put(keys.z_key(run.run_id, 1), forger.stage(500, s, [123.0]))
             session.put(keys.telemetry_key(run.run_id, 1), forger.telemetry_hello())
-            time.sleep(0.01)
+            return all(watch.step(i) > 500 for i in IDS) or any(p.poll() is not None for p in run.alive().values())
+        poll_until(forge, 120, period=0.01)
         codes = run.wait_agents()
         mcode = run.procs.wait("monitor", 60)
         for t in tokens:
             t.undeclare()
     finally:
+        watch.close()
         session.close()
     assert codes == {i: 0 for i in IDS}, {i: run.procs.log(f"agent-{i}")[-600:] for i in IDS}
     assert mcode == 0
     run.assert_identical_to_reference()
     for i, r in run.results().items():
-        assert r["rejected"] == {}, (i, r["rejected"])  # denied at the router: nothing even arrived
+        assert r["rejected"] == {}, (i, r["rejected"])  # denied by the policies: nothing even arrived
     assert MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary).complete

@@ -1,9 +1,22 @@
 """Mutual TLS and the default-deny access-control policy, proved with real Zenoh sessions on loopback.
 
 One router (mTLS + the run's ACL) per module; every test opens its own client
-sessions with certificates from the bundle.  A message that must NOT arrive is
-always followed by a legitimate control message that must arrive, so a broken
-network cannot make a "denied" test pass.
+sessions with certificates from the bundle.  Nothing here waits for a time:
+
+* routes are in place once a probe put again and again has arrived (or a
+  publisher's ``matching_status`` says a subscriber matches it);
+* "nothing arrives": the forbidden message is followed, from the same session
+  and of the same kind, by an allowed control message that the observer's
+  session receives too, put until it arrives.  Zenoh keeps the order of one
+  link's messages of one priority (a put after a put, a declaration after a
+  declaration; declarations travel at a higher priority than puts), and the
+  observers' callbacks run on their session's network thread in that order
+  (``subscribe``): had the router let the forbidden message through, it would
+  have arrived before the control.  So a broken network cannot make a
+  "denied" test pass, and no test waits "long enough".
+
+The monitor and the launcher may put nothing at all: their forbidden puts
+are the one case without a control of their kind (``READ_ONLY_SILENCE``).
 """
 from __future__ import annotations
 
@@ -11,12 +24,11 @@ import dataclasses
 import datetime as dt
 import json
 import os
-import socket
 import stat
 import subprocess
 import sys
 import threading
-import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import pytest
@@ -24,23 +36,25 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 
 from agent_runtime.core.errors import ConsensusError
+from agent_runtime.transport import policy as pol_mod
 from agent_runtime.transport import security as sec
-from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, access_control_policy,
-                                              agent_role, create_bundle, load_bundle, secure_init)
+from agent_runtime.transport.policy import access_control_policy, client_policy, direct_policy
+from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, agent_role, create_bundle,
+                                              load_bundle, secure_init)
+from tests.procs import free_port, poll_until, wait_for, wait_matching
 
 # The paper's path graph G1: agent i hears these agents.
 IN = {1: [2], 2: [1, 3], 3: [2, 4], 4: [3]}
 RUN = "sec-test"
 P = f"consensus/{RUN}"
-SETTLE = 0.3      # for declarations to reach the router and come back
-NOTHING = 1.0     # a generous wait for something that must not arrive
 ARRIVE = 10.0     # an upper bound for something that must arrive
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+#: How long the forbidden puts of the monitor and the launcher are watched for.  Those roles may put nothing,
+#: and every message they may send (a declaration) travels at a higher priority than a put, so no message of
+#: theirs can follow a forbidden put in order: for them alone "nothing arrived" is "nothing within this long".
+READ_ONLY_SILENCE = 1.0
+#: The same for a forger whose forbidden puts have no later message of its own to be ordered against: its
+#: puts are repeated throughout this long, and nothing of them may arrive.
+SILENCE = 1.0
 
 
 def config(entries) -> zenoh.Config:
@@ -50,13 +64,14 @@ def config(entries) -> zenoh.Config:
     return c
 
 
-def wait_for(pred, timeout: float = ARRIVE) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return bool(pred())
+def without_own_policy(entries):
+    """A role's entries minus its own access_control: what the router alone enforces (an attacker drops it)."""
+    return [(k, v) for k, v in entries if k != "access_control"]
+
+
+def arrives(pred) -> bool:
+    """Whether ``pred()`` becomes true within ARRIVE s (the tests assert it, with what was seen instead)."""
+    return bool(poll_until(pred, ARRIVE, period=0.01))
 
 
 class Inbox:
@@ -78,6 +93,26 @@ class Inbox:
     def payloads(self) -> list[str]:
         with self._lock:
             return [p for _, p, _ in self.items]
+
+
+def subscribe(session, key: str, box: Inbox, *, tokens: bool = False):
+    """``box`` gets what arrives on ``key`` (liveliness tokens, with history, if ``tokens``).
+
+    The callback runs on the session's own network thread (``indirect=False``),
+    so the callbacks of all the subscriptions of one session run in the order
+    its link delivered: what the "nothing arrives" proofs rely on.
+    """
+    handler = zenoh.handlers.Callback(box, indirect=False)
+    if tokens:
+        return session.liveliness().declare_subscriber(key, handler, history=True)
+    return session.declare_subscriber(key, handler)
+
+
+def until_arrives(put: Callable[[], object], boxes: Inbox | Iterable[Inbox], payload: str) -> None:
+    """``put()`` again until ``payload`` is in every box (the first may go before the routes are in place)."""
+    boxes = [boxes] if isinstance(boxes, Inbox) else list(boxes)
+    wait_for(lambda: put() or all(payload in b.payloads() for b in boxes),
+             lambda: f"{payload!r} in every box: {[b.items for b in boxes]}", ARRIVE)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,11 +138,14 @@ def router(bundle):
 
 @pytest.fixture
 def open_role(bundle, router):
-    """open_role(role) -> a client session of that role, closed after the test."""
+    """open_role(role) -> a client session of that role, closed after the test.
+
+    ``own=False`` leaves out the role's own policy: what the router alone enforces (an attacker drops its own)."""
     opened = []
 
-    def _open(role: str):
-        s = zenoh.open(config(bundle.config_entries(role, connect=[router.endpoint])))
+    def _open(role: str, own: bool = True):
+        entries = bundle.config_entries(role, connect=[router.endpoint])
+        s = zenoh.open(config(entries if own else without_own_policy(entries)))
         opened.append(s)
         return s
 
@@ -115,6 +153,12 @@ def open_role(bundle, router):
     for s in opened:
         if not s.is_closed():
             s.close()
+
+
+@pytest.fixture
+def open_bare(open_role):
+    """open_bare(role) -> a client session of that role without its own policy: only the router's applies."""
+    return lambda role: open_role(role, own=False)
 
 
 # --------------------------------------------------------------------------- the policy (pure)
@@ -167,8 +211,8 @@ def test_policy_lists_every_graph_problem():
 
 
 def test_one_table_row_adds_a_key(monkeypatch):
-    row = sec.Grant("status/{i}", sec.PUT, sec.AGENT, readers=(MONITOR,), subscribe_on="status/*")
-    monkeypatch.setattr(sec, "PERMISSIONS", (*sec.PERMISSIONS, row))
+    row = pol_mod.Grant("status/{i}", pol_mod.PUT, pol_mod.AGENT, readers=(MONITOR,), subscribe_on="status/*")
+    monkeypatch.setattr(pol_mod, "PERMISSIONS", (*pol_mod.PERMISSIONS, row))
     pol = access_control_policy(RUN, IN)
     assert f"{P}/status/3" in _rules(pol, "agent-3", "ingress", "put")
     assert f"{P}/status/*" in _rules(pol, MONITOR, "ingress", "declare_subscriber")
@@ -198,7 +242,7 @@ def test_bundle_files_modes_and_certificates(bundle):
     assert not (bundle.directory / "ca.key").exists()  # the CA key is never written
     manifest = json.loads(bundle.manifest.read_text())
     assert manifest["run_id"] == RUN and manifest["roles"] == list(bundle.roles)
-    assert manifest["access_control"] == access_control_policy(RUN, IN)
+    assert manifest["access_control"] == {ROUTER: access_control_policy(RUN, IN)}
 
 
 def test_no_key_material_outside_the_key_files(bundle):
@@ -337,7 +381,7 @@ def test_secure_init_takes_in_neighbours_from_the_scenario(tmp_path):
     from agent_runtime.core.scenario import load_scenario
 
     union = load_scenario(scen).schedule.union()
-    pol = json.loads(b.manifest.read_text())["access_control"]
+    pol = json.loads(b.manifest.read_text())["access_control"][ROUTER]
     for i in (1, 2, 3, 4):
         heard = {f"consensus/paper/z/{j}" for j, _ in union.in_neighbours(i)}
         assert _rules(pol, agent_role(i), "egress", "put") == heard
@@ -351,35 +395,40 @@ def test_legit_traffic_flows(bundle, router, open_role):
     a = {i: open_role(agent_role(i)) for i in IN}
     mon, lau = open_role(MONITOR), open_role(LAUNCHER)
     # the router knows every client by its certificate's common name
-    assert wait_for(lambda: {ln.auth_identifier for ln in router.s.info.links()}
-                    >= {MONITOR, LAUNCHER, *(agent_role(i) for i in IN)})
+    wait_for(lambda: {ln.auth_identifier for ln in router.s.info.links()}
+             >= {MONITOR, LAUNCHER, *(agent_role(i) for i in IN)}, "every client known by its common name", ARRIVE)
     pubs = {i: a[i].declare_publisher(f"{P}/z/{i}") for i in IN}
     tels = {i: a[i].declare_publisher(f"{P}/telemetry/{i}") for i in IN}
     z_in = {i: Inbox() for i in IN}
     for i, ins in IN.items():
         for j in ins:
-            a[i].declare_subscriber(f"{P}/z/{j}", z_in[i])
+            subscribe(a[i], f"{P}/z/{j}", z_in[i])
     mon_t, mon_e, lau_t, lau_e, local_t = Inbox(), Inbox(), Inbox(), Inbox(), Inbox()
-    mon.declare_subscriber(f"{P}/telemetry/*", mon_t)
-    mon.declare_subscriber(f"{P}/event/*", mon_e)
-    lau.declare_subscriber(f"{P}/telemetry/*", lau_t)
-    lau.declare_subscriber(f"{P}/event/*", lau_e)
-    router.s.declare_subscriber(f"{P}/telemetry/*", local_t)  # the launcher's in-process router session
-    time.sleep(SETTLE)
-    for i in IN:
-        pubs[i].put(f"z{i}")
-        tels[i].put(f"t{i}")
-        a[i].put(f"{P}/event/{i}", f"e{i}")
-    a[1].put(f"{P}/z/1", "z1-session-put")
-    for i, ins in IN.items():
-        assert wait_for(lambda i=i, ins=ins: {f"{P}/z/{j}" for j in ins} <= z_in[i].keyset()), i
-        assert z_in[i].keyset() == {f"{P}/z/{j}" for j in ins}
-    assert wait_for(lambda: "z1-session-put" in z_in[2].payloads())
+    subscribe(mon, f"{P}/telemetry/*", mon_t)
+    subscribe(mon, f"{P}/event/*", mon_e)
+    subscribe(lau, f"{P}/telemetry/*", lau_t)
+    subscribe(lau, f"{P}/event/*", lau_e)
+
+    def send() -> None:
+        for i in IN:
+            pubs[i].put(f"z{i}")
+            tels[i].put(f"t{i}")
+            a[i].put(f"{P}/event/{i}", f"e{i}")
+        a[1].put(f"{P}/z/1", "z1-session-put")
+
     every_t = {f"{P}/telemetry/{i}" for i in IN}
     every_e = {f"{P}/event/{i}" for i in IN}
-    for box, want in ((mon_t, every_t), (lau_t, every_t), (local_t, every_t),
-                      (mon_e, every_e), (lau_e, every_e)):
-        assert wait_for(lambda box=box, want=want: box.keyset() == want), box.items
+    wanted = [(z_in[i], {f"{P}/z/{j}" for j in ins}) for i, ins in IN.items()]
+    wanted += [(mon_t, every_t), (lau_t, every_t), (local_t, every_t), (mon_e, every_e), (lau_e, every_e)]
+    local = subscribe(router.s, f"{P}/telemetry/*", local_t)  # the launcher's in-process router session
+    try:  # sent again until everything has arrived everywhere: the first may go out before the routes are in place
+        wait_for(lambda: send() or (all(want <= box.keyset() for box, want in wanted)
+                                    and "z1-session-put" in z_in[2].payloads()),
+                 lambda: f"every message everywhere: {[box.items for box, _ in wanted]}", ARRIVE)
+    finally:  # the router outlives this test: the next ones find no reader of telemetry there
+        local.undeclare()
+    for box, want in wanted:  # and nothing else
+        assert box.keyset() == want, box.items
 
 
 @pytest.mark.timeout(120)
@@ -390,130 +439,162 @@ def test_liveliness_tokens_with_history_and_get(bundle, router, open_role):
     tokens += [a[i].liveliness().declare_token(f"{P}/ready/{i}") for i in IN]
     tokens.append(mon.liveliness().declare_token(f"{P}/monitor/d1g"))
     everyone = {f"{P}/alive/{i}/d1g" for i in IN} | {f"{P}/ready/{i}" for i in IN} | {f"{P}/monitor/d1g"}
-    time.sleep(SETTLE)
+    wait_for(lambda: {str(r.ok.key_expr) for r in router.s.liveliness().get(f"{P}/**", timeout=5)
+                      if r.ok is not None} == everyone, "the router holding every token", ARRIVE)
     watchers = {**{agent_role(i): a[i] for i in IN}, MONITOR: mon, LAUNCHER: lau}
     seen = {}
-    for role, s in watchers.items():  # declared after the tokens: history must replay them
+    for role, s in watchers.items():  # declared after the router has the tokens: history must replay them
         seen[role] = Inbox()
         s.liveliness().declare_subscriber(f"{P}/**", seen[role], history=True)
     for role, s in watchers.items():
-        assert wait_for(lambda role=role: seen[role].keyset("PUT") == everyone), (role, seen[role].items)
-        got = {str(r.ok.key_expr) for r in s.liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
-        assert got == everyone, role
+        wait_for(lambda role=role: seen[role].keyset("PUT") == everyone,
+                 lambda role=role: f"{role}: {seen[role].items}", ARRIVE)
+        # a get is answered from what the router holds for this client: the same set, once its view has caught up
+        wait_for(lambda s=s: {str(r.ok.key_expr) for r in s.liveliness().get(f"{P}/**", timeout=5)
+                              if r.ok is not None} == everyone, f"{role}: a liveliness get of every token", ARRIVE)
     a[3].liveliness().declare_token(f"{P}/done/3")  # a token declared while they watch
     for role in watchers:
-        assert wait_for(lambda role=role: f"{P}/done/3" in seen[role].keyset("PUT")), role
+        wait_for(lambda role=role: f"{P}/done/3" in seen[role].keyset("PUT"), role, ARRIVE)
     a[4].close()  # a process that goes away: its tokens are deleted for everyone
     for role in (MONITOR, LAUNCHER, "agent-1"):
-        assert wait_for(lambda role=role: {f"{P}/alive/4/d1g", f"{P}/ready/4"} <= seen[role].keyset("DELETE")), role
+        wait_for(lambda role=role: {f"{P}/alive/4/d1g", f"{P}/ready/4"} <= seen[role].keyset("DELETE"), role, ARRIVE)
 
 
 @pytest.mark.timeout(60)
 def test_session_local_wake_on_a_foreign_key_stays_local(router, open_role):
     """The agent wakes its own subscription by a SESSION_LOCAL put on z/<j>: not an ACL matter."""
-    a2, a4 = open_role("agent-2"), open_role("agent-4")
-    own, other = Inbox(), Inbox()
-    a2.declare_subscriber(f"{P}/z/3", own)
-    a4.declare_subscriber(f"{P}/z/3", other)
-    time.sleep(SETTLE)
+    a2, a3, a4 = open_role("agent-2"), open_role("agent-3"), open_role("agent-4")
+    own, after, other = Inbox(), Inbox(), Inbox()
+    subscribe(a2, f"{P}/z/3", own)
+    subscribe(a3, f"{P}/z/2", after)  # agent 3 hears agent 2
+    subscribe(a4, f"{P}/z/3", other)
     a2.put(f"{P}/z/3", "wake", allowed_destination=zenoh.Locality.SESSION_LOCAL)
-    assert wait_for(lambda: own.payloads() == ["wake"])
-    a3 = open_role("agent-3")
-    time.sleep(SETTLE)
-    a3.put(f"{P}/z/3", "control")
-    assert wait_for(lambda: "control" in other.payloads())
-    assert other.payloads() == ["control"]
+    wait_for(lambda: own.payloads() == ["wake"], lambda: f"the wake at home: {own.items}", ARRIVE)
+    # had the wake left agent 2: a put of agent 2 after it (to agent 3), then one of agent 3 after that (to agent
+    # 4) follow it on each link it could have taken; the control's arrival at agent 4 proves it did not come
+    until_arrives(lambda: a2.put(f"{P}/z/2", "after"), after, "after")
+    until_arrives(lambda: a3.put(f"{P}/z/3", "control"), other, "control")
+    assert set(other.payloads()) == {"control"}, other.items
 
 
 # --------------------------------------------------------------------------- live: what is denied
 
 
-def _assert_silent_then_control(box: Inbox, forbidden: str, control) -> None:
-    """Nothing ``forbidden`` arrives within NOTHING s, then a legitimate ``control()`` put does."""
-    time.sleep(NOTHING)
-    control()
-    assert wait_for(lambda: "control" in box.payloads()), box.items
-    time.sleep(SETTLE)
+def _nothing_before(box: Inbox, control: Callable[[], object], forbidden: str) -> None:
+    """``forbidden`` (put before) never arrives in ``box``: ``control()``, an allowed put of the same session that
+    ``box``'s session receives too, is put until it arrives, and it would have come after the forbidden one."""
+    until_arrives(control, box, "control")
     assert forbidden not in box.payloads(), box.items
 
 
 @pytest.mark.timeout(60)
-def test_agent_cannot_put_on_another_agents_key(router, open_role):
-    a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
+def test_agent_cannot_put_on_another_agents_key(router, open_bare):
+    a1, a2, a3 = open_bare("agent-1"), open_bare("agent-2"), open_bare("agent-3")
     box = Inbox()
-    a2.declare_subscriber(f"{P}/z/1", box)
+    subscribe(a2, f"{P}/z/1", box)
+    subscribe(a2, f"{P}/z/3", box)  # agent 2 hears 1 and 3: the control comes on agent 3's own key
+    until_arrives(lambda: a1.put(f"{P}/z/1", "probe"), box, "probe")  # the router routes z/1 to agent 2
     forged = a3.declare_publisher(f"{P}/z/1")
-    time.sleep(SETTLE)
     a3.put(f"{P}/z/1", "forged")
     forged.put("forged")
-    _assert_silent_then_control(box, "forged", lambda: a1.put(f"{P}/z/1", "control"))
-    assert box.payloads() == ["control"]
+    _nothing_before(box, lambda: a3.put(f"{P}/z/3", "control"), "forged")
+    assert set(box.payloads()) == {"probe", "control"}, box.items
 
 
 @pytest.mark.timeout(60)
-def test_monitor_and_launcher_cannot_write(router, open_role):
-    a1, a2, mon, lau = open_role("agent-1"), open_role("agent-2"), open_role(MONITOR), open_role(LAUNCHER)
+def test_monitor_and_launcher_cannot_write(router, open_bare):
+    a1, a2, mon, lau = open_bare("agent-1"), open_bare("agent-2"), open_bare(MONITOR), open_bare(LAUNCHER)
     z, tel = Inbox(), Inbox()
-    a2.declare_subscriber(f"{P}/z/1", z)
-    mon.declare_subscriber(f"{P}/telemetry/*", tel)
-    time.sleep(SETTLE)
+    subscribe(a2, f"{P}/z/1", z)
+    subscribe(mon, f"{P}/telemetry/*", tel)
+    until_arrives(lambda: a1.put(f"{P}/z/1", "probe"), z, "probe")  # the routes the forged puts would take
+    until_arrives(lambda: a1.put(f"{P}/telemetry/1", "probe"), tel, "probe")
     mon.put(f"{P}/z/1", "forged")
     lau.put(f"{P}/z/1", "forged")
     lau.put(f"{P}/telemetry/1", "forged")
     lau.put(f"{P}/event/1", "forged")
-    _assert_silent_then_control(z, "forged", lambda: a1.put(f"{P}/z/1", "control"))
-    _assert_silent_then_control(tel, "forged", lambda: a1.put(f"{P}/telemetry/1", "control"))
-    assert z.payloads() == ["control"] and tel.payloads() == ["control"]
+    assert not poll_until(lambda: "forged" in z.payloads() + tel.payloads(), READ_ONLY_SILENCE), (z.items, tel.items)
+    until_arrives(lambda: a1.put(f"{P}/z/1", "control"), z, "control")  # the network still carries what is allowed
+    until_arrives(lambda: a1.put(f"{P}/telemetry/1", "control"), tel, "control")
+    assert set(z.payloads()) == set(tel.payloads()) == {"probe", "control"}, (z.items, tel.items)
 
 
 @pytest.mark.timeout(60)
-def test_foreign_liveliness_tokens_are_not_seen(router, open_role):
-    a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
-    mon, lau = open_role(MONITOR), open_role(LAUNCHER)
+def test_foreign_liveliness_tokens_are_not_seen(router, open_bare):
+    a1, a2, a3 = open_bare("agent-1"), open_bare("agent-2"), open_bare("agent-3")
+    mon, lau = open_bare(MONITOR), open_bare(LAUNCHER)
     live = Inbox()  # (a session always sees its own tokens: the watchers here forge nothing)
-    a2.liveliness().declare_subscriber(f"{P}/**", live, history=True)
-    time.sleep(SETTLE)
+    subscribe(a2, f"{P}/**", live, tokens=True)  # with history: tokens that came before it count too
+    a2.declare_subscriber(f"{P}/z/1", lambda sample: None)  # agent 2 hears agent 1 (see the late watcher below)
+    # the launcher may declare no token: its control is a subscription, which agent 2 hears of through a publisher
+    heard = a2.declare_publisher(f"{P}/telemetry/2")
+    a1.declare_subscriber(f"{P}/z/2", lambda sample: None)  # agent 1 hears agent 2
+    # the router answers agent 2's declarations in order: once it has told a later publisher of agent 1's
+    # subscription, it has told `heard` of every reader it had
+    wait_matching(a2.declare_publisher(f"{P}/z/2"), "agent 1's subscription, at agent 2")
+    assert not heard.matching_status.matching, "nobody reads telemetry yet"
     forged = [f"{P}/alive/9/x", f"{P}/alive/1/x", f"{P}/ready/1", f"{P}/done/2", f"{P}/monitor/x"]
     toks = [a3.liveliness().declare_token(k) for k in forged]
     toks += [lau.liveliness().declare_token(f"{P}/alive/1/launcher"),
              mon.liveliness().declare_token(f"{P}/ready/2")]
-    time.sleep(NOTHING)
-    toks.append(a3.liveliness().declare_token(f"{P}/alive/3/x"))  # the control: 3's own token
-    assert wait_for(lambda: f"{P}/alive/3/x" in live.keyset())
+    # the controls: an allowed declaration of each forger after its forgeries (declarations keep their order)
+    lau.declare_subscriber(f"{P}/telemetry/*", lambda sample: None)
+    wait_matching(heard, "the launcher's subscription, at agent 2")
+    toks.append(mon.liveliness().declare_token(f"{P}/monitor/m0n"))  # the monitor's own kind of token
+    toks.append(a3.liveliness().declare_token(f"{P}/alive/3/x"))  # agent 3's own token
+    legit = {f"{P}/alive/3/x", f"{P}/monitor/m0n"}
+    wait_for(lambda: legit <= live.keyset(), lambda: f"the controls at agent 2: {live.items}", ARRIVE)
     late = Inbox()  # a watcher that joins later gets the same history: no forged token in it
-    a1.liveliness().declare_subscriber(f"{P}/**", late, history=True)
-    assert wait_for(lambda: f"{P}/alive/3/x" in late.keyset())
+    subscribe(a1, f"{P}/**", late, tokens=True)
+    # the router answers agent 1's declarations in order: once it has told agent 1's publisher (declared after the
+    # watcher) of agent 2's subscription, the whole history is in
+    wait_matching(a1.declare_publisher(f"{P}/z/1"), "agent 2's subscription, at agent 1")
     got = {str(r.ok.key_expr) for r in a1.liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
-    time.sleep(SETTLE)
-    assert live.keyset() == late.keyset() == got == {f"{P}/alive/3/x"}
+    assert live.keyset() == late.keyset() == got == legit, (live.items, late.items, got)
 
 
 @pytest.mark.timeout(60)
-def test_subscriptions_outside_the_policy_get_nothing(router, open_role):
-    a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
-    mon = open_role(MONITOR)
+def test_subscriptions_outside_the_policy_get_nothing(router, open_bare):
+    a1, a2, a3 = open_bare("agent-1"), open_bare("agent-2"), open_bare("agent-3")
+    mon = open_bare(MONITOR)
     spy_z3, spy_all, spy_mon, legit = Inbox(), Inbox(), Inbox(), Inbox()
-    a1.declare_subscriber(f"{P}/z/3", spy_z3)  # 3 is not an in-neighbour of 1
-    a3.declare_subscriber(f"{P}/**", spy_all)  # a wildcard: not covered by 3's narrower rules
-    mon.declare_subscriber(f"{P}/z/*", spy_mon)
-    a2.declare_subscriber(f"{P}/z/3", legit)
-    time.sleep(SETTLE)
-    a3.put(f"{P}/z/3", "control")
+    ctl1, ctl3, ctl_mon, hears1 = Inbox(), Inbox(), Inbox(), Inbox()
+    subscribe(a1, f"{P}/z/3", spy_z3)  # 3 is not an in-neighbour of 1
+    subscribe(a3, f"{P}/**", spy_all)  # a wildcard: not covered by 3's narrower rules
+    subscribe(mon, f"{P}/z/*", spy_mon)
+    # after each forbidden subscription an allowed one of the same session: once that one is served, the
+    # router has taken the forbidden one before it
+    subscribe(a1, f"{P}/z/2", ctl1)
+    subscribe(a3, f"{P}/z/2", ctl3)
+    subscribe(mon, f"{P}/telemetry/*", ctl_mon)
+    subscribe(a2, f"{P}/z/3", legit)
+    subscribe(a2, f"{P}/z/1", hears1)
+    until_arrives(lambda: a2.put(f"{P}/z/2", "probe"), (ctl1, ctl3), "probe")
+    until_arrives(lambda: a1.put(f"{P}/telemetry/1", "probe"), ctl_mon, "probe")
+    # what the spies would get
+    until_arrives(lambda: a3.put(f"{P}/z/3", "control"), legit, "control")
     a1.put(f"{P}/z/1", "z1")
     a1.put(f"{P}/telemetry/1", "t1")
-    assert wait_for(lambda: legit.payloads() == ["control"])
-    time.sleep(NOTHING)
-    assert spy_z3.items == [] and spy_mon.items == []
-    assert spy_all.payloads() == ["control"]  # only its own put, delivered inside its own session
+    until_arrives(lambda: a1.put(f"{P}/z/1", "after"), hears1, "after")  # the router has taken z1 and t1
+    # then a put to each spy's session: whatever the router had sent a spy arrived before it
+    until_arrives(lambda: a2.put(f"{P}/z/2", "after"), (ctl1, ctl3), "after")
+    until_arrives(lambda: a1.put(f"{P}/telemetry/1", "after"), ctl_mon, "after")
+    assert spy_z3.items == [] and spy_mon.items == [], (spy_z3.items, spy_mon.items)
+    # no more than its session gets anyway: its own puts, and agent 2's for its allowed subscription (a session
+    # hands what arrives to each of its subscriptions that matches)
+    assert spy_all.keyset() == {f"{P}/z/3", f"{P}/z/2"}, spy_all.items
+    assert {p for k, p, _ in spy_all.items if k == f"{P}/z/3"} == {"control"}, spy_all.items
 
 
 @pytest.mark.timeout(60)
-def test_queries_and_queryables_are_denied(router, open_role):
-    a1, a2 = open_role("agent-1"), open_role("agent-2")
+def test_queries_and_queryables_are_denied(router, open_bare):
+    a1, a2 = open_bare("agent-1"), open_bare("agent-2")
     answered = []
     a2.declare_queryable(f"{P}/z/2", lambda q: (answered.append(1), q.reply(f"{P}/z/2", "secret")))
     local = router.s.declare_queryable(f"{P}/state", lambda q: q.reply(f"{P}/state", "secret"))
-    time.sleep(SETTLE)
+    # the router has taken agent 2's queryable before agent 1 asks: a declaration of agent 2 after it reached agent 1
+    a2.declare_subscriber(f"{P}/z/1", lambda sample: None)  # agent 2 hears agent 1
+    wait_matching(a1.declare_publisher(f"{P}/z/1"), "agent 2's subscription, at agent 1")
     replies = [r for key in (f"{P}/z/2", f"{P}/state", f"{P}/**") for r in a1.get(key, timeout=1)]
     assert [r for r in replies if r.ok is not None] == [] and answered == []
     # control: the router's own session reaches its own queryable
@@ -571,7 +652,7 @@ def test_unauthenticated_clients_are_refused_at_connect(bundle, router, tmp_path
     # control: the real agent-1 is let in through the same endpoint
     s = zenoh.open(config(bundle.config_entries("agent-1", connect=[ep])))
     try:
-        assert wait_for(lambda: len(router.s.info.links()) == before + 1)
+        wait_for(lambda: len(router.s.info.links()) == before + 1, "the real agent-1's link at the router", ARRIVE)
     finally:
         s.close()
 
@@ -586,9 +667,10 @@ def test_role_config_files_are_complete_zenoh_configs(tmp_path):
         a2 = zenoh.open(zenoh.Config.from_file(str(b.config_file("agent-2"))))
         box = Inbox()
         a2.declare_subscriber(f"{P}/z/1", box)
-        time.sleep(SETTLE)
-        a1.put(f"{P}/z/1", "from-files")
-        assert wait_for(lambda: box.payloads() == ["from-files"])
+        pub = a1.declare_publisher(f"{P}/z/1")
+        wait_matching(pub, "agent 2's subscription, at agent 1")  # one subscriber: the route is in place
+        pub.put("from-files")
+        wait_for(lambda: box.payloads() == ["from-files"], lambda: f"the put at agent 2: {box.items}", ARRIVE)
         a1.close()
         a2.close()
     finally:
@@ -761,3 +843,311 @@ def test_secure_init_into_a_folder_no_file_can_go_to_is_one_line(where):
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert lines[0].startswith(f"error: bundle directory {where}: cannot create its folder {where}"), lines[0]
+# --------------------------------------------------------------------------- every node's own policy
+
+
+def _subjects(policy: dict) -> dict[str, list[str]]:
+    return {s["id"]: s["cert_common_names"] for s in policy["subjects"]}
+
+
+def test_a_clients_own_policy_mirrors_its_routers_rules_for_it():
+    router = access_control_policy(RUN, IN)
+    flip = {"ingress": "egress", "egress": "ingress"}
+    messages = {m for r in router["rules"] for m in r["messages"]}
+    for role in (MONITOR, LAUNCHER, *(agent_role(i) for i in IN)):
+        own = client_policy(RUN, IN, role, ROUTER)
+        assert own["default_permission"] == "deny" and {r["permission"] for r in own["rules"]} == {"allow"}
+        assert _subjects(own) == {ROUTER: [ROUTER]}  # only the router's certificate may speak to it
+        for flow in flip:
+            for m in messages:
+                assert _rules(own, ROUTER, flow, m) == _rules(router, role, flip[flow], m), (role, flow, m)
+    own1 = client_policy(RUN, IN, "agent-1", ROUTER)
+    assert _rules(own1, ROUTER, "egress", "put") == {f"{P}/z/1", f"{P}/telemetry/1", f"{P}/event/1"}
+    assert _rules(own1, ROUTER, "ingress", "put") == {f"{P}/z/2"}  # only its in-neighbour's values come in
+    assert _subjects(client_policy(RUN, IN, "agent-1", "router-west")) == {"router-west": ["router-west"]}
+
+
+def test_a_direct_policy_names_the_neighbours_and_only_the_stage_keys():
+    pol = direct_policy(RUN, IN, 2)  # agent 2 hears 1 and 3; 1 and 3 hear 2
+    assert pol["default_permission"] == "deny" and {r["permission"] for r in pol["rules"]} == {"allow"}
+    assert _subjects(pol) == {"agent-1": ["agent-1"], "agent-3": ["agent-3"]}
+    for j in (1, 3):
+        role = agent_role(j)
+        assert _rules(pol, role, "ingress", "put") == {f"{P}/z/{j}"}  # z/j from j's certificate, nothing else
+        assert _rules(pol, role, "egress", "put") == {f"{P}/z/2"}
+        assert _rules(pol, role, "ingress", "declare_subscriber") == {f"{P}/z/2"}
+        assert _rules(pol, role, "egress", "declare_subscriber") == {f"{P}/z/{j}"}
+    assert {m for r in pol["rules"] for m in r["messages"]} == {"put", "declare_subscriber"}
+    one_way = direct_policy(RUN, {1: [], 2: [1]}, 1)  # 1 is heard by 2 and hears nobody
+    assert _rules(one_way, "agent-2", "ingress", "put") == set()
+    assert _rules(one_way, "agent-2", "egress", "put") == {f"{P}/z/1"}
+    with pytest.raises(SecurityError, match="agent 9"):
+        direct_policy(RUN, IN, 9)
+    zenoh.Config().insert_json5("access_control", json.dumps(pol))
+
+
+def test_sites_give_each_router_the_policy_of_its_own_site(tmp_path):
+    from agent_runtime.transport.layout import parse_site
+
+    sites = [parse_site("west=127.0.0.1:1,2"), parse_site("east=127.0.0.2,localhost:3-4")]
+    b = create_bundle(tmp_path / "b", RUN, IN, sites=sites)
+    assert b.roles == ("router-west", "router-east", MONITOR, LAUNCHER, *(agent_role(i) for i in IN))
+    west, east = b.policies["router-west"], b.policies["router-east"]
+    assert set(_subjects(west)) == {MONITOR, LAUNCHER, "agent-1", "agent-2", "router-east"}
+    assert set(_subjects(east)) == {"agent-3", "agent-4", "router-west"}
+    full = access_control_policy(RUN, IN)
+    for role in ("agent-3", "agent-4"):  # a site's roles keep every rule the one router had for them
+        for m in ("put", "declare_subscriber", "liveliness_token"):
+            for flow in ("ingress", "egress"):
+                assert _rules(east, role, flow, m) == _rules(full, role, flow, m)
+    assert _rules(east, "router-west", "ingress", "put") == {f"{P}/**"}  # routers trust each other
+    assert json.loads(dict(b.config_entries("agent-3"))["connect/endpoints"]) == ["tls/127.0.0.2:7447"]
+    assert json.loads(dict(b.config_entries("router-east"))["connect/endpoints"]) == ["tls/127.0.0.1:7447"]
+    assert json.loads(dict(b.config_entries("router-west"))["connect/endpoints"]) == []
+    own = json.loads(dict(b.config_entries("agent-3"))["access_control"])
+    assert _subjects(own) == {"router-east": ["router-east"]}
+    assert b.layout.direct == {1: "tls/127.0.0.1:7500", 2: "tls/127.0.0.1:7501", 3: "tls/127.0.0.2:7502",
+                               4: "tls/127.0.0.2:7503"}
+    loaded = load_bundle(b.directory)
+    assert loaded.layout == b.layout and loaded.policies == b.policies
+    with pytest.raises(SecurityError) as e:
+        create_bundle(tmp_path / "c", RUN, IN, sites=[parse_site("west=h:1,2"), parse_site("west=h2:2,7")])
+    text = str(e.value)
+    assert "named twice" in text and "2 on west, west" in text and "[7]" in text and "[3, 4] are on no site" in text
+
+
+def test_every_agent_certificate_names_its_host_for_the_neighbours_that_dial_it(bundle):
+    from cryptography import x509
+
+    for role in ("agent-1", MONITOR):
+        cert = x509.load_pem_x509_certificate(bundle.cert(role).read_bytes())
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        if role == MONITOR:  # never listens
+            assert list(usage) == [x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH]
+            continue
+        assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+        assert x509.oid.ExtendedKeyUsageOID.SERVER_AUTH in list(usage)
+
+
+# --------------------------------------------------------------------------- live: the clients' own policies
+
+
+@pytest.fixture(scope="module")
+def open_router(bundle):
+    """A router of the same CA with no policy of its own: what the clients' own policies alone do."""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    s = zenoh.open(config(without_own_policy(bundle.config_entries(ROUTER, listen=[ep]))))
+    yield Router(s, ep)
+    s.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_clients_own_policy_takes_only_its_keys_and_sends_only_its_own(bundle, open_router):
+    def client(role: str, own: bool = True):
+        entries = bundle.config_entries(role, connect=[open_router.endpoint])
+        return zenoh.open(config(entries if own else without_own_policy(entries)))
+
+    a2, a4, a1, a3 = client("agent-2"), client("agent-4", own=False), client("agent-1", own=False), client("agent-3")
+    try:
+        box, spy = Inbox(), Inbox()
+        for key in (f"{P}/z/1", f"{P}/z/4", f"{P}/telemetry/1", f"{P}/other"):
+            a2.declare_subscriber(key, box)
+        a4.declare_subscriber(f"{P}/z/3", spy)
+        until_arrives(lambda: a1.put(f"{P}/z/1", "ready"), box, "ready")  # agent 2's subscriptions are in place
+
+        def forbidden() -> bool:
+            a4.put(f"{P}/z/4", "forbidden")  # 4 is no in-neighbour of 2: agent 2 refuses it though the router sends it
+            a1.put(f"{P}/telemetry/1", "forbidden")
+            a1.put(f"{P}/other", "forbidden")
+            a3.put(f"{P}/z/1", "forbidden")  # agent 3's own policy: nothing but its own keys leaves it
+            return "forbidden" in box.payloads()
+        assert not poll_until(forbidden, SILENCE), box.items
+        until_arrives(lambda: a3.put(f"{P}/z/3", "three"), spy, "three")  # its own key does leave it
+        a1.put(f"{P}/z/1", "control")
+        assert arrives(lambda: "control" in box.payloads()), box.items
+        assert set(box.payloads()) == {"ready", "control"}, box.items
+    finally:
+        for s in (a1, a2, a3, a4):
+            s.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_client_tells_an_impostor_router_nothing(bundle):
+    """A router that holds a real certificate of the run, but not the router's: the client sends it nothing."""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    entries = dict(bundle.config_entries(ROUTER, listen=[ep]))
+    tls = "transport/link/tls/"
+    for k in ("listen_certificate", "connect_certificate"):
+        entries[tls + k] = json.dumps(str(bundle.cert("agent-3")))
+    for k in ("listen_private_key", "connect_private_key"):
+        entries[tls + k] = json.dumps(str(bundle.key("agent-3")))
+    entries.pop("access_control")
+    impostor = zenoh.open(config(entries.items()))
+    seen, tokens = Inbox(), Inbox()
+    impostor.declare_subscriber(f"{P}/**", seen)
+    impostor.liveliness().declare_subscriber(f"{P}/**", tokens, history=True)
+    try:
+        for own in (True, False):  # the control: without its own policy the same client tells it everything
+            c = zenoh.open(config(bundle.config_entries("agent-2", connect=[ep]) if own
+                                  else without_own_policy(bundle.config_entries("agent-2", connect=[ep]))))
+            tok = c.liveliness().declare_token(f"{P}/alive/2/x")
+
+            def tell() -> bool:
+                c.put(f"{P}/z/2", "secret")
+                c.put(f"{P}/telemetry/2", "secret")
+                return seen.keyset() == {f"{P}/z/2", f"{P}/telemetry/2"}
+            if own:
+                assert not poll_until(lambda: tell() or seen.items or tokens.items, SILENCE), (seen.items, tokens.items)
+            else:
+                assert arrives(tell), seen.items
+                assert arrives(lambda: f"{P}/alive/2/x" in tokens.keyset())
+            tok.undeclare()
+            c.close()
+    finally:
+        impostor.close()
+
+
+# --------------------------------------------------------------------------- live: direct links
+
+
+@pytest.mark.timeout(120)
+def test_direct_sessions_link_only_neighbours_and_take_z_only_from_its_owner(tmp_path):
+    """Agents 1-4 (the path G1) on direct sessions: each links to its neighbours only and gets their values;
+    agent 3's and agent 4's real certificates, without their own policies, cannot make agent 2 take a forged z/1."""
+    from agent_runtime.system.processes import free_listen_ports
+
+    eps = {i: f"tls/127.0.0.1:{port}" for i, port in zip(IN, free_listen_ports(len(IN)))}
+    b = create_bundle(tmp_path / "b", RUN, IN, direct=eps)
+
+    opened = []
+
+    def direct(i: int, own: bool = True, connect=()):
+        listen = [f"tls/127.0.0.1:{free_port()}"] if connect else ()  # a second process with i's certificate
+        entries = b.config_entries(agent_role(i), direct=True, connect=connect, listen=listen)
+        opened.append(zenoh.open(config(entries if own else without_own_policy(entries))))
+        return opened[-1]
+
+    a = {i: direct(i) for i in IN}
+    try:
+        boxes = {i: Inbox() for i in IN}
+        for i, ins in IN.items():
+            for j in ins:
+                a[i].declare_subscriber(f"{P}/z/{j}", boxes[i])
+        names = {i: (lambda i=i: sorted(ln.auth_identifier for ln in a[i].info.links())) for i in IN}
+        for i in IN:  # the larger id dials: one link per pair, both ends named by certificate
+            want = sorted(agent_role(j) for j in set(IN[i]) | {k for k in IN if i in IN[k]})
+            assert arrives(lambda i=i, want=want: names[i]() == want), (i, names[i]())
+
+        def all_heard() -> bool:  # repeated until the subscriptions are known at every writer
+            for i in IN:
+                a[i].put(f"{P}/z/{i}", f"z{i}")
+            return all(set(boxes[i].payloads()) == {f"z{j}" for j in ins} for i, ins in IN.items())
+        assert arrives(all_heard), {i: boxes[i].items for i in IN}
+        # forgers with real certificates of the run, dialing agent 2 directly, their own policies dropped
+        f3 = direct(3, own=False, connect=[eps[2]])  # a neighbour of 2, but z/1 is not its key
+        f4 = direct(4, own=False, connect=[eps[2]])  # not a neighbour of 2 at all
+        assert arrives(lambda: {"agent-3", "agent-4"} <= set(names[2]()))
+        forged_pubs = [f.declare_publisher(f"{P}/z/1") for f in (f3, f4)]
+
+        def forge() -> bool:
+            for f, pub in zip((f3, f4), forged_pubs):
+                f.put(f"{P}/z/1", "forged")
+                pub.put("forged")
+            f4.put(f"{P}/z/3", "forged")
+            return "forged" in boxes[2].payloads()
+        assert not poll_until(forge, SILENCE), boxes[2].items
+        a[1].put(f"{P}/z/1", "control")
+        assert arrives(lambda: "control" in boxes[2].payloads()), boxes[2].items
+        # the ingress rule alone: a victim that announces z/1 to agent 3 too (so agent 3 does send), still refuses
+        entries = dict(b.config_entries("agent-2", direct=True, listen=[f"tls/127.0.0.1:{free_port()}"],
+                                        connect=[]))
+        acl = json.loads(entries["access_control"])
+        rule = next(r for r in acl["rules"] if r["id"] == "agent-3:egress:declare_subscriber")
+        rule["key_exprs"].append(f"{P}/z/1")
+        entries["access_control"] = json.dumps(acl)
+        victim = zenoh.open(config(entries.items()))
+        opened.append(victim)
+        seen = Inbox()
+        victim.declare_subscriber(f"{P}/z/1", seen)
+        victim.declare_subscriber(f"{P}/z/3", seen)
+        ep = json.loads(entries["listen/endpoints"])
+        f3 = direct(3, own=False, connect=ep)
+        assert arrives(lambda: "agent-3" in {ln.auth_identifier for ln in victim.info.links()})
+        forged = f3.declare_publisher(f"{P}/z/1")
+        assert arrives(lambda: forged.matching_status.matching)  # agent 3 knows of the subscription: it sends
+        forged.put("forged")  # then a control on the same link: once it is in, the forged one would be too
+        until_arrives(lambda: f3.put(f"{P}/z/3", "control"), seen, "control")
+        assert set(seen.payloads()) == {"control"}, seen.items
+    finally:
+        for s in opened:
+            if not s.is_closed():
+                s.close()
+
+
+# --------------------------------------------------------------------------- live: a router per site
+
+
+@pytest.mark.timeout(120)
+def test_routers_of_three_sites_carry_the_runs_traffic_and_still_deny(tmp_path):
+    """Sites west (agents 1, 2, the monitor), mid (3), east (4) on loopback, a router each, linked to each other:
+    stage values, telemetry and tokens cross sites; a forger on one site is still denied; an agent that
+    connects to another site's router is let in (same CA) but may say nothing there."""
+    from agent_runtime.transport.layout import Site
+
+    sites = [Site("west", ("127.0.0.1",), (1, 2), free_port()), Site("mid", ("127.0.0.1",), (3,), free_port()),
+             Site("east", ("127.0.0.1",), (4,), free_port())]
+    b = create_bundle(tmp_path / "b", RUN, IN, sites=sites)
+    opened = []
+
+    def node(role: str, own: bool = True, **kw):
+        entries = b.config_entries(role, **kw)
+        opened.append(zenoh.open(config(entries if own else without_own_policy(entries))))
+        return opened[-1]
+
+    try:
+        routers = {s.name: node(f"router-{s.name}") for s in sites}
+        assert arrives(lambda: all(len(r.info.routers_zid()) == 2 for r in routers.values())), \
+            {n: len(r.info.routers_zid()) for n, r in routers.items()}
+        a = {i: node(agent_role(i)) for i in IN}
+        mon = node(MONITOR)
+        z_in = {i: Inbox() for i in IN}
+        for i, ins in IN.items():
+            for j in ins:
+                a[i].declare_subscriber(f"{P}/z/{j}", z_in[i])
+        tel, toks = Inbox(), Inbox()
+        mon.declare_subscriber(f"{P}/telemetry/*", tel)
+        mon.liveliness().declare_subscriber(f"{P}/**", toks, history=True)
+        tokens = [a[i].liveliness().declare_token(f"{P}/alive/{i}/d") for i in IN]
+        pubs = {i: a[i].declare_publisher(f"{P}/z/{i}") for i in IN}
+        for i, p in pubs.items():  # each writer learns of its readers across the sites before it sends
+            assert arrives(lambda p=p: p.matching_status.matching), i
+        for i in IN:
+            pubs[i].put(f"z{i}")
+            a[i].put(f"{P}/telemetry/{i}", f"t{i}")
+        for i, ins in IN.items():
+            assert arrives(lambda i=i, ins=ins: sorted(z_in[i].payloads()) == sorted(f"z{j}" for j in ins)), \
+                (i, z_in[i].items)
+        assert arrives(lambda: tel.keyset() == {f"{P}/telemetry/{i}" for i in IN}), tel.items
+        assert arrives(lambda: toks.keyset("PUT") == {f"{P}/alive/{i}/d" for i in IN}), toks.items
+        east_sees = {str(r.ok.key_expr) for r in a[4].liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
+        assert east_sees == {f"{P}/alive/{i}/d" for i in IN}
+        # a forger on site mid with agent 3's certificate, its own policy dropped: z/1 reaches nobody
+        forger = node("agent-3", own=False)
+        # agent 4's certificate at the west router (not its site): admitted by TLS, refused by west's policy
+        stray = node("agent-4", own=False, connect=b.layout.endpoints(sites[0]))
+        stray.liveliness().declare_token(f"{P}/alive/4/stray")
+
+        def leaked() -> bool:
+            forger.put(f"{P}/z/1", "forged")
+            stray.put(f"{P}/z/4", "stray")
+            return ("forged" in z_in[2].payloads() + z_in[4].payloads() or "stray" in z_in[3].payloads()
+                    + z_in[1].payloads() or f"{P}/alive/4/stray" in toks.keyset())
+        assert not poll_until(leaked, SILENCE), ([z_in[i].items for i in IN], toks.items)
+        pubs[1].put("control")
+        assert arrives(lambda: "control" in z_in[2].payloads())
+        for t in tokens:
+            t.undeclare()
+    finally:
+        for s in reversed(opened):
+            s.close()

@@ -212,7 +212,26 @@ class WebViewerServer:
         stop_process_groups([self._proc], STOP_TIMEOUT)
 
 
-_spawned: list[subprocess.Popen] = []  # viewers this process started: their windows are the user's
+_spawned: list[tuple[subprocess.Popen, Path]] = []  # viewers this process started (their windows are the user's)
+
+
+def _failed_start(proc: subprocess.Popen, log: Path, why: str) -> ViewerError:
+    words = _last_words(log.read_text(errors="replace")) if log.exists() else "(no log)"
+    log.unlink(missing_ok=True)
+    return ViewerError(f"--viewer spawn: the native viewer did not start: {why}: {words}")
+
+
+def spawned_viewer_failure() -> ViewerError | None:
+    """Why a viewer this process spawned has exited since, if one has: it may listen first and fail on its
+    window after (no X server), and then what the viewer said is the reason the recording was refused."""
+    for proc, log in _spawned:
+        try:  # a severed connection is the viewer going down: give its exit a moment to show
+            proc.wait(timeout=2.0)
+        except subprocess.TimeoutExpired:
+            continue
+        if proc.returncode is not None:
+            return _failed_start(proc, log, f"it exited (status {proc.returncode})")
+    return None
 
 
 def spawn_native_viewer(port: int = NATIVE_VIEWER_PORT, *, timeout: float = SPAWN_TIMEOUT) -> str:
@@ -231,7 +250,7 @@ def spawn_native_viewer(port: int = NATIVE_VIEWER_PORT, *, timeout: float = SPAW
         proc = subprocess.Popen([exe, "--port", str(port), "--expect-data-soon"], stdin=subprocess.DEVNULL,
                                 stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ, NO_COLOR="1"),
                                 start_new_session=True)  # detached: the window is the user's, not the run's
-    _spawned.append(proc)
+    _spawned.append((proc, Path(log.name)))
     deadline = time.monotonic() + timeout
     while tcp_problem("127.0.0.1", port, timeout=1.0) is not None:
         if proc.poll() is not None or time.monotonic() > deadline:
@@ -241,11 +260,9 @@ def spawn_native_viewer(port: int = NATIVE_VIEWER_PORT, *, timeout: float = SPAW
                 why = f"it did not listen on port {port} within {timeout:g} s"
             else:
                 why = f"it exited at once (status {proc.returncode})"
-            words = _last_words(Path(log.name).read_text(errors="replace"))
-            Path(log.name).unlink(missing_ok=True)
-            raise ViewerError(f"--viewer spawn: the native viewer did not start: {why}: {words}")
+            raise _failed_start(proc, Path(log.name), why)
         time.sleep(0.1)
     return url
 
 
-__all__ = ["WebViewerServer", "spawn_native_viewer", "START_TIMEOUT", "SPAWN_TIMEOUT"]
+__all__ = ["WebViewerServer", "spawn_native_viewer", "spawned_viewer_failure", "START_TIMEOUT", "SPAWN_TIMEOUT"]

@@ -80,7 +80,8 @@ class AsyncAgentProcess:
         self.result = AgentResult(agent=i)
         self.position = Position(self.h)
         self.inbox = Inbox()
-        self.link = Link(opts, self.env, origin, i, self.neighbours, ring_depth=RING_DEPTH, inbox=self.inbox)
+        self.link = Link(opts, self.env, origin, i, self.neighbours, ring_depth=RING_DEPTH, inbox=self.inbox,
+                         union={j: tuple(k for k, _ in g.in_neighbours(j)) for j in spec.ids})
         self.events = Events(self.link.event_writer, self.link.put_event, self.h)
         self.rejections = Rejections(i, opts.run_id, self.position, self.events)
         self.receiver = AsyncReceiver(
@@ -258,6 +259,7 @@ class AsyncAgentProcess:
             self.events.send(EventKind.STARTED, 0, f"agent {self.i} started ({self.dyn.controller} feedback, "
                              f"timing async, h = {self.h:g})", report=self.report)
             self.result.status = AgentStatus.RUNNING
+            self.result.links = self.link.links()  # every neighbour's hello came: the links are up
             self.result.write(self.cfg.result)
             tel = (TelemetryBuffer(self.dyn, self.link.tel_writer, spec.telemetry_every, self.setup.n_steps, self.h)
                    if opts.telemetry else None)

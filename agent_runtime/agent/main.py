@@ -6,6 +6,7 @@ import signal
 import threading
 
 from agent_runtime.agent.agent import Agent, AgentConfig, Stopped
+from agent_runtime.agent.link import check_direct
 from agent_runtime.agent.own_design import own_design
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.protocol import AgentResult, AgentStatus, FaultKind
@@ -50,6 +51,7 @@ def run_agent(cfg: AgentConfig) -> ExitCode:
         spec.agent(cfg.agent_id)
         if spec.is_async:
             faults_of(cfg.run, spec.ids)  # every problem with the fault options, before anything starts
+        check_direct(cfg.run, cfg.agent_id, spec.ids)
         dyn, report = own_design(cfg.run, cfg.agent_id, spec)
     except ConsensusError as err:
         log.error("%s", err)
