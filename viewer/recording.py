@@ -279,7 +279,12 @@ class Recording:
             f"- controllers: {', '.join(kinds)}\n- {self.average_label} = ({avg_txt})\n"
             f"- log-scale plots show log10 |x| (clamped at 1e{LOG10_FLOOR:.0f})\n"
         )
-        if self._max_abs_drift is not None:
+        if self._max_abs_drift is not None and self.asynchronous:
+            # the sum differs from its entry value by the mass in flight until the flush: not round-off
+            text += (f"- timing async: Σ w_i z_i differed from its entry value by the mass in flight, at most "
+                     f"{self._max_abs_drift:.2e} (relative) during the run; after the flush it is exact (the run's "
+                     "summary)\n")
+        elif self._max_abs_drift is not None:
             # Round-off by design: one line here instead of a panel of noise (the series stay in the file).
             text += f"- drift of the invariant Σ w_i z_i: at most {self._max_abs_drift:.2e}\n"
         return rr.TextDocument(text, media_type="text/markdown")
