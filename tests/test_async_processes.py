@@ -57,15 +57,17 @@ def run(tmp: Path, run_id: str, scenario: Path, *extra: str, timeout: float = 24
                           capture_output=True, text=True, timeout=timeout, cwd=tmp)
 
 
-@pytest.fixture(scope="module")
-def lossy_run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("async")
-    proc = run(tmp, "lossy", SMALL, *FAULTS, "--fault-seed", "3")
-    return tmp, RunFolder(tmp, "lossy"), proc
+@pytest.fixture(scope="module", params=[3, 8])
+def lossy_run(request, tmp_path_factory):
+    """`consensus run` of the small async scenario under loss, delay and clock drift, once per fault seed."""
+    seed = request.param
+    tmp = tmp_path_factory.mktemp(f"async-{seed}")
+    proc = run(tmp, "lossy", SMALL, *FAULTS, "--fault-seed", str(seed))
+    return tmp, RunFolder(tmp, "lossy"), proc, seed
 
 
 def test_an_async_run_reaches_the_target_of_its_initial_outputs_with_its_sum_exact(lossy_run):
-    tmp, folder, proc = lossy_run
+    tmp, folder, proc, seed = lossy_run
     assert proc.returncode == 0, proc.stdout + proc.stderr
     target, w, y0 = independent_target(SMALL)
     results = {i: json.loads(folder.agent_result(i).read_text()) for i in w}
@@ -81,7 +83,7 @@ def test_an_async_run_reaches_the_target_of_its_initial_outputs_with_its_sum_exa
 
 
 def test_every_trajectory_replays_bit_for_bit_from_the_step_logs(lossy_run):
-    tmp, folder, proc = lossy_run
+    tmp, folder, proc, seed = lossy_run
     spec = load_scenario(SMALL, t_final=float(T_FINAL))
     logs = {i: read_async_log(folder.async_log(i)) for i in spec.ids}
     dyn = dynamics_of(spec)
@@ -97,7 +99,7 @@ def test_every_trajectory_replays_bit_for_bit_from_the_step_logs(lossy_run):
 
 
 def test_the_recording_holds_every_step_of_every_agent_at_its_own_times(lossy_run):
-    tmp, folder, proc = lossy_run
+    tmp, folder, proc, seed = lossy_run
     spec = load_scenario(SMALL, t_final=float(T_FINAL))
     tab = read_trajectories(str(tmp / "lossy.rrd"))
     for i in spec.ids:
@@ -110,9 +112,9 @@ def test_the_recording_holds_every_step_of_every_agent_at_its_own_times(lossy_ru
 
 
 def test_the_losses_are_the_fates_the_fault_seed_gives_and_the_counters_add_up(lossy_run):
-    tmp, folder, proc = lossy_run
+    tmp, folder, proc, seed = lossy_run
     spec = load_scenario(SMALL, t_final=float(T_FINAL))
-    f = FaultSpec(loss=0.2, delay_ms=(0.0, 20.0), clock_drift=0.01, fault_seed=3)
+    f = FaultSpec(loss=0.2, delay_ms=(0.0, 20.0), clock_drift=0.01, fault_seed=seed)
     total = {"sent": 0, "lost": 0}
     for i in spec.ids:
         a = json.loads(folder.agent_result(i).read_text())["asynchronous"]

@@ -154,6 +154,9 @@ class Progress:
             not_yet = sorted(set(self.spec.ids) - ready)
             return f"  start barrier: {len(ready)}/{n} agents ready{_some(' (not yet ', not_yet, ')')}"
         frac = done / self.total
+        if self.spec.is_async:  # each agent its own number of steps: the least advanced by its own horizon
+            frac = min(self.rows[i] / (self.spec.n_steps_of(i) + 1) for i in self.spec.ids)
+            done = round(frac * self.total)
         bar = "#" * int(30 * frac)
         rate = eta = ""
         if self.started_at is not None and done > 1:
@@ -265,7 +268,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         security = "plain TCP (--insecure: no authentication)" if bundle is None else "mutual TLS + access control"
         security += ", agents linked directly to their neighbours" if peers else ", stage values through the router"
         print(f"run {run.run_id}: {len(spec.agents)} agent processes + "
-              f"{'monitor' if 'monitor' in procs else 'no monitor'}, {spec.n_steps} RK4 steps of h = {spec.h:g} "
+              f"{'monitor' if 'monitor' in procs else 'no monitor'}, {_steps_text(spec, run)} "
               f"(t_final = {spec.t_final:g}), {security}; logs in {folder.path}", file=sys.stderr, flush=True)
         _wait(opts, spec, procs, progress)
     except KeyboardInterrupt:
@@ -290,6 +293,16 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     print(text)
     folder.summary.write_text(text + "\n")
     return Launched(verdict.exit_code, verdict)
+
+
+def _steps_text(spec: ScenarioSpec, run: RunOptions) -> str:
+    if not spec.is_async:
+        return f"{spec.n_steps} RK4 steps of h = {spec.h:g}"
+    from agent_runtime.contract.run_options import faults_of
+
+    hs = ", ".join(f"{h:g}" for h in sorted({spec.h_of(i) for i in spec.ids}))
+    return (f"timing async: own clocks, own RK4 steps h in {{{hs}}} at {run.realtime or 1.0:g}x the wall clock, "
+            f"injected faults: {faults_of(run, spec.ids).describe()}")
 
 
 def wait_for_viewer(monitor: subprocess.Popen, folder: RunFolder, timeout: float = MONITOR_READY_TIMEOUT) -> None:
@@ -351,7 +364,7 @@ def _wait(opts: LaunchOptions, spec: ScenarioSpec, procs: dict[str, subprocess.P
             last_print = now
         time.sleep(0.05)
     if progress is not None and all(c == 0 for c in (p.returncode for p in agents.values())):
-        progress.rows = {i: progress.total for i in spec.ids}  # every agent finished: its last batch is in
+        progress.rows = {i: spec.n_steps_of(i) + 1 for i in spec.ids}  # every agent finished: its last batch is in
         line = progress.line()
         print(("\r\033[K" + line) if tty else line, file=sys.stderr, flush=True)
     elif progress is not None and tty:
