@@ -347,3 +347,15 @@ def test_without_faults_no_value_used_is_older_than_its_senders_step(small) -> N
     bound = max(r.h / r.rate for r in res.runs.values())
     assert 0.0 < res.max_age <= bound + 1e-12, (res.max_age, bound)
     assert res.counters.lost == res.counters.delayed == res.counters.superseded == 0
+
+
+def test_the_lockstep_reference_refuses_an_async_scenario_naming_it():
+    from agent_runtime.core.agent_designs import dynamics_of
+    from agent_runtime.core.errors import ConsensusError
+    from agent_runtime.core.network import simulate
+    from agent_runtime.core.scenario import load_scenario
+
+    spec = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "async.toml")
+    with pytest.raises(ConsensusError) as e:
+        simulate(spec, dynamics_of(spec))
+    assert "timing is 'async', expected 'lockstep'" in str(e.value) and "'async'" in str(e.value)

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from agent_runtime.core.control_law import LocalDynamics
+from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.lockstep import InMemoryExchange, Member, run_lockstep
 from agent_runtime.core.membership import Plan, plan_from_scenario
 from agent_runtime.core.scenario import ScenarioSpec
@@ -69,6 +70,9 @@ def simulate(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], n_steps:
     flows are tracked and subtracted as every agent does (docs/membership.md); a
     member's rows outside its window are NaN.
     """
+    if spec.is_async:  # stepping it in lockstep would answer a question nobody asked
+        raise ConsensusError(f"scenario {spec.name!r}: timing is 'async', expected 'lockstep' for the lockstep "
+                             "reference; simulate it with core.async_network.simulate_async (consensus simulate does)")
     n_steps = spec.n_steps if n_steps is None else n_steps
     ids = spec.ids
     index = {i: n for n, i in enumerate(ids)}
