@@ -25,7 +25,7 @@ import os
 import time
 from collections import Counter
 
-from agent_runtime.agent.agent import _LAUNCH_TIME, AgentConfig, Stopped, rss_mb
+from agent_runtime.agent.agent import AgentConfig, Stopped
 from agent_runtime.agent.async_receive import AsyncReceiver
 from agent_runtime.agent.async_send import FaultySender
 from agent_runtime.agent.barrier import start_barrier
@@ -46,6 +46,7 @@ from agent_runtime.core.async_flows import AsyncAgent, AsyncSetup, Receipt
 from agent_runtime.core.control_law import LocalDynamics
 from agent_runtime.core.errors import AgentFault
 from agent_runtime.core.scenario import ScenarioSpec
+from agent_runtime.system.processes import memory_mb, process_age
 from agent_runtime.transport.inbox import Inbox, InboxKind
 
 log = logging.getLogger("consensus.agent")
@@ -206,7 +207,7 @@ class AsyncAgentProcess:
             sender.flow(msg, msg.t)
             row(agent.k)
             if agent.k == 1:
-                self.result.launch_to_first_step = time.monotonic() - _LAUNCH_TIME
+                self.result.launch_to_first_step = process_age()
         elapsed = time.monotonic() - started
         self.result.cpu_seconds = time.process_time() - cpu
         self.result.steps_per_second = n / elapsed if elapsed > 0 else None
@@ -302,7 +303,7 @@ class AsyncAgentProcess:
         r.final_z = list(agent.z)
         r.rejected = self.rejections.by_reason()
         r.conflicts = list(self.receiver.conflicts)
-        r.rss_mb = rss_mb()
+        r.rss_mb, r.pss_mb = memory_mb()
         counters = Counter(self.sender.counts if self.sender else {})
         counters.update(self.received)
         counters.update(self.receiver.counts)
