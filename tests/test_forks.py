@@ -45,6 +45,8 @@ def probe(argv):
         "mask": sorted(int(s) for s in signal.pthread_sigmask(signal.SIG_BLOCK, [])),
         "sigchld_default": signal.getsignal(signal.SIGCHLD) == signal.SIG_DFL,
         "sigterm_default": signal.getsignal(signal.SIGTERM) == signal.SIG_DFL,
+        "as_exec": [signal.getsignal(signal.SIGPIPE) == signal.SIG_IGN, signal.getsignal(signal.SIGXFSZ) == signal.SIG_IGN,
+                    signal.getsignal(signal.SIGINT) is signal.default_int_handler],
         "wakeup_fd": signal.set_wakeup_fd(-1),
         "fds": fds, "threads": len(os.listdir("/proc/self/task")), "py_threads": threading.active_count(),
         "log_handlers": len(logging.root.handlers), "zenoh_loaded": "zenoh" in sys.modules,
@@ -89,6 +91,8 @@ def test_children_share_no_random_state_no_descriptor_no_signal_state(server, tm
         assert d["mask"] == []  # nothing blocked, as after an exec (the agent blocks its stop signals itself)
         assert d["sigchld_default"] and d["sigterm_default"]  # the server's SIGCHLD handler is gone
         assert d["wakeup_fd"] == -1  # and its wake-up pipe
+        # what a fresh interpreter sets: SIGPIPE ignored (with SIG_DFL a closed socket killed agents: status -13)
+        assert d["as_exec"] == [True, True, True]
         assert d["threads"] == 1 and d["py_threads"] == 1  # no zenoh runtime, no BLAS thread carried over
         assert d["zenoh_loaded"]  # imported once, in the server: the point of forking
         assert d["log_handlers"] == 0  # logging is the child's own command's to set up

@@ -18,8 +18,9 @@ What a child must not inherit, and how it does not (tests/test_forks.py checks e
   after a fork), and the incarnation (``protocol.Origin.new``) reads
   ``os.urandom`` in the child, after the fork;
 * signal state: the server's SIGCHLD handler and wake-up fd are reset, every
-  signal goes back to its default disposition and the signal mask is emptied,
-  as after an exec (the agent then blocks its stop signals itself);
+  signal goes back to the disposition a fresh interpreter gives it (default;
+  SIGPIPE and SIGXFSZ ignored, SIGINT raising KeyboardInterrupt) and the signal
+  mask is emptied, as after an exec (the agent then blocks its stop signals itself);
 * file descriptors: the child's 0 is /dev/null, 1 and 2 its own log, and every
   other descriptor (the server's control pipes, other children's logs) is closed;
 * logging: the server configures none; the child's command sets up its own;
@@ -86,6 +87,12 @@ def _child(argv: list[str], log: str, run: Callable[[list[str]], int], server: i
                 signal.signal(sig, signal.SIG_DFL)
             except (OSError, ValueError, RuntimeError):
                 pass
+        # as a fresh interpreter sets them: SIGPIPE ignored (a write to a closed socket is an error, not a
+        # death: with SIG_DFL the first peer that closed its link killed a forked agent at 256 agents), the
+        # same for SIGXFSZ, and Ctrl-C as KeyboardInterrupt
+        signal.signal(signal.SIGPIPE, signal.SIG_IGN)
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         signal.pthread_sigmask(signal.SIG_SETMASK, set())
         os.setsid()  # its own session and process group: the launcher stops it with its group
         from agent_runtime.system.processes import die_with_parent

@@ -391,6 +391,8 @@ def _wait(opts: LaunchOptions, spec: ScenarioSpec, procs: dict[str, subprocess.P
         failed = [n for n, c in codes.items() if c not in (None, 0)]
         if failed and first_failure is None:
             first_failure = time.monotonic()
+            log.warning("%s exited with status %s first; the others stop within the stage timeout",
+                        failed[0], codes[failed[0]])
         # Agents stop by themselves when a neighbour fails; past a grace period, stop the rest. With open
         # membership a failed agent is a departure: the others go on (each of their waits is bounded).
         if (first_failure is not None and not spec.open_membership
