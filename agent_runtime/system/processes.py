@@ -253,5 +253,5 @@ def signal_process(expected: ProcessIdentity, sig: int) -> str | None:
             os.close(fd)
 
 
-__all__ = ["ProcessIdentity", "die_with_parent", "free_port", "memory_mb", "process_age", "process_identity", "signal_process",
-           "stop_process_groups"]
+__all__ = ["ProcessIdentity", "die_with_parent", "free_port", "memory_mb", "process_age", "process_identity",
+           "signal_process", "stop_process_groups"]
