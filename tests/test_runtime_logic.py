@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent_runtime.agent.slots import Offer, StageSlots
+from agent_runtime.agent.streams import KeyStreams, Seen
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.contract.protocol import Reject, StageMessage, TelemetryBatch
@@ -29,56 +30,108 @@ def msg(j=2, inc=1, seq=0, k=0, s=0, z=(0.5,)):
     return StageMessage(j, inc, seq, k, s, tuple(z))
 
 
+class Path:
+    """The receive path's order for a stage value: its key's stream first (incarnation, number), then its slot."""
+
+    def __init__(self, slots: StageSlots) -> None:
+        self.slots = slots
+        self.streams = KeyStreams()
+
+    def offer(self, m: StageMessage, step: int) -> Offer | Seen:
+        seen = self.streams.see(m)
+        if seen in (Seen.OTHER, Seen.EARLIER):
+            return seen
+        return self.slots.offer(m, step, seen is not Seen.AGAIN, self.streams.last_seq(m.sender))
+
+
 # --------------------------------------------------------------------------- stage slots
 
 
 def test_a_slot_is_taken_once_and_an_identical_duplicate_is_ignored():
     slots = StageSlots([2, 4], window=6)
-    assert slots.offer(msg(seq=0), 0) == Offer.ACCEPTED
+    path = Path(slots)
+    assert path.offer(msg(seq=0), 0) == Offer.ACCEPTED
     assert slots.get(2, 0, 0) == (0.5,)
-    assert slots.offer(msg(seq=0), 0) == Offer.DUPLICATE
-    assert slots.offer(msg(seq=5), 0) == Offer.DUPLICATE  # a replay with a new number, same value
+    assert path.offer(msg(seq=0), 0) == Offer.DUPLICATE
+    assert path.offer(msg(seq=5), 0) == Offer.DUPLICATE  # a replay with a new number, same value
     assert slots.conflict is None
 
 
 def test_with_open_membership_a_sender_may_repeat_its_value_but_not_replay_it():
     slots = StageSlots([2], window=3, repeats=True)
-    assert slots.offer(msg(seq=0), 0) == Offer.ACCEPTED
-    assert slots.offer(msg(seq=5), 0) == Offer.ACCEPTED  # its repeat while it waits: same value, newer number
-    assert slots.offer(msg(seq=5), 0) == Offer.DUPLICATE  # that message again: a replay
-    assert slots.offer(msg(seq=6, z=(0.75,)), 0) == Offer.CONFLICT  # a different value is still a conflict
+    path = Path(slots)
+    assert path.offer(msg(seq=0), 0) == Offer.ACCEPTED
+    assert path.offer(msg(seq=5), 0) == Offer.ACCEPTED  # its repeat while it waits: same value, newer number
+    assert path.offer(msg(seq=5), 0) == Offer.DUPLICATE  # that message again: a replay
+    assert path.offer(msg(seq=6, z=(0.75,)), 0) == Offer.CONFLICT  # a different value is still a conflict
 
 
 def test_a_different_value_for_a_filled_slot_is_a_conflict_naming_the_sender():
     slots = StageSlots([2], window=6)
-    slots.offer(msg(seq=0, z=(0.5,)), 0)
-    assert slots.offer(msg(seq=1, z=(0.75,)), 0) == Offer.CONFLICT
+    path = Path(slots)
+    path.offer(msg(seq=0, z=(0.5,)), 0)
+    assert path.offer(msg(seq=1, z=(0.75,)), 0) == Offer.CONFLICT
     assert "conflicting values for agent 2 at step 0 stage 0" in slots.conflict
     assert "two processes claim id 2" in slots.conflict
 
 
 def test_a_second_incarnation_of_an_id_is_a_conflict():
     slots = StageSlots([2], window=6)
-    slots.offer(msg(inc=1, seq=0, k=protocol.HELLO_STEP, z=()), 0)
-    assert slots.offer(msg(inc=2, seq=0, k=protocol.HELLO_STEP, z=()), 0) == Offer.CONFLICT
-    assert "two incarnations of agent 2" in slots.conflict
+    path = Path(slots)
+    path.offer(msg(inc=1, seq=0, k=protocol.HELLO_STEP, z=()), 0)
+    assert path.offer(msg(inc=2, seq=0, k=protocol.HELLO_STEP, z=()), 0) is Seen.OTHER  # receive.py: a conflict
 
 
 def test_an_older_sequence_number_for_a_new_slot_is_a_second_writer():
     slots = StageSlots([2], window=6)
-    slots.offer(msg(seq=10, k=0, s=0), 0)
-    assert slots.offer(msg(seq=4, k=0, s=1), 0) == Offer.CONFLICT
+    path = Path(slots)
+    path.offer(msg(seq=10, k=0, s=0), 0)
+    assert path.offer(msg(seq=4, k=0, s=1), 0) == Offer.CONFLICT
 
 
 def test_steps_outside_the_window_are_refused_and_memory_is_bounded():
     slots = StageSlots([2], window=3)
-    assert slots.offer(msg(seq=0, k=4), 0) == Offer.AHEAD
-    assert slots.offer(msg(seq=1, k=3), 0) == Offer.ACCEPTED
-    assert slots.offer(msg(seq=2, k=2), 10) == Offer.STALE
+    path = Path(slots)
+    assert path.offer(msg(seq=0, k=4), 0) == Offer.AHEAD
+    assert path.offer(msg(seq=1, k=3), 0) == Offer.ACCEPTED
+    assert path.offer(msg(seq=2, k=2), 10) == Offer.STALE
     for k in range(100):
-        slots.offer(msg(seq=10 + k, k=k), k)
+        path.offer(msg(seq=10 + k, k=k), k)
         slots.forget_before(k)
     assert len(slots.values[2]) <= 4
+
+
+def stop(j=2, inc=1, seq=0, k=5):
+    return protocol.AbortMessage(j, inc, seq, k, protocol.FaultKind.LEFT, None)
+
+
+def test_one_counter_per_key_whatever_the_type_and_a_gap_then_older_numbers_is_not_a_replay():
+    streams = KeyStreams()
+    assert streams.see(msg(seq=0)) is Seen.FIRST
+    assert streams.see(stop(seq=3)) is Seen.NEXT  # a gap: a full ring drops the oldest, never reorders
+    assert streams.see(stop(seq=3)) is Seen.AGAIN and streams.replayed(stop(seq=3))  # the same abort again
+    assert streams.see(stop(seq=2)) is Seen.AGAIN and not streams.replayed(stop(seq=2))  # older, never seen
+    assert streams.see(stop(seq=3, k=9)) is Seen.AGAIN and not streams.replayed(stop(seq=3, k=9))  # another text
+    assert streams.last_seq(2) == 3 and streams.incarnation(2) == 1
+
+
+def test_another_incarnation_is_other_until_taken_as_a_new_life_then_the_old_one_is_earlier():
+    streams = KeyStreams()
+    streams.see(msg(inc=1, seq=7))
+    assert streams.see(msg(inc=9, seq=0)) is Seen.OTHER
+    assert streams.last_seq(2) == 7  # a refused message moves nothing
+    streams.new_life(msg(inc=9, seq=0))
+    assert streams.incarnation(2) == 9 and streams.last_seq(2) == 0
+    assert streams.see(msg(inc=1, seq=8)) is Seen.EARLIER
+    assert streams.see(msg(inc=9, seq=1)) is Seen.NEXT
+    assert streams.see(msg(inc=5, seq=2)) is Seen.OTHER
+
+
+def test_the_memory_of_non_stage_messages_is_bounded():
+    streams = KeyStreams(memory=4)
+    for n in range(10):
+        streams.see(stop(seq=n))
+    assert len(streams.streams[2].recent) == 4 and not streams.replayed(stop(seq=0)) and streams.replayed(stop(seq=9))
 
 
 # --------------------------------------------------------------------------- presence
@@ -155,6 +208,29 @@ def test_the_ledger_keeps_every_step_exactly_once():
     assert led.complete and led.rows_per_agent() == {i: 6 for i in spec.ids}
     rows = led.complete_rows()
     assert len(rows.t) == 6 and rows.drift.max() == 0.0
+
+
+def event(j=1, inc=1, seq=0, kind=protocol.EventKind.WARNING, text="w"):
+    return protocol.Event(j, inc, seq, kind, 0, 0.0, text)
+
+
+def test_the_ledger_takes_each_agents_events_in_order_and_names_a_second_writer():
+    spec = load_scenario(SCENARIOS / "weighted.toml", t_final=0.05)
+    led = TelemetryLedger(spec)
+    led.pin(1, 1)
+    led.check_event(event(seq=0))
+    led.check_event(event(seq=4))  # a gap is fine
+    with pytest.raises(WireError) as info:
+        led.check_event(event(seq=4))
+    assert info.value.reason is Reject.DUPLICATE and not led.conflicts
+    with pytest.raises(WireError) as info:  # a forged "done" with a higher number came first: the genuine 5 ...
+        led.check_event(event(seq=9, kind=protocol.EventKind.DONE, text="done at step 2000"))
+        led.check_event(event(seq=5))
+    assert info.value.reason is Reject.SEQUENCE  # ... is out of order: a conflict, named with both events
+    assert "number 5" in led.conflicts[-1] and "done at step 2000" in led.conflicts[-1]
+    with pytest.raises(WireError) as info:
+        led.check_event(event(inc=77, seq=100))
+    assert info.value.reason is Reject.INCARNATION and "two incarnations of agent 1" in led.conflicts[-1]
 
 
 def test_the_ledger_refuses_times_that_are_not_k_h_and_rows_beyond_the_horizon():

@@ -10,6 +10,7 @@ every in-neighbour of the union graph.  The parts:
 ``link``           the Zenoh session, publishers, one ring per in-neighbour, tokens,
                    the watchdog that bounds every wait
 ``receive``        decode and check what arrives, put it in its slot, count refusals
+``streams``        one writer, one counter per key: incarnations, sequence numbers, new lives
 ``slots``          stage values by (sender, step, stage), each taken once
 ``presence``       what the liveliness tokens say (``contract/presence.py``, which the
                    monitor and the launcher use too)
@@ -118,7 +119,8 @@ class Agent:
                                  monitor_wanted=opts.monitor and opts.telemetry, link=self.link, inbox=self.inbox,
                                  slots=StageSlots(self.union_in, window=window, repeats=spec.open_membership),
                                  presence=Presence(spec.ids, spec.digest), position=self.position,
-                                 events=self.events, rejections=self.rejections)
+                                 events=self.events, rejections=self.rejections,
+                                 rejoin=bool(opts.secure) or opts.insecure_rejoin)
         waiting = dict(agent_id=i, receiver=self.receiver, link=self.link, position=self.position,
                        stage_timeout=opts.stage_timeout, describe_transport=opts.zenoh.describe)
         self.membership: Membership | None = None

@@ -102,13 +102,11 @@ class Membership:
                 if self.window[0] is None:
                     self.window[0] = msg.step
                 self.book.start(j, msg.step)
-                self.receiver.slots.renew(j, msg.incarnation)
             self.link.put_z(self.link.z_writer.member(MemberKind.ANSWER, msg.step, j, stage=1 if ok else 0))
         elif msg.kind is MemberKind.WAIT:
             self.held_up[j] = time.monotonic()  # j is blocked on its own in-neighbour: not silent itself
         elif msg.kind is MemberKind.ANSWER and msg.target == self.i:
             self.answers[(j, msg.step)] = msg.accepted
-            self.receiver.slots.renew(j, msg.incarnation)
 
     # --- departures ------------------------------------------------------------------
     def depart(self, j: int, step: int, stage: int, why: str) -> None:

@@ -1,13 +1,17 @@
 """The agent's receive path: what comes from the wire and the inbox, checked once and put where it belongs.
 
 Every sample on an in-neighbour's ``z/<j>`` ring is decoded here
-(``protocol.decode_z``: run, digest, sender, size and finiteness checked) and
-then taken: a stage value into its slot (:class:`StageSlots`: each taken
-once, an identical duplicate ignored, a different value or a second
-incarnation a ``CONFLICT`` fault naming the sender), an abort noted, an
-open-membership message handed to the join handshake.  Anything refused is
-counted by its ``Reject`` reason; the first of each reason is reported.
-Inbox items (token changes, stop and leave requests) are applied here too.
+(``protocol.decode_z``: run, digest, sender, size and finiteness checked);
+then its incarnation and sequence number are checked, whatever its type
+(``streams.py``: one writer, one counter per key; a second incarnation, or an
+older number that is not a replay, is a ``CONFLICT`` fault naming the
+sender; a new life of a departed sender is accepted only where
+docs/membership.md says so); then it is taken: a stage value into its slot
+(:class:`StageSlots`: each taken once, an identical duplicate ignored, a
+different value a conflict), an abort noted, an open-membership message
+handed to the join handshake.  Anything refused is counted by its ``Reject``
+reason; the first of each reason is reported.  Inbox items (token changes,
+stop and leave requests) are applied here too.
 
 It also offers the three ways the stepping thread waits: :meth:`wait_on`
 (one neighbour's ring), :meth:`wait_any` (the inbox, then every ring) and
@@ -22,6 +26,7 @@ from typing import TYPE_CHECKING, Protocol
 
 from agent_runtime.agent.slots import Offer, StageSlots
 from agent_runtime.agent.state import Position
+from agent_runtime.agent.streams import KeyStreams, Message, Seen
 from agent_runtime.agent.telemetry import Events
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.presence import Change, Presence
@@ -36,6 +41,13 @@ if TYPE_CHECKING:
 log = logging.getLogger("consensus.agent")
 
 _REASON_OF = {Offer.STALE: Reject.STALE, Offer.AHEAD: Reject.AHEAD, Offer.DUPLICATE: Reject.DUPLICATE}
+
+
+def _what(msg: Message) -> str:
+    """A message that is not a stage value, in words: ``a drop message for agent 1 at step 12``."""
+    if type(msg) is AbortMessage:
+        return f"an abort ({msg.fault}) at step {msg.step}"
+    return f"a {msg.kind} message for agent {msg.target} at step {msg.step}"
 
 
 class OpenMembership(Protocol):
@@ -89,7 +101,7 @@ class Receiver:
 
     def __init__(self, *, agent_id: int, env: protocol.Envelope, m: int, secure: bool, scenario: str,
                  monitor_wanted: bool, link: Link, inbox: Inbox, slots: StageSlots, presence: Presence,
-                 position: Position, events: Events, rejections: Rejections) -> None:
+                 position: Position, events: Events, rejections: Rejections, rejoin: bool = False) -> None:
         self.i = agent_id
         self.env = env
         self.m = m
@@ -104,8 +116,15 @@ class Receiver:
         self.events = events
         self.rejections = rejections
         self.rings = link.rings
+        self.streams = KeyStreams()
+        #: open membership: may a new process on a departed neighbour's key rejoin? (secure, or --allow-insecure-rejoin)
+        self.rejoin = rejoin
         self.aborted: dict[int, AbortMessage] = {}  # in-neighbour -> the abort it sent
+        self.left_at: dict[int, int] = {}  # in-neighbour -> the step it said it leaves at (its "left" abort)
         self.gone_at: dict[int, float] = {}  # in-neighbour -> when its token disappeared
+        #: in-neighbours whose token vanished and on whose key another process spoke since (rejoin allowed):
+        #: their old life is over, whatever a liveliness query says now (the new process holds the token)
+        self.successor: set[int] = set()
         self.membership: OpenMembership | None = None  # open membership: the join handshake (joining.py)
         self.conflicts: list[str] = []  # every conflict found, named (for the result)
 
@@ -122,34 +141,104 @@ class Receiver:
             return
         self.take_msg(j, msg)
 
-    def take_msg(self, j: int, msg: StageMessage | AbortMessage | MemberMessage) -> None:
-        """A checked message from j's key: a stage value into its slot, an abort noted, membership handled."""
+    def take_msg(self, j: int, msg: Message) -> None:
+        """A checked message from j's key: its incarnation and number first, then by type."""
+        seen = self.streams.see(msg)
+        if seen is Seen.OTHER:
+            if not self._new_life(j, msg):
+                return
+        elif seen is Seen.EARLIER:
+            self.rejections.count(j, Reject.INCARNATION, f"a message of an earlier life of agent {j} (incarnation "
+                                  f"{msg.incarnation:x}) after a new one began")
+            return
+        elif seen is Seen.NEXT and j in self.successor:
+            self._conflict(j, self._two_incarnations(j, msg) + " (its token vanished and came back)")
+        typ = type(msg)
+        if typ is StageMessage:
+            self._stage(j, msg, seen is not Seen.AGAIN)
+        elif seen is Seen.AGAIN:
+            if self.streams.replayed(msg):
+                self.rejections.count(j, Reject.DUPLICATE, f"{Reject.DUPLICATE}: {_what(msg)} number {msg.seq} again")
+                return
+            self._conflict(j, f"agent {j} sent {_what(msg)} with sequence number {msg.seq} after "
+                           f"{self.streams.last_seq(j)}: two processes claim id {j}, or an injector")
+        elif typ is AbortMessage:
+            self._abort(j, msg)
+        elif self.membership is None:
+            self.rejections.count(j, Reject.TYPE, f"{msg.kind} message without open membership")
+        else:
+            self.membership.on_message(j, msg)
+
+    def _stage(self, j: int, msg: StageMessage, newer: bool) -> None:
         membership = self.membership
-        if type(msg) is AbortMessage:
-            if msg.incarnation == self.slots.incarnation.get(j, msg.incarnation):
-                if membership is not None and msg.fault == FaultKind.LEFT:
-                    membership.depart(j, msg.step, 0, "left as it announced")
-                    return
-                self.presence.gone.add(j)
-                self.aborted[j] = msg
-            return
-        if type(msg) is MemberMessage:
-            if membership is None:
-                self.rejections.count(j, Reject.TYPE, f"{msg.kind} message without open membership")
-            else:
-                membership.on_message(j, msg)
-            return
-        if membership is not None and not membership.expects(j, msg):
-            return  # a neighbour outside its edge's life: expected around leaves and joins, not junk
-        verdict = self.slots.offer(msg, self.position.step)
+        if newer:
+            left = self.left_at.get(j)
+            if left is not None and not msg.is_hello and msg.step >= left:
+                self._conflict(j, f"agent {j} sent step {msg.step} stage {msg.stage} after it said it leaves at step "
+                               f"{left}: two processes claim id {j}, or an injector")
+            if membership is not None and not membership.expects(j, msg):
+                return  # a neighbour outside its edge's life: expected around leaves and joins, not junk
+        verdict = self.slots.offer(msg, self.position.step, newer, self.streams.last_seq(j))
         if verdict is Offer.ACCEPTED:
             return
         if verdict is Offer.CONFLICT:
-            self.conflicts.append(self.slots.conflict)
-            raise AgentFault(f"agent {self.i}: {self.slots.conflict}", FaultKind.CONFLICT, j)
+            self._conflict(j, self.slots.conflict)
         reason = _REASON_OF[verdict]
         self.rejections.count(j, reason, f"{reason}: step {msg.step} stage {msg.stage} while at step "
                               f"{self.position.step}")
+
+    def _abort(self, j: int, msg: AbortMessage) -> None:
+        if msg.fault == FaultKind.LEFT:
+            self.left_at[j] = msg.step
+            if self.membership is not None:
+                self.membership.depart(j, msg.step, 0, "left as it announced")
+                return
+        self.presence.gone.add(j)
+        self.aborted[j] = msg
+
+    def _conflict(self, j: int, text: str) -> None:
+        self.conflicts.append(text)
+        raise AgentFault(f"agent {self.i}: {text}", FaultKind.CONFLICT, j)
+
+    def _two_incarnations(self, j: int, msg: Message) -> str:
+        return (f"messages from two incarnations of agent {j} ({self.streams.incarnation(j):x} and "
+                f"{msg.incarnation:x}): two processes claim id {j}, or an injector")
+
+    def _new_life(self, j: int, msg: Message) -> bool:
+        """Another incarnation on j's key: a new life of j (True), or refused, or a conflict (docs/membership.md).
+
+        A new life only with open membership, once j's life here is over (its edge ended: it left, crashed,
+        stopped or was dropped) and only if a rejoin is allowed: in secure mode the router lets only j's own
+        certificate put on j's key; on plain TCP nothing proves who it is, so it is refused unless
+        ``--allow-insecure-rejoin``.  Another incarnation while j's life goes on is a conflict, except while
+        j's token has vanished and its departure is not yet taken (then the message waits: a joiner repeats).
+        """
+        ms = self.membership
+        if ms is None:
+            self._conflict(j, self._two_incarnations(j, msg))
+        if not ms.book.is_open(j, self.position.step):
+            if not self.rejoin:
+                self.rejections.count(j, Reject.REJOIN, f"a new process on agent {j}'s key (incarnation "
+                                      f"{msg.incarnation:x}) after agent {j} left: refused: on plain TCP nothing "
+                                      f"proves that it is agent {j} (a rejoin needs --secure; --allow-insecure-rejoin "
+                                      "accepts one at that risk)")
+                return False
+            old = self.streams.incarnation(j)
+            self.streams.new_life(msg)
+            self.slots.forget(j)
+            for gone in (self.aborted, self.left_at, self.gone_at):
+                gone.pop(j, None)
+            self.presence.gone.discard(j)
+            self.successor.discard(j)
+            log.info("agent %d: a new life of agent %d (incarnation %x, after %x) at step %d", self.i, j,
+                     msg.incarnation, old, self.position.step)
+            return True
+        if j in self.gone_at:
+            if self.rejoin:
+                self.successor.add(j)
+            return False
+        self._conflict(j, self._two_incarnations(j, msg))
+        return False  # pragma: no cover - _conflict raises
 
     # --- inbox -----------------------------------------------------------------------
     def handle(self, item: tuple) -> None:
@@ -183,6 +272,8 @@ class Receiver:
 
     def still_gone(self, j: int) -> bool:
         """Ask again before blaming j: a forged token that came and went must not kill a live neighbour."""
+        if j in self.successor:
+            return True  # another process spoke on its key after its token vanished: the old one is gone
         if self.link.is_alive(j):
             self.gone_at.pop(j, None)
             self.presence.back(j)

@@ -26,39 +26,33 @@ class StageSlots:
 
     ``window`` bounds how far ahead of the receiver's own step a value is
     kept, and how long a used value is remembered to recognise a later
-    duplicate or conflict.  With ``repeats`` (open membership) a sender may
-    repeat its value while it waits: an identical value with a newer sequence
-    number is accepted as a repeat, not refused as a replay.
+    duplicate or conflict.  The sender's incarnation and sequence number are
+    checked before, for every message on its key (``streams.py``): ``newer``
+    says whether this one's number is above every one before.  With
+    ``repeats`` (open membership) a sender may repeat its value while it
+    waits: an identical value with a newer number is accepted as a repeat,
+    not refused as a replay.
     """
 
     def __init__(self, senders: Iterable[int], window: int, *, repeats: bool = False) -> None:
         self.window = window
         self.repeats = repeats
         self.values: dict[int, dict[tuple[int, int], tuple[float, ...]]] = {j: {} for j in senders}
-        self.incarnation: dict[int, int] = {}
-        self.last_seq: dict[int, int] = {}
         self.hello: set[int] = set()
         self.conflict: str | None = None  # the first conflict, named
 
-    def offer(self, msg: StageMessage, current_step: int) -> Offer:
+    def offer(self, msg: StageMessage, current_step: int, newer: bool, last_seq: int = -1) -> Offer:
+        """``newer``: its number is above every one before on its key (``last_seq``, for the text)."""
         j = msg.sender
-        pinned = self.incarnation.setdefault(j, msg.incarnation)
-        if pinned != msg.incarnation:
-            self.conflict = (f"messages from two incarnations of agent {j} ({pinned:x} and {msg.incarnation:x}): "
-                             f"two processes claim id {j}, or an injector")
-            return Offer.CONFLICT
-        newer = msg.seq > self.last_seq.get(j, -1)
         if msg.is_hello:
-            self.hello.add(j)
             if newer:
-                self.last_seq[j] = msg.seq
+                self.hello.add(j)
             return Offer.ACCEPTED if newer else Offer.DUPLICATE
         slot = (msg.step, msg.stage)
         held = self.values[j].get(slot)
         if held is not None:
             if held == msg.z:
                 if newer and self.repeats:  # its sender repeating itself while it waits: harmless
-                    self.last_seq[j] = msg.seq
                     return Offer.ACCEPTED
                 return Offer.DUPLICATE  # the same message again, or a replay
             self.conflict = (f"conflicting values for agent {j} at step {msg.step} stage {msg.stage}: "
@@ -66,23 +60,20 @@ class StageSlots:
             return Offer.CONFLICT
         if msg.step < current_step - self.window:
             return Offer.STALE
-        if msg.step > current_step + self.window:
-            return Offer.AHEAD
         if not newer:  # an older sequence number for a slot never seen: a second writer
             self.conflict = (f"agent {j} sent step {msg.step} stage {msg.stage} with sequence number {msg.seq} after "
-                             f"{self.last_seq[j]}: two processes claim id {j}, or an injector")
+                             f"{last_seq}: two processes claim id {j}, or an injector")
             return Offer.CONFLICT
-        self.last_seq[j] = msg.seq
+        if msg.step > current_step + self.window:
+            return Offer.AHEAD
         self.values[j][slot] = msg.z
         return Offer.ACCEPTED
 
     def get(self, j: int, step: int, stage: int) -> tuple[float, ...] | None:
         return self.values[j].get((step, stage))
 
-    def renew(self, j: int, incarnation: int) -> None:
-        """A new life of the edge from j (open membership): pin its incarnation afresh, forget its values."""
-        self.incarnation[j] = incarnation
-        self.last_seq.pop(j, None)
+    def forget(self, j: int) -> None:
+        """A new life of j's key (open membership): the values of its old life mean nothing now."""
         self.values[j] = {}
 
     def forget_before(self, step: int) -> None:

@@ -100,6 +100,7 @@ class Reject(enum.StrEnum):
     SEQUENCE = "sequence number"
     OVERLAP = "overlapping telemetry"
     FLOOD = "flood"
+    REJOIN = "rejoin without TLS"  # a new process on a departed agent's key, and nothing proves it is that agent
 
 
 class FaultKind(enum.StrEnum):

@@ -40,6 +40,8 @@ class RunOptions:
     allow_large: bool = False  # accept runs beyond the size bounds of scenario.run_budget
     secure: str | None = None  # a secure bundle directory (security.py); None: plain TCP
     design_cache: str | None = None  # a directory the agents share identical designs in (design_cache.py)
+    #: open membership on plain TCP: accept a new process on a departed agent's key (docs/membership.md)
+    insecure_rejoin: bool = False
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def with_(self, **changes: Any) -> "RunOptions":
@@ -110,12 +112,15 @@ OPTIONS: dict[str, Flag] = {f.name: f for f in (
     Flag("design_cache", "--design-cache", "agents with the same plant and design options compute their design "
          "once, sharing it in DIR, and at most one design process per core runs at once (consensus run gives "
          "<run folder>/designs)", metavar="DIR"),
+    Flag("insecure_rejoin", "--allow-insecure-rejoin", "open membership without --secure: accept a new process "
+         "on the key of an agent that left as that agent rejoining; nothing proves it is (any process that reaches "
+         "the router can claim it), so by default such a rejoin is refused", kind="true"),
 )}
 
 SCENARIO_OPTIONS = ("controller", "t_final", "allow_large")
 AGENT_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "realtime", "telemetry", "monitor",
-                                    "express", "secure", "design_cache")
-MONITOR_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "secure")
+                                    "express", "secure", "design_cache", "insecure_rejoin")
+MONITOR_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "secure", "insecure_rejoin")
 _DEFAULTS = {f.name: f.default for f in fields(RunOptions) if f.name in OPTIONS}
 
 
