@@ -4,9 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agent_runtime.contract.protocol import Reject
 from agent_runtime.core import lockstep, network
 from agent_runtime.core.agent_designs import dynamics_of
-from agent_runtime.core.errors import ScenarioError
+from agent_runtime.core.errors import ScenarioError, WireError
 from agent_runtime.core.membership import EdgeBook, EdgeLife, plan_from_scenario
 from agent_runtime.core.scenario import load_scenario, scenario_from_dict
 from tests.procs import SCENARIOS
@@ -148,15 +149,23 @@ def test_a_departure_reported_by_a_neighbour_ends_what_is_expected_of_the_depart
 
     spec = load_scenario(SCENARIOS / "membership-ring.toml", t_final=2.0)
     res = network.simulate(spec, dynamics_of(spec))
-    led = TelemetryLedger(spec)
-    for i in spec.ids:
-        led.add(rows(spec, res, i, 0, 101 if i == 4 else 201, seq=0))  # agent 4's telemetry stops at step 100
-    assert not led.complete and led.complete_rows().t[-1] == pytest.approx(1.0)
-    led.departed(4, 130, "reported by agent 3")
-    assert led.complete and "agent 4 left" in led.membership_log[0]
-    assert led.complete_rows().t[-1] == pytest.approx(2.0)
-    led.add(rows(spec, res, 4, 150, 201, seq=0, inc=99))  # a restart: a new incarnation, a new life
-    assert len(led.lives[4]) == 2 and led.lives[4][1].first == 150
+    for rejoin in (True, False):
+        led = TelemetryLedger(spec, rejoin=rejoin)
+        for i in spec.ids:
+            led.add(rows(spec, res, i, 0, 101 if i == 4 else 201, seq=0))  # agent 4's telemetry stops at step 100
+        assert not led.complete and led.complete_rows().t[-1] == pytest.approx(1.0)
+        led.departed(4, 130, "reported by agent 3")
+        assert led.complete and "agent 4 left" in led.membership_log[0]
+        assert led.complete_rows().t[-1] == pytest.approx(2.0)
+        restart = rows(spec, res, 4, 150, 201, seq=0, inc=99)  # a new incarnation after its departure
+        if rejoin:  # secure mode (or --allow-insecure-rejoin): a restart, a new life
+            led.add(restart)
+            assert len(led.lives[4]) == 2 and led.lives[4][1].first == 150
+        else:  # plain TCP: nothing proves it is agent 4
+            with pytest.raises(WireError) as err:
+                led.add(restart)
+            assert err.value.reason is Reject.REJOIN and "nothing proves that it is agent 4" in str(err.value)
+            assert len(led.lives[4]) == 1 and not led.conflicts
 
 
 def test_simulate_prints_each_final_component_against_its_own_average(capsys):

@@ -5,11 +5,12 @@ batches and hands what it returns to the recording.
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 
-from agent_runtime.contract.protocol import Reject, TelemetryBatch
+from agent_runtime.contract.protocol import Event, Reject, TelemetryBatch, brief
 from agent_runtime.core import invariant
 from agent_runtime.core.errors import WireError
 from agent_runtime.core.membership import component_targets, components, neighbour_map
@@ -51,12 +52,20 @@ class TelemetryLedger:
     steps it computes (its scheduled window at first); a planned leave ends
     one at the step announced, a departure noticed by a neighbour ends it at
     whatever arrived (``open_end``), and a batch of a new incarnation after a
-    departure opens a new one (a restart).  The target of member i at step k
-    is the weighted average of the entry values z_j(first) of the members of
-    its connected component at k; the drift is that of each component's sum.
+    departure opens a new one (a restart), if ``rejoin`` (secure mode, or
+    ``--allow-insecure-rejoin``; refused as ``REJOIN`` otherwise).  The target
+    of member i at step k is the weighted average of the entry values
+    z_j(first) of the members of its connected component at k; the drift is
+    that of each component's sum.
+
+    Every message of agent j (hellos, batches, events) goes through
+    :meth:`admit` first: one incarnation per life.  Events have their own
+    sequence on ``event/<j>`` (:meth:`check_event`): a number not above the
+    last is a duplicate when it is the same event again and a conflict when
+    not (a gap that older numbers fill later is never one writer's counter).
     """
 
-    def __init__(self, spec: ScenarioSpec) -> None:
+    def __init__(self, spec: ScenarioSpec, *, rejoin: bool = False) -> None:
         self.spec = spec
         self.ids = spec.ids
         self.index = {i: n for n, i in enumerate(self.ids)}
@@ -78,6 +87,10 @@ class TelemetryLedger:
         self.last_seq: dict[int, int] = {}
         self.conflicts: list[str] = []
         self.membership_log: list[str] = []
+        self.rejoin = rejoin
+        self.pending: dict[int, int] = {}  # agent -> the incarnation of its next life, heard before its first rows
+        self.earlier: dict[int, set[int]] = {i: set() for i in self.ids}  # incarnations of lives that ended
+        self.events: dict[tuple[int, int], OrderedDict[int, Event]] = {}  # (agent, incarnation) -> events by number
 
     # --- who is expected when ---------------------------------------------------------------
     @property
@@ -85,10 +98,61 @@ class TelemetryLedger:
         """The incarnation pinned for each agent's current life."""
         return {i: lives[-1].incarnation for i, lives in self.lives.items() if lives[-1].incarnation is not None}
 
-    def pin(self, sender: int, incarnation: int) -> None:
-        life = self.lives[sender][-1]
+    def life_over(self, j: int) -> bool:
+        """Has agent j's current life ended (a departure seen, or its announced last step recorded)?"""
+        life = self.lives[j][-1]
+        return life.open_end or (life.last < self.spec.n_steps and self.last_row(j) >= life.last)
+
+    def admit(self, j: int, incarnation: int, what: str = "telemetry", text: str = "") -> None:
+        """Is a message of ``incarnation`` agent j's?  The first one pins it; a restart's begins a new life.
+
+        Raises ``WireError``: ``INCARNATION`` for a life that ended (counted) or a second incarnation while
+        j's life goes on (a conflict, named), ``REJOIN`` for a new process after j left when a rejoin is not
+        allowed (plain TCP: nothing proves it is j).
+        """
+        life = self.lives[j][-1]
         if life.incarnation is None:
             life.incarnation = incarnation
+            return
+        if incarnation == life.incarnation or incarnation == self.pending.get(j):
+            return
+        if incarnation in self.earlier[j]:
+            raise self._refuse(Reject.INCARNATION, f"{what} of an earlier life of agent {j} ({incarnation:x}) after "
+                               "a new one began")
+        if self.open and j not in self.pending and self.life_over(j):
+            if not self.rejoin:
+                raise self._refuse(Reject.REJOIN, f"{what} of a new process on agent {j}'s keys ({incarnation:x}) "
+                                   f"after agent {j} left: refused: on plain TCP nothing proves that it is agent {j} "
+                                   "(a rejoin needs --secure; --allow-insecure-rejoin accepts one at that risk)")
+            self.pending[j] = incarnation  # its first rows open its new life
+            return
+        pinned = self.pending.get(j, life.incarnation)
+        raise self._refuse(Reject.INCARNATION, f"{what} from two incarnations of agent {j} ({pinned:x} and "
+                           f"{incarnation:x}): two processes claim id {j}, or an injector" + text, conflict=True)
+
+    def pin(self, sender: int, incarnation: int) -> None:
+        """A telemetry hello: the incarnation of agent ``sender`` (``admit``, raising ``WireError``)."""
+        self.admit(sender, incarnation)
+
+    def check_event(self, ev: Event) -> None:
+        """Is this event agent j's next?  Raises ``WireError``: another incarnation (``admit``), the same event
+        again (``DUPLICATE``), or a number not above the last for another event (``SEQUENCE``, a conflict)."""
+        j = ev.sender
+        self.admit(j, ev.incarnation, "events", f": {brief(ev.text)}")
+        seen = self.events.setdefault((j, ev.incarnation), OrderedDict())
+        last = next(reversed(seen), -1)
+        if ev.seq > last:
+            seen[ev.seq] = ev
+            if len(seen) > 4096:
+                seen.popitem(last=False)
+            return
+        if seen.get(ev.seq) == ev:
+            raise self._refuse(Reject.DUPLICATE, f"agent {j} event number {ev.seq} ({ev.kind}) again")
+        latest = seen[last]
+        raise self._refuse(Reject.SEQUENCE, f"events of agent {j} out of order: number {ev.seq} ({ev.kind}: "
+                           f"{brief(ev.text)}) after number {last} ({latest.kind}: {brief(latest.text)}): a gap, then "
+                           f"older numbers: two processes claim id {j}, or an injector, and one of the two is forged",
+                           conflict=True)
 
     def last_row(self, i: int) -> int:
         rows = np.flatnonzero(self.have[:, self.index[i]])
@@ -143,20 +207,20 @@ class TelemetryLedger:
 
     def add(self, batch: TelemetryBatch) -> None:
         j, rows, k0 = batch.sender, batch.rows, batch.k0
+        self.admit(j, batch.incarnation)
         life = self.lives[j][-1]
         scheduled_entry = life.first > 0 and k0 == life.first and len(self.lives[j]) == 1
-        if life.incarnation is None:
-            life.incarnation = batch.incarnation
-        elif life.incarnation != batch.incarnation:
-            if self.open and (life.open_end or k0 > life.last) and k0 > self.last_row(j):
-                life = Life(k0, self.spec.n_steps, batch.incarnation)  # a restart: a new life
-                self.lives[j].append(life)
-                self.last_seq.pop(j, None)
-                self.membership_log.append(f"agent {j} joined at t = {k0 * self.spec.h:g} (step {k0})")
-            else:
-                raise self._refuse(Reject.INCARNATION, f"telemetry from two incarnations of agent {j} "
-                                   f"({life.incarnation:x} and {batch.incarnation:x}): two processes claim id {j}, "
-                                   "or an injector", conflict=True)
+        if batch.incarnation == self.pending.get(j):
+            if k0 <= self.last_row(j):
+                raise self._refuse(Reject.OVERLAP, f"agent {j}'s new life (incarnation {batch.incarnation:x}) sends "
+                                   f"rows from step {k0}, its earlier life reached step {self.last_row(j)}: two "
+                                   f"processes claim id {j}, or an injector", conflict=True)
+            del self.pending[j]
+            self.earlier[j].add(life.incarnation)
+            life = Life(k0, self.spec.n_steps, batch.incarnation)  # a restart: a new life
+            self.lives[j].append(life)
+            self.last_seq.pop(j, None)
+            self.membership_log.append(f"agent {j} joined at t = {k0 * self.spec.h:g} (step {k0})")
         if batch.seq <= self.last_seq.get(j, -1):
             raise self._refuse(Reject.SEQUENCE, f"agent {j} batch sequence number {batch.seq} after "
                                f"{self.last_seq[j]} (a replay or a second writer)")
@@ -213,12 +277,12 @@ class TelemetryLedger:
             present = [i for i in targets if self.have[k, self.index[i]]]
             if present:
                 err[r] = max(float(np.abs(self.y[k, self.index[i]] - targets[i]).max()) for i in present)
-            if self.open and not self._settled(k):
-                continue  # a departure's flows leave z at the end of its step: no invariant sum in between
-            for comp in (self.components_at(k) if self.open else [self.members_at(k)]):
-                idx = [self.index[i] for i in comp if self.have[k, self.index[i]]]
-                if len(idx) == len(comp) and idx:
-                    drift[r] = max(drift[r], float(invariant.drift(self.q[idx], self.z[k, idx], self.z0[idx])))
+            # a departure's flows leave z at the end of its step: no invariant sum in between (the rows still count)
+            if not self.open or self._settled(k):
+                for comp in (self.components_at(k) if self.open else [self.members_at(k)]):
+                    idx = [self.index[i] for i in comp if self.have[k, self.index[i]]]
+                    if len(idx) == len(comp) and idx:
+                        drift[r] = max(drift[r], float(invariant.drift(self.q[idx], self.z[k, idx], self.z0[idx])))
             for i in present:
                 ks, ts = per_agent.setdefault(i, ([], []))
                 ks.append(k)

@@ -83,13 +83,16 @@ class MonitorConfig:
     stage_timeout: float = RunOptions.stage_timeout
     summary_path: str | None = None
     role_entries: tuple[tuple[str, str], ...] = ()  # TLS entries of a secure bundle
+    #: open membership: a new process on a departed agent's keys is its rejoin (secure, or --allow-insecure-rejoin)
+    rejoin: bool = False
 
     @classmethod
     def of(cls, opts: RunOptions, *, summary_path: str | None = None,
            role_entries: tuple[tuple[str, str], ...] = ()) -> "MonitorConfig":
         """The monitor's part of a run's shared options."""
         return cls(run_id=opts.run_id, zenoh=opts.zenoh, barrier_timeout=opts.barrier_timeout,
-                   stage_timeout=opts.stage_timeout, summary_path=summary_path, role_entries=tuple(role_entries))
+                   stage_timeout=opts.stage_timeout, summary_path=summary_path, role_entries=tuple(role_entries),
+                   rejoin=bool(opts.secure) or opts.insecure_rejoin)
 
 
 class Monitor:
@@ -100,7 +103,7 @@ class Monitor:
         self.sink_factory = sink_factory
         self.summary = MonitorSummary(run=cfg.run_id, expected_rows=spec.n_steps + 1,
                                       target=spec.target().tolist())
-        self.ledger = TelemetryLedger(spec)
+        self.ledger = TelemetryLedger(spec, rejoin=cfg.rejoin)
         self.inbox = Inbox()
         self.reports: dict[int, str] = {}
         self.presence = Presence(spec.ids, spec.digest)  # what the agents' liveliness tokens say
@@ -108,7 +111,6 @@ class Monitor:
         self.said_over: set[int] = set()  # agents that said why they stopped (fault, stop, left)
         self.done: set[int] = set()  # agents that said they are done
         self._heard: set[int] = set()  # agents whose telemetry reached the monitor
-        self.event_seq: dict[int, int] = {}
         self.sink: Sink | None = None
         self._reported: set[int] = set()  # agents whose design report went to the sink
         self.counted: dict[str, int] = {}
@@ -162,7 +164,11 @@ class Monitor:
             if isinstance(msg, Event):
                 self._take_event(msg)
             elif msg.is_hello:
-                self.ledger.pin(msg.sender, msg.incarnation)
+                try:
+                    self.ledger.pin(msg.sender, msg.incarnation)
+                except WireError as err:
+                    self._count(err.reason, str(err))
+                    return True
                 self._heard.add(msg.sender)
             else:  # an agent that already steps has passed the barrier too
                 self._heard.add(msg.sender)
@@ -199,17 +205,11 @@ class Monitor:
         self._log_network()
 
     def _take_event(self, ev: Event) -> None:
-        pinned = self.ledger.incarnation.get(ev.sender)
-        if pinned is not None and pinned != ev.incarnation:
-            self.ledger.conflicts.append(f"an event from another incarnation of agent {ev.sender} "
-                                         f"({ev.incarnation:x}, not {pinned:x}): two processes claim id "
-                                         f"{ev.sender}, or an injector: {protocol.brief(ev.text)}")
-            self._count(Reject.INCARNATION, f"event of agent {ev.sender} from another incarnation")
+        try:  # its incarnation, and the next number on event/<i> (a conflict is named in the summary)
+            self.ledger.check_event(ev)
+        except WireError as err:
+            self._count(err.reason, str(err))
             return
-        if ev.seq <= self.event_seq.get(ev.sender, -1):
-            self._count(Reject.SEQUENCE, f"event of agent {ev.sender} with sequence number {ev.seq} again")
-            return
-        self.event_seq[ev.sender] = ev.seq
         if ev.kind == EventKind.STARTED and ev.report is not None:
             self.reports[ev.sender] = ev.report
         if ev.kind in (EventKind.FAULT, EventKind.STOPPED) or (ev.kind == EventKind.LEFT and ev.neighbour is None):
