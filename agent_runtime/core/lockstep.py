@@ -25,7 +25,9 @@ unless given: ``Links`` say which in-edges of a member are live at a stage
 stage counts as zero flow); ``flows`` hold per edge the RK4 integral of
 a_ij (z_j - z_i), formed from the very terms of v_i and subtracted from z_i at
 the end of the step in which the edge ended; ``windows`` say which steps each
-member computes (a joiner enters with its initial state, a leaver stops).
+member computes (a joiner enters with its initial state, a leaver stops), or
+``lives`` when a member computed several stretches (a restart enters again
+from its initial state, with no flows).
 """
 from __future__ import annotations
 
@@ -146,28 +148,42 @@ def run_lockstep(members: Sequence[Member], states: Mapping[int, np.ndarray], *,
                  switches: Mapping[int, int], exchange: Exchange, record: Recorder | None = None,
                  before_step: StepHook | None = None, links: Links | None = None,
                  flows: dict[int, dict[int, Any]] | None = None,
-                 windows: Mapping[int, tuple[int, int]] | None = None) -> dict[int, np.ndarray]:
+                 windows: Mapping[int, Sequence[int]] | None = None,
+                 lives: Mapping[int, Sequence[tuple[int, int]]] | None = None) -> dict[int, np.ndarray]:
     """Steps 0..n_steps (the last one recorded, not stepped); returns each member's last state.
 
     ``switches`` maps a step to the mode that becomes active there (step 0
     included).  ``windows`` maps a member to the (first, last) steps it
     computes (default: all): it enters at ``first`` with its state from
     ``states`` and, if ``last < n_steps``, steps ``last`` and leaves.
+    ``lives`` (instead of ``windows``) maps a member to several such
+    stretches, in order: it enters each one afresh, from its state in
+    ``states`` and with no flows (a restarted process).
     """
     spans = windows if windows is not None else {}
 
-    def span(i: int) -> tuple[int, int]:  # read at every step: an agent may decide to leave while it runs
-        return spans.get(i, (0, n_steps))
+    def lives_of(i: int) -> Sequence[Sequence[int]]:  # read at every step: an agent may decide to leave while it runs
+        if lives is not None and i in lives:
+            return lives[i]
+        return (spans.get(i, (0, n_steps)),)
 
-    k = min(span(m.id)[0] for m in members)
+    k = min(life[0] for m in members for life in lives_of(m.id))
     entry = dict(states)
     current: dict[int, np.ndarray] = {}
+    entered: dict[int, int] = {}  # member -> the first step of the life it is in
     mode = switches[max(s for s in switches if s <= k)]
-    while k <= max(span(m.id)[1] for m in members):
+    while k <= max(life[1] for m in members for life in lives_of(m.id)):
         mode = switches.get(k, mode)
-        active = [m for m in members if span(m.id)[0] <= k <= span(m.id)[1]]
-        for m in active:
-            if m.id not in current:
+        active = []
+        for m in members:
+            first = next((life[0] for life in lives_of(m.id) if life[0] <= k <= life[1]), None)
+            if first is None:
+                continue
+            active.append(m)
+            if entered.get(m.id) != first:  # a life begins: from the entry state, with no flows
+                if m.id in entered and flows is not None:
+                    flows[m.id] = {}
+                entered[m.id] = first
                 current[m.id] = entry[m.id]
         if before_step is not None:
             before_step(k, mode)

@@ -102,16 +102,27 @@ class Books:
 
 @dataclass
 class Plan:
-    """Who computed which steps, and every agent's in-edge lives."""
+    """Who computed which steps, and every agent's in-edge lives.
+
+    ``windows``: each agent's steps (first, last), as its record says;
+    ``unrecorded``: the other stretches of an agent that left no record of them
+    (a first life killed and restarted, a new process on its key that wrote no
+    result), inferred from its neighbours' books: each entered afresh.
+    """
 
     windows: dict[int, tuple[int, int]]
     books: dict[int, EdgeBook]
+    unrecorded: dict[int, list[tuple[int, int]]] = field(default_factory=dict)
 
     def links(self) -> Books:
         return Books(self.books)
 
+    def spans(self, i: int) -> list[tuple[int, int]]:
+        """Every stretch of steps agent i computed, in order (its lives)."""
+        return sorted(s for s in [self.windows[i], *self.unrecorded.get(i, ())] if s[0] <= s[1])
+
     def members_at(self, step: int) -> list[int]:
-        return sorted(i for i, (first, last) in self.windows.items() if first <= step <= last)
+        return sorted(i for i in self.windows if any(first <= step <= last for first, last in self.spans(i)))
 
 
 def scheduled_lives(windows: Mapping[int, tuple[int, int]], in_neighbours: Mapping[int, Iterable[int]],
@@ -139,16 +150,45 @@ def plan_from_scenario(spec) -> Plan:
     return Plan(windows, scheduled_lives(windows, hears, spec.n_steps))
 
 
+def _used(life: EdgeLife, n_steps: int) -> tuple[int, int] | None:
+    """The steps [a, b] in which one life of an edge used at least one stage (None: not one)."""
+    a = life.start[0]
+    if life.end is None:
+        b = n_steps
+    else:
+        k, r = life.end
+        b = k if r > 0 else k - 1
+    return (a, b) if b >= a else None
+
+
+def _merge(parts: Iterable[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Step intervals that overlap or touch, merged; in order."""
+    out: list[tuple[int, int]] = []
+    for a, b in sorted(parts):
+        if out and a <= out[-1][1] + 1:
+            out[-1] = (out[-1][0], max(out[-1][1], b))
+        else:
+            out.append((a, b))
+    return out
+
+
 def plan_from_records(spec, records: Mapping[int, Mapping[str, Any] | None]) -> Plan:
     """The plan of a run from its agents' records (``membership`` in each result file).
 
-    An agent that left no record (killed) computed from its scheduled first step
-    up to the last step in which a neighbour still used one of its stages; its
-    own in-edges are taken as live while both ends were members (it did not
-    survive to say otherwise, and nothing it heard after its last used stage
-    matters to anyone).
+    Every stretch in which a neighbour used an agent's stages is one of its
+    lives: its record covers one (its last process's); any other (an agent
+    killed with no record at all, a first life killed and restarted, a
+    process on its key that wrote no result) is inferred here, from the
+    neighbours' books: it began at the agent's scheduled first step (its first
+    life) or at the earliest step a neighbour's edge with it started (a
+    rejoin), and lasted up to the last step in which a neighbour still used
+    one of its stages.  In such a life its own in-edges are taken as live
+    while both ends were members, from where the neighbour's book starts the
+    edge (it did not survive to say otherwise, and nothing it heard after its
+    last used stage matters to anyone).
     """
     union = spec.schedule.union()
+    n = spec.n_steps
     hears = {i: [j for j, _ in union.in_neighbours(i)] for i in spec.ids}
     books: dict[int, EdgeBook] = {}
     windows: dict[int, tuple[int, int]] = {}
@@ -157,18 +197,51 @@ def plan_from_records(spec, records: Mapping[int, Mapping[str, Any] | None]) -> 
         if rec:
             windows[i] = (int(rec["first"]), int(rec["last"]))
             books[i] = EdgeBook.from_records(i, rec["edges"])
+    recorded = dict(books)
+    unrecorded: dict[int, list[tuple[int, int]]] = {}
+    for j in spec.ids:
+        parts = []
+        for b in recorded.values():
+            for life in b.lives.get(j, ()):
+                used = _used(life, n)
+                if used is None:
+                    continue
+                a, z = used
+                if j not in windows:
+                    parts.append((a, z))
+                    continue
+                f, last = windows[j]
+                if a < f:
+                    parts.append((a, min(z, f - 1)))
+                if z > last:
+                    parts.append((max(a, last + 1), z))
+        spans = _merge(parts)
+        first = spec.window(j)[0]
+        if spans and (j not in windows or spans[0][0] < windows[j][0]):
+            spans[0] = (min(first, spans[0][0]), spans[0][1])  # its first life began at its scheduled step
+        if j not in windows:
+            windows[j] = spans.pop(0) if spans else (first, first - 1)
+        if spans:
+            unrecorded[j] = spans
+    plan = Plan(windows, books, unrecorded)
     for i in spec.ids:
-        if i in windows:
+        lives = unrecorded.get(i, []) + ([] if i in recorded else [windows[i]])
+        if not lives:
             continue
-        first, _ = spec.window(i)
-        used = [life.end for b in books.values() for life in b.lives.get(i, ()) if life.end is not None]
-        last = max((k if r > 0 else k - 1 for k, r in used), default=first - 1)
-        windows[i] = (first, last)
-    for i in spec.ids:
-        if i not in books:
-            books[i] = scheduled_lives(windows, {i: hears[i]}, spec.n_steps)[i]
-    return Plan(windows, books)
-
+        book = books.setdefault(i, EdgeBook(i))
+        for j in hears[i]:
+            for f, last in lives:
+                for fj, lj in plan.spans(j):
+                    a, z = max(f, fj), min(last, lj)
+                    if a > z:
+                        continue
+                    starts = [life.start[0] for life in recorded.get(j, EdgeBook(j)).lives.get(i, ())
+                              if a <= life.start[0] <= z]
+                    a = max([a, *starts[:1]])
+                    book.lives.setdefault(j, []).append(EdgeLife((a, 0), None if z >= n else (z + 1, 0)))
+            if j in book.lives:
+                book.lives[j].sort(key=lambda life: life.start)
+    return plan
 
 
 def neighbour_map(spec) -> dict[int, set[int]]:

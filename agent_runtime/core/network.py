@@ -96,7 +96,7 @@ def simulate(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], n_steps:
         plan = plan_from_scenario(spec)
     extra = {}
     if plan is not None:
-        extra = {"links": plan.links(), "flows": {}, "windows": plan.windows}
+        extra = {"links": plan.links(), "flows": {}, "lives": {i: plan.spans(i) for i in ids}}
     last = run_lockstep(members, {i: initial_state(spec, i, dynamics[i]) for i in ids}, h=spec.h, n_steps=n_steps,
                         switches=dict(spec.schedule.switch_steps(spec.h, n_steps + 1)), exchange=InMemoryExchange(),
                         record=record, before_step=note_mode, **extra)
