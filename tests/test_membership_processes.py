@@ -171,7 +171,7 @@ def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
     # 60 s of simulated time: the restart (a new process, its design, its handshake) takes seconds of
     # wall time, more under load; whenever it rejoins, it gets the 19 s it needs to agree again
     spec = load_scenario(RING, t_final=60.0)
-    flags = dict(monitor=False, realtime=2.0, t_final=60.0)
+    flags = dict(monitor=False, realtime=2.0, t_final=60.0, insecure_rejoin=True)  # plain TCP: the rejoin opted in
     for i in spec.ids:
         procs.start(f"agent-{i}", agent_cmd(RING, i, "rejoin", endpoint, **flags))
     wait_running(tmp_path, spec.ids, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
@@ -194,6 +194,42 @@ def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
     average = np.mean([entry(spec, i) for i in spec.ids])  # it entered with its own output again
     sum_is_kept(spec, tmp_path, spec.ids)  # exact: its first life's flows left every neighbour's z
     for i in spec.ids:  # 19 s or more to agree again
+        assert abs(result(tmp_path, i)["final_y"][0] - average) < 10 * CONVERGED, (i, result(tmp_path, i)["final_y"])
+
+
+def test_an_agent_dropped_as_silent_and_restarted_gets_a_second_life_of_each_edge(tmp_path, net):
+    procs, endpoint = net
+    spec = load_scenario(RING, t_final=60.0)
+    # stage timeout 2 s: its neighbours drop the stopped agent long before its session's lease (10 s) ends
+    flags = dict(monitor=False, realtime=2.0, t_final=60.0, insecure_rejoin=True, stage_timeout=2.0)
+    for i in spec.ids:
+        procs.start(f"agent-{i}", agent_cmd(RING, i, "redrop", endpoint, **flags))
+    wait_running(tmp_path, spec.ids, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
+    with Watch(spec, "redrop", endpoint) as watch:
+        watch.wait_under_way(alive=procs.procs)
+        os.kill(procs.procs["agent-6"].pid, signal.SIGSTOP)
+        try:
+            for i in (1, 5):  # its ring neighbours drop it: silent for the stage timeout
+                watch.wait_event(lambda e, i=i: e.sender == i and e.kind == EventKind.LEFT and e.neighbour == 6,
+                                 f"agent {i} saying that agent 6 left")
+        finally:
+            os.kill(procs.procs["agent-6"].pid, signal.SIGCONT)
+    assert procs.wait("agent-6", 60) != 0, procs.log("agent-6")  # it reads the drop and stops, with an abort
+    r6 = result(tmp_path, 6)
+    assert (r6["status"], r6["fault"]) == ("fault", "dropped"), r6
+    RunFolder.at(tmp_path).agent_result(6).unlink()
+    procs.start("agent-6-again", agent_cmd(RING, 6, "redrop", endpoint, **flags))
+    for i in (1, 2, 3, 4, 5):
+        assert procs.wait(f"agent-{i}", 200) == 0, procs.log(f"agent-{i}")
+    assert procs.wait("agent-6-again", 60) == 0, procs.log("agent-6-again")
+    r6 = result(tmp_path, 6)
+    assert r6["membership"]["joined"] and r6["status"] == "done", r6
+    for i in (1, 5):  # the first life's abort does not end the second life: two lives, the last one to the end
+        lives = result(tmp_path, i)["membership"]["edges"]["6"]
+        assert len(lives) == 2 and lives[1][:2] == [r6["membership"]["first"], 0] and lives[1][2] is None, lives
+    sum_is_kept(spec, tmp_path, spec.ids)  # exact: the first life's flows left every neighbour's z
+    average = np.mean([entry(spec, i) for i in spec.ids])
+    for i in spec.ids:
         assert abs(result(tmp_path, i)["final_y"][0] - average) < 10 * CONVERGED, (i, result(tmp_path, i)["final_y"])
 
 

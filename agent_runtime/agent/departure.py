@@ -156,6 +156,7 @@ class ContinueOnDeparture(Waiting):
         notices = 0  # times this agent told its out-neighbours that it waits for j
         repeated_at = started
         half = self.stage_timeout / 2
+        drained = False
         while True:
             value = r.slots.get(j, step, stage)
             if value is not None:
@@ -185,6 +186,10 @@ class ContinueOnDeparture(Waiting):
                 notices += 1
                 ms.notify_waiting(j, step, stage)
             if waited > self.stage_timeout:
+                if not drained:  # first what came while this agent itself did not run (stopped, starved)
+                    drained = True
+                    r.read_idle(j)
+                    continue
                 self._check_cut_off(j, step)
                 ms.drop(j, step, stage)
                 return None

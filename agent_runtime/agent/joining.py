@@ -88,7 +88,10 @@ class Membership:
         stepping = self.position.phase is Phase.STEPPING
         if msg.kind is MemberKind.DROP and msg.target == self.i:
             lives = self.book.lives.get(j, [])
-            if lives and lives[-1].start <= (msg.step, msg.stage):  # not a drop of an earlier life of ours
+            # not a drop of an earlier life of ours, nor one from a neighbour whose edge this agent has ended
+            # (it is no member here now: each end takes the edge's whole flow out, the sums stay exact)
+            ended = bool(lives) and lives[-1].end is not None and lives[-1].end[0] <= step
+            if lives and lives[-1].start <= (msg.step, msg.stage) and not ended:
                 raise AgentFault(f"agent {self.i}: dropped by agent {j} at step {msg.step} stage {msg.stage} "
                                  "(it found this agent silent); leaving the run", FaultKind.DROPPED, j)
         elif (msg.kind is MemberKind.JOIN and stepping and j in self.in_neighbours
