@@ -18,13 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.contract.run_folder import AgentProcesses, RunFolder
 from agent_runtime.contract.protocol import EventKind
+from agent_runtime.contract.run_folder import AgentProcesses, RunFolder
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.membership import plan_from_records
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
 from tests.procs import SCENARIOS, Watch, agent_cmd, consensus, result, wait_running
+from viewer.readback import read_table
 
 #: |y_i(T) - target| at the end (the issue's bound); membership-ring runs 30 s so that agent 5 (an undamped
 #: oscillator under its tracking loop, the slowest to settle) gets there after a change at t of about 4.
@@ -124,6 +125,14 @@ def test_a_scheduled_leave_splits_the_graph_and_each_part_reaches_its_own_averag
     assert any("agent 3 left" in e for e in summary["membership"]), summary["membership"]
     assert any("agent 6 joined at t = 4" in e for e in summary["membership"]), summary["membership"]
     replay_matches(spec, folder, [1, 2, 3, 4, 5, 6])
+    # the recording itself: every step of each agent's membership, the steps around the leave and the join too
+    table = read_table(tmp_path / "split.rrd").table
+    steps = {i: set(np.round(table["t"][table["agent"] == i] / spec.h).astype(int).tolist()) for i in spec.ids}
+    for i in spec.ids:
+        rec = result(folder, i)["membership"]
+        first, last = rec["first"], rec["last"]  # the steps it computed (a leaver's last one included)
+        assert steps[i] == set(range(first, last + 1)), (i, first, last, sorted(set(range(first, last + 1)) - steps[i]))
+        assert len(steps[i]) == summary["rows"][str(i)], (i, summary["rows"])
 
 
 def test_consensus_leave_announces_the_last_step(tmp_path):
