@@ -8,6 +8,7 @@ cannot even say it.  docs/security.md has the table of attacks and outcomes.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -17,35 +18,37 @@ import numpy as np
 import pytest
 
 from agent_runtime.contract import keys, protocol
-from agent_runtime.contract.protocol import EventKind, MonitorSummary, Reject
+from agent_runtime.contract.protocol import EventKind, MemberKind, MonitorSummary, Reject
 from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
 from agent_runtime.transport.zenoh_session import open_session
-from tests.procs import (Procs, Watch, agent_cmd, client, consensus, free_port, monitor_cmd, paper_variant, poll_until,
-                         result, wait_matching, wait_present, wait_routed, wait_running)
+from tests.procs import (SCENARIOS, Procs, Watch, agent_cmd, client, consensus, free_port, monitor_cmd, paper_variant,
+                         poll_until, result, wait_matching, wait_present, wait_routed, wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 
 IDS = (1, 2, 3, 4)
+RING = SCENARIOS / "membership-ring.toml"
 
 
 class Run:
     """A run started by hand: a router, agents (and maybe the monitor), an attacker's raw session."""
 
     def __init__(self, tmp: Path, run_id: str, *, t_final: str = "10.0", realtime: float = 2.0, monitor: bool = False,
-                 secure: Path | None = None) -> None:
+                 secure: Path | None = None, scenario: Path | None = None, **options) -> None:
         self.tmp, self.run_id, self.secure = tmp, run_id, secure
-        self.scen = paper_variant(tmp / f"{run_id}.toml", t_final=t_final)
+        self.scen = scenario or paper_variant(tmp / f"{run_id}.toml", t_final=t_final)
         self.spec = load_scenario(self.scen)
+        self.ids = self.spec.ids
         scheme = "tls" if secure else "tcp"
         self.endpoint = f"{scheme}/127.0.0.1:{free_port()}"
         self.procs = Procs(tmp)
         self.monitor = monitor
         self.realtime = realtime
-        self.options = {"secure": str(secure)} if secure else {}
+        self.options = ({"secure": str(secure)} if secure else {}) | options
         self.procs.start_router(self.endpoint, *(["--secure", str(secure)] if secure else []))
 
     def agent(self, i: int, name: str | None = None, result: str | None = None) -> None:
@@ -59,13 +62,14 @@ class Run:
     def start_all(self) -> None:
         if self.monitor:
             self.start_monitor()
-        for i in IDS:
+        for i in self.ids:
             self.agent(i)
 
     def alive(self) -> dict[str, subprocess.Popen]:
         return dict(self.procs.procs)
 
-    def wait_running(self, ids=IDS) -> None:
+    def wait_running(self, ids=None) -> None:
+        ids = self.ids if ids is None else ids
         wait_running(self.tmp, ids, alive=self.alive(), log=lambda i: self.procs.log(f"agent-{i}"))
 
     def wait_present(self, session, ids) -> None:
@@ -94,11 +98,11 @@ class Run:
     def writer(self, sender: int) -> protocol.Writer:
         return protocol.Writer(protocol.Envelope(self.run_id, self.spec.digest), protocol.Origin.new(sender))
 
-    def wait_agents(self, timeout: float = 120.0) -> dict[int, int]:
-        return {i: self.procs.wait(f"agent-{i}", timeout) for i in IDS}
+    def wait_agents(self, timeout: float = 120.0, ids=None) -> dict[int, int]:
+        return {i: self.procs.wait(f"agent-{i}", timeout) for i in (self.ids if ids is None else ids)}
 
     def results(self) -> dict[int, dict]:
-        return {i: result(self.tmp, i) for i in IDS}
+        return {i: result(self.tmp, i) for i in self.ids}
 
     def reference_states(self):
         ref = simulate(self.spec, dynamics_of(self.spec))
@@ -277,7 +281,7 @@ def test_forged_events_and_telemetry_are_refused_counted_and_fail_the_recording(
     assert summary.rows == {str(i): run.spec.n_steps + 1 for i in IDS}  # every real step, once
     assert summary.rejected.get(str(Reject.INCARNATION), 0) >= 3, summary.rejected
     assert any("telemetry from two incarnations of agent 2" in c for c in summary.conflicts), summary.conflicts
-    assert any("an event from another incarnation of agent 3" in c for c in summary.conflicts)
+    assert any("events from two incarnations of agent 3" in c for c in summary.conflicts), summary.conflicts
     assert mcode == 1 and not summary.complete, "a recording with forged rows offered is not called complete"
     # each forged message refused for its incarnation, the fault event ("agent 3 died") among them, and nothing else
     assert summary.rejected == {str(Reject.INCARNATION): 2 + len(batches)}, summary.rejected
@@ -317,6 +321,198 @@ def test_a_monitor_that_rejected_anything_exits_1_and_says_why(tmp_run):
     assert "recording NOT CLEAN: every step is in, but it rejected 3 messages" in last, last
     for reason in (Reject.MALFORMED, Reject.DIGEST, Reject.RUN):
         assert f"1 {reason}" in last, last
+
+
+def test_forged_events_with_a_copied_incarnation_are_a_conflict_named_in_the_summary(tmp_run):
+    """The attacker reads agent 3's incarnation from its telemetry (plain TCP) and sends events first, with
+    higher numbers: they cannot be told from the real ones when they come, but the real stream that follows
+    goes back in its numbers: a conflict, named, and the recording is not clean (the monitor exits 1)."""
+    run = tmp_run("copyev", monitor=True)
+    run.start_all()
+    run.wait_running()
+    session = run.attacker()
+    env = protocol.Envelope(run.run_id, run.spec.digest)
+    seen: list[int] = []
+
+    def learn(sample) -> None:
+        try:
+            b = protocol.decode_telemetry(sample.payload.to_bytes(), env, key_sender=3, m=1,
+                                          max_rows=run.spec.telemetry_every)
+        except Exception:
+            return
+        seen.append(b.incarnation)
+
+    sub = session.declare_subscriber(keys.telemetry_key(run.run_id, 3), learn)
+    try:
+        poll_until(lambda: seen, 60)
+        assert seen, "the attacker read agent 3's incarnation on the wire"
+        forger = protocol.Writer(env, protocol.Origin(3, seen[0]))
+        forger.seq = 1000  # above anything agent 3 itself sends in a run
+        events = session.declare_publisher(keys.event_key(run.run_id, 3))
+        wait_matching(events, "the monitor's subscription")
+        events.put(forger.event(EventKind.FAULT, 100, 1.0, "agent 3 died"))
+        events.put(forger.event(EventKind.DONE, 2000, 20.0, "agent 3 done at step 2000"))
+        codes = run.wait_agents()
+        mcode = run.procs.wait("monitor", 60)
+    finally:
+        sub.undeclare()
+        session.close()
+    assert codes == {i: 0 for i in IDS}
+    run.assert_identical_to_reference()
+    summary = MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary)
+    assert summary.rows == {str(i): run.spec.n_steps + 1 for i in IDS}  # every real step, once
+    out_of_order = [c for c in summary.conflicts if "events of agent 3 out of order" in c]
+    assert out_of_order and "agent 3 done at step 2000" in out_of_order[0], summary.conflicts
+    assert summary.rejected.get(str(Reject.SEQUENCE), 0) >= 1, summary.rejected
+    assert mcode == 1 and not summary.complete and not summary.clean, run.procs.log("monitor")[-2000:]
+
+
+# --------------------------------------------------------------------------- open membership (plain TCP)
+
+
+def ring_run(tmp_run, run_id: str, **options) -> Run:
+    """The membership ring (on_departure = "continue", six agents), by hand, at twice the wall clock's pace."""
+    run = tmp_run(run_id, scenario=RING, **options)
+    run.start_all()
+    return run
+
+
+def test_a_forged_drop_of_a_live_agent_is_a_conflict_naming_the_key_it_came_on(tmp_run):
+    run = ring_run(tmp_run, "fdrop")
+    session = run.attacker()
+    forger = run.writer(2)  # agent 2's key, a random incarnation: what anyone who reads the wire can write
+    try:
+        with run.watch() as watch:
+            run.wait_under_way(watch)
+            step = watch.step(1)
+        poll_until(lambda: session.put(keys.z_key(run.run_id, 2), forger.member(MemberKind.DROP, step, 1))
+                   or run.procs.procs["agent-1"].poll() is not None, 60, period=0.1)
+        codes = run.wait_agents()
+    finally:
+        session.close()
+    r1 = result(run.tmp, 1)
+    assert codes[1] == 3 and (r1["fault"], r1["culprit"]) == ("conflict", 2), r1  # not "dropped by agent 2"
+    assert "two incarnations of agent 2" in r1["error"] and "dropped" not in r1["error"], r1["error"]
+    assert r1["conflicts"], r1
+
+
+def test_a_forged_left_with_a_copied_incarnation_and_a_used_number_is_a_conflict(tmp_run):
+    run = ring_run(tmp_run, "fleft")
+    session = run.attacker()
+    env = protocol.Envelope(run.run_id, run.spec.digest)
+    sent: list[int] = []
+
+    def echo(sample) -> None:  # once: agent 1's own incarnation and the number of a message it just sent
+        try:
+            msg = protocol.decode_z(sample.payload.to_bytes(), env, key_sender=1, m=1)
+        except Exception:
+            return
+        if not sent and isinstance(msg, protocol.StageMessage) and msg.step >= 200:
+            forger = protocol.Writer(env, protocol.Origin(1, msg.incarnation))
+            forger.seq = msg.seq
+            session.put(keys.z_key(run.run_id, 1), forger.abort(msg.step + 1, protocol.FaultKind.LEFT, None))
+            sent.append(msg.seq)
+
+    sub = session.declare_subscriber(keys.z_key(run.run_id, 1), echo)
+    try:
+        codes = run.wait_agents()
+    finally:
+        sub.undeclare()
+        session.close()
+    assert sent, "the attacker saw agent 1's messages"
+    named = {i: result(run.tmp, i) for i in (2, 6) if codes[i] != 0}  # agent 1's out-neighbours
+    assert named, "a forged 'left' ended agent 1's edges silently"
+    for i, r in named.items():
+        assert (r["fault"], r["culprit"]) == ("conflict", 1), r
+        assert f"sequence number {sent[0]}" in r["error"] and "two processes claim id 1" in r["error"], r["error"]
+
+
+def test_stage_values_after_the_senders_own_left_are_a_conflict(tmp_run):
+    """Agent 1 leaves as it should; then stage values with its incarnation (copied from the wire) and newer
+    numbers come on its key: one of two writers is not agent 1, and its neighbours say so."""
+    run = ring_run(tmp_run, "afterleft")
+    session = run.attacker()
+    env = protocol.Envelope(run.run_id, run.spec.digest)
+    last: list[protocol.StageMessage | protocol.AbortMessage] = []
+
+    def learn(sample) -> None:
+        try:
+            last.append(protocol.decode_z(sample.payload.to_bytes(), env, key_sender=1, m=1))
+        except Exception:
+            pass
+
+    sub = session.declare_subscriber(keys.z_key(run.run_id, 1), learn)
+    try:
+        with run.watch() as watch:
+            run.wait_under_way(watch)
+            os.kill(run.procs.procs["agent-1"].pid, signal.SIGTERM)
+            assert run.procs.wait("agent-1", 60) == 0, run.procs.log("agent-1")
+        left = [m for m in last if isinstance(m, protocol.AbortMessage) and m.fault == protocol.FaultKind.LEFT]
+        assert left, "the attacker saw agent 1's 'left'"
+        forger = protocol.Writer(env, protocol.Origin(1, left[0].incarnation))
+        forger.seq = max(m.seq for m in last) + 1  # its numbers go on from agent 1's last
+        step = left[0].step + 10
+        poll_until(lambda: session.put(keys.z_key(run.run_id, 1), forger.stage(step, 0, [100.0]))
+                   or all(run.procs.procs[f"agent-{i}"].poll() is not None for i in (2, 6)), 60, period=0.1)
+        codes = run.wait_agents(ids=(2, 6))
+    finally:
+        sub.undeclare()
+        session.close()
+    for i in (2, 6):  # agent 1's neighbours
+        r = result(run.tmp, i)
+        assert codes[i] == 3 and (r["fault"], r["culprit"]) == ("conflict", 1), r
+        assert f"after it said it leaves at step {left[0].step}" in r["error"], r["error"]
+
+
+def test_a_rejoin_on_plain_tcp_is_refused_and_the_survivors_keep_their_own_average(tmp_run):
+    """Agent 1 leaves (SIGTERM, what `consensus leave` sends); a process that is not agent 1 then asks to join
+    on its key.  Without TLS nothing proves who it is: the survivors refuse it, count it, offer it nothing."""
+    run = ring_run(tmp_run, "fake")
+    session = run.attacker()
+    env = protocol.Envelope(run.run_id, run.spec.digest)
+    offers: list[protocol.MemberMessage] = []
+
+    def spy(sample) -> None:
+        j = keys.key_agent(str(sample.key_expr))
+        try:
+            msg = protocol.decode_z(sample.payload.to_bytes(), env, key_sender=j, m=1)
+        except Exception:
+            return
+        if isinstance(msg, protocol.MemberMessage) and msg.kind is MemberKind.OFFER and msg.target == 1:
+            offers.append(msg)
+
+    subs = [session.declare_subscriber(keys.z_key(run.run_id, j), spy) for j in (2, 6)]
+    fake = run.writer(1)  # a new incarnation on agent 1's key
+    try:
+        with run.watch() as watch:
+            run.wait_under_way(watch)
+            os.kill(run.procs.procs["agent-1"].pid, signal.SIGTERM)
+            assert run.procs.wait("agent-1", 60) == 0, run.procs.log("agent-1")
+            for i in (2, 6):
+                watch.wait_event(lambda e, i=i: e.sender == i and e.kind == EventKind.LEFT and e.neighbour == 1,
+                                 f"agent {i} saying that agent 1 left", alive=run.alive())
+
+            def refused() -> bool:
+                session.put(keys.z_key(run.run_id, 1), fake.member(MemberKind.JOIN, protocol.HELLO_STEP, 1))
+                return all(any(e.sender == i and e.kind == EventKind.REJECTED and "rejoin" in e.text
+                               for e in watch.events()) for i in (2, 6))
+            assert poll_until(refused, 60, period=0.1), [e.text for e in watch.events(EventKind.REJECTED)]
+        codes = run.wait_agents(ids=(2, 3, 4, 5, 6))
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+    assert codes == {i: 0 for i in (2, 3, 4, 5, 6)}, codes
+    assert not offers, offers
+    survivors = [2, 3, 4, 5, 6]
+    for i in (2, 6):
+        r = result(run.tmp, i)
+        assert r["rejected"].get(str(Reject.REJOIN), 0) >= 1, r["rejected"]
+        assert r["membership"]["edges"]["1"][-1][2] is not None and len(r["membership"]["edges"]["1"]) == 1, r
+    total = sum(result(run.tmp, i)["final_z"][0] for i in survivors)  # the exact sum: no one else's value got in
+    expected = sum(float((np.asarray(run.spec.agent(i).plant.C) @ np.asarray(run.spec.agent(i).x0))[0])
+                   for i in survivors)
+    assert abs(total - expected) < 1e-12 * len(survivors) * max(1.0, abs(expected)) * 100, (total, expected)
 
 
 # --------------------------------------------------------------------------- floods and junk
