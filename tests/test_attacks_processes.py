@@ -616,3 +616,35 @@ def test_in_secure_mode_a_stranger_cannot_connect_and_an_agent_cannot_speak_for_
     for i, r in run.results().items():
         assert r["rejected"] == {}, (i, r["rejected"])  # denied at the router: nothing even arrived
     assert MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary).complete
+
+
+@pytest.fixture
+def ring_bundle(tmp_path):
+    out = tmp_path / "ring-bundle"
+    proc = subprocess.run(consensus("secure", "init", str(RING), str(out), "--run-id", "securering"),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_in_secure_mode_a_second_live_session_with_an_agents_certificate_is_a_conflict_naming_it(tmp_run,
+                                                                                                 ring_bundle):
+    """Agent 3's certificate in a second process may put on z/3 (the router cannot tell two sessions of one
+    certificate apart), but its neighbours see two incarnations at once on z/3: a conflict naming 3, not a
+    drop of agent 2."""
+    run = tmp_run("securering", scenario=RING, secure=ring_bundle)
+    run.start_all()
+    session = run.attacker(cert_role="agent-3")
+    second = run.writer(3)  # a second incarnation of agent 3, live while the first one steps
+    try:
+        with run.watch() as watch:
+            run.wait_under_way(watch)
+            step = watch.step(2)
+        poll_until(lambda: session.put(keys.z_key(run.run_id, 3), second.member(MemberKind.DROP, step, 2))
+                   or run.procs.procs["agent-2"].poll() is not None, 60, period=0.1)
+        codes = run.wait_agents()
+    finally:
+        session.close()
+    r2 = result(run.tmp, 2)
+    assert codes[2] == 3 and (r2["fault"], r2["culprit"]) == ("conflict", 3), r2
+    assert "two incarnations of agent 3" in r2["error"] and "dropped" not in r2["error"], r2["error"]

@@ -204,6 +204,9 @@ def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
     sum_is_kept(spec, tmp_path, spec.ids)  # exact: its first life's flows left every neighbour's z
     for i in spec.ids:  # 19 s or more to agree again
         assert abs(result(tmp_path, i)["final_y"][0] - average) < 10 * CONVERGED, (i, result(tmp_path, i)["final_y"])
+    # the reference replays both lives of agent 6, the first one (it left no record) inferred from its neighbours'
+    # books: the survivors' states bit for bit
+    replay_matches(spec, tmp_path, spec.ids)
 
 
 def test_an_agent_dropped_as_silent_and_restarted_gets_a_second_life_of_each_edge(tmp_path, net):
@@ -235,11 +238,13 @@ def test_an_agent_dropped_as_silent_and_restarted_gets_a_second_life_of_each_edg
     assert r6["membership"]["joined"] and r6["status"] == "done", r6
     for i in (1, 5):  # the first life's abort does not end the second life: two lives, the last one to the end
         lives = result(tmp_path, i)["membership"]["edges"]["6"]
-        assert len(lives) == 2 and lives[1][:2] == [r6["membership"]["first"], 0] and lives[1][2] is None, lives
+        # (the second one from the step this neighbour offered: the joiner entered at the first offer it took)
+        assert len(lives) == 2 and lives[1][0] >= r6["membership"]["first"] and lives[1][2] is None, lives
     sum_is_kept(spec, tmp_path, spec.ids)  # exact: the first life's flows left every neighbour's z
     average = np.mean([entry(spec, i) for i in spec.ids])
     for i in spec.ids:
         assert abs(result(tmp_path, i)["final_y"][0] - average) < 10 * CONVERGED, (i, result(tmp_path, i)["final_y"])
+    replay_matches(spec, tmp_path, spec.ids)  # both lives of agent 6 replayed (its first one's record removed)
 
 
 def test_continue_on_a_directed_graph_is_refused_before_anything_starts(tmp_path):

@@ -52,7 +52,7 @@ from agent_runtime.contract import protocol
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.presence import Presence
 from agent_runtime.contract.protocol import AgentResult, AgentStatus, EventKind, FaultKind
-from agent_runtime.contract.run_options import RunOptions
+from agent_runtime.contract.run_options import RunOptions, rejoin_note
 from agent_runtime.core.control_law import LocalDynamics
 from agent_runtime.core.errors import AgentFault
 from agent_runtime.core.lockstep import Member, run_lockstep
@@ -206,6 +206,8 @@ class Agent:
         try:
             log.info("agent %d: run %r, scenario %s (digest %s), in-neighbours %s, waiting at the start barrier",
                      self.i, self.env.run, self.opts.scenario, self.env.digest, list(self.union_in))
+            if ms is not None and (note := rejoin_note(self.opts)):
+                log.warning("agent %d: %s", self.i, note)
             self.barrier()
             if ms is not None and ms.run_in_progress:
                 ms.join()

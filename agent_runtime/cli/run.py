@@ -8,7 +8,7 @@ from agent_runtime.cli.common import (check_writable, linger_text, load, run_id_
                                       scenario_args, serving_text)
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder
-from agent_runtime.contract.run_options import AGENT_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
+from agent_runtime.contract.run_options import AGENT_OPTIONS, SCENARIO_OPTIONS, add_run_arguments, rejoin_note
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.system.outputs import Output
@@ -54,6 +54,8 @@ def cmd_run(args) -> int:
         if args.insecure:
             print("warning: --insecure: plain TCP, no authentication: any process that reaches the router can read "
                   "and forge this run's messages", file=sys.stderr)
+            if spec.open_membership:
+                print(f"warning: {rejoin_note(opts.run.with_(secure=None))}", file=sys.stderr)
         code = launch(opts, spec).exit_code
         if server is not None and code != ExitCode.INTERRUPTED and sinks.serve_linger > 0:
             print(f"serving run {run_id} at {server.web_url} {linger_text(sinks.serve_linger)}", file=sys.stderr,

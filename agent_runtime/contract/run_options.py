@@ -117,6 +117,20 @@ OPTIONS: dict[str, Flag] = {f.name: f for f in (
          "the router can claim it), so by default such a rejoin is refused", kind="true"),
 )}
 
+def rejoin_note(opts: RunOptions) -> str | None:
+    """What open membership cannot protect on plain TCP, in one line (None in secure mode: a certificate proves it).
+
+    A new process on a departed agent's key is that agent's rejoin only if something proves who it is.
+    """
+    if opts.secure:
+        return None
+    if opts.insecure_rejoin:
+        return ("--allow-insecure-rejoin on plain TCP: any process that reaches the router can rejoin as an agent "
+                "that left and set the survivors' numbers")
+    return ("open membership on plain TCP: an agent that left cannot rejoin (nothing proves that a new process on "
+            "its key is that agent; --secure does); --allow-insecure-rejoin accepts one at that risk")
+
+
 SCENARIO_OPTIONS = ("controller", "t_final", "allow_large")
 AGENT_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "realtime", "telemetry", "monitor",
                                     "express", "secure", "design_cache", "insecure_rejoin")
