@@ -179,3 +179,34 @@ def test_simulate_prints_each_final_component_against_its_own_average(capsys):
     assert "agent   6: y(T)" in out and "joins at t = 4" in out and "leaves at t = 12" in out, out
     assert "component [1, 2]: the average of its own entry values [0.5]" in out, out
     assert "component [4, 5, 6]" in out and "nan" not in out, out
+
+
+def test_a_life_that_left_no_record_is_inferred_from_the_neighbours_books_and_replayed():
+    """Agent 1 left at step 100 (its record); a process on its key then had edges with 2 and 6 for steps
+    150-199 and wrote no record (a fake let in with --allow-insecure-rejoin, or a restart killed): the plan
+    has that life too, the reference replays it from agent 1's initial state, and no id is missing."""
+    from agent_runtime.core.membership import plan_from_records
+
+    spec = load_scenario(SCENARIOS / "membership-ring.toml", t_final=3.0)
+    n = spec.n_steps
+    ring = {1: (2, 6), 2: (1, 3), 3: (2, 4), 4: (3, 5), 5: (4, 6), 6: (5, 1)}
+    records = {i: {"first": 0, "last": n, "joined": False, "edges": {str(j): [[0, 0, None, None]] for j in ring[i]}}
+               for i in (3, 4, 5)}
+    for i in (2, 6):
+        other = 3 if i == 2 else 5
+        records[i] = {"first": 0, "last": n, "joined": False,
+                      "edges": {"1": [[0, 0, 100, 0], [150, 0, 200, 0]], str(other): [[0, 0, None, None]]}}
+    records[1] = {"first": 0, "last": 99, "joined": False, "edges": {"2": [[0, 0, 100, 0]], "6": [[0, 0, 100, 0]]}}
+    plan = plan_from_records(spec, records)
+    assert plan.spans(1) == [(0, 99), (150, 199)] and plan.unrecorded == {1: [(150, 199)]}
+    assert [(life.start, life.end) for life in plan.books[1].lives[2]] == [((0, 0), (100, 0)), ((150, 0), (200, 0))]
+    assert plan.members_at(120) == [2, 3, 4, 5, 6] and 1 in plan.members_at(150)
+    res = network.simulate(spec, dynamics_of(spec), plan=plan)
+    one = spec.ids.index(1)
+    assert np.isnan(res.z[100:150, one, 0]).all() and not np.isnan(res.z[150:200, one, 0]).any()
+    assert res.z[150, one, 0] == y0_of(spec, 1)  # the second life enters afresh from agent 1's initial state
+    survivors = [2, 3, 4, 5, 6]  # every flow of both lives of agent 1 left their z: their own sum, exact
+    total = sum(res.z[-1, spec.ids.index(i), 0] for i in survivors)
+    assert abs(total - sum(y0_of(spec, i) for i in survivors)) < 1e-12
+    plain = plan_from_records(spec, {**records, 1: None})  # no record of agent 1 at all: both lives inferred
+    assert plain.spans(1) == [(0, 99), (150, 199)]
