@@ -18,13 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent_runtime.contract.protocol import EventKind
+from agent_runtime.contract import keys, protocol
+from agent_runtime.contract.protocol import EventKind, MemberKind
 from agent_runtime.contract.run_folder import AgentProcesses, RunFolder
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.membership import plan_from_records
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from tests.procs import SCENARIOS, Watch, agent_cmd, consensus, result, wait_running
+from tests.procs import SCENARIOS, Watch, agent_cmd, client, consensus, result, wait_for, wait_running
 from viewer.readback import read_table
 
 #: |y_i(T) - target| at the end (the issue's bound); membership-ring runs 30 s so that agent 5 (an undamped
@@ -197,7 +198,8 @@ def test_a_killed_agent_restarted_rejoins_by_handshake(tmp_path, net):
     assert procs.wait("agent-6-again", 60) == 0, procs.log("agent-6-again")
     r6 = result(tmp_path, 6)
     assert r6["membership"]["joined"] and r6["membership"]["first"] > 0, r6["membership"]
-    assert (spec.n_steps - r6["membership"]["first"]) * spec.h >= 19.0, f"rejoined too late to agree: {r6['membership']}"
+    assert (spec.n_steps - r6["membership"]["first"]) * spec.h >= 19.0, \
+        f"rejoined too late to agree: {r6['membership']}"
     for i in (1, 5):  # its ring neighbours record two lives of their edge with 6
         assert len(result(tmp_path, i)["membership"]["edges"]["6"]) == 2, result(tmp_path, i)["membership"]
     average = np.mean([entry(spec, i) for i in spec.ids])  # it entered with its own output again
@@ -257,3 +259,63 @@ def test_continue_on_a_directed_graph_is_refused_before_anything_starts(tmp_path
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert '"continue" needs undirected graphs' in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_a_fake_let_in_by_allow_insecure_rejoin_is_named_by_the_verdict_not_a_crash(tmp_path, net):
+    """`consensus run --insecure --allow-insecure-rejoin`, then `consensus leave` of agent 1, then a process
+    that is not agent 1 joins on its key, answers the offers and sends z = 100 for 30 steps.  The run says
+    at the start what the opt-in risks; the verdict replays that life as agent 1's (inferred from the
+    neighbours' books) and says the numbers differ (it used to crash with KeyError: 1)."""
+    procs, endpoint = net
+    spec = load_scenario(RING)
+    run = launch(tmp_path, RING, "fakein", "--insecure", "--allow-insecure-rejoin", "--connect", endpoint,
+                 "--realtime-factor", "2")
+    folder = tmp_path / "fakein"
+    alive = {"consensus run": run}
+    env = protocol.Envelope("fakein", spec.digest)
+    fake = protocol.Writer(env, protocol.Origin.new(1))
+    offered: list[int] = []
+    session = client(endpoint)
+
+    def answer(sample) -> None:
+        j = keys.key_agent(str(sample.key_expr))
+        try:
+            msg = protocol.decode_z(sample.payload.to_bytes(), env, key_sender=j, m=1)
+        except Exception:
+            return
+        if isinstance(msg, protocol.MemberMessage) and msg.kind is MemberKind.OFFER and msg.target == 1:
+            session.put(keys.z_key("fakein", 1), fake.member(MemberKind.ANSWER, msg.step, j, stage=1))
+            offered.append(msg.step)
+
+    subs = [session.declare_subscriber(keys.z_key("fakein", j), answer) for j in (2, 6)]
+    try:
+        wait_running(folder, spec.ids, alive=alive)
+        with Watch(spec, "fakein", endpoint) as watch:
+            watch.wait_under_way(alive=alive)
+            leave = subprocess.run(consensus("leave", "fakein", "--id", "1", "--runs-dir", str(tmp_path)),
+                                   capture_output=True, text=True, timeout=30)
+            assert leave.returncode == 0, leave.stderr
+            for i in (2, 6):
+                watch.wait_event(lambda e, i=i: e.sender == i and e.kind == EventKind.LEFT and e.neighbour == 1,
+                                 f"agent {i} saying that agent 1 left", alive=alive)
+            wait_for(lambda: session.put(keys.z_key("fakein", 1), fake.member(MemberKind.JOIN, protocol.HELLO_STEP, 1))
+                     or offered, "an offer to the fake", 60, period=0.1, alive=alive)
+            start = min(offered)
+
+            def values() -> bool:  # z = 100 for 30 steps from the first offer, until both neighbours are past them
+                for k in range(start, start + 30):
+                    for s in range(4):
+                        session.put(keys.z_key("fakein", 1), fake.stage(k, s, [100.0]))
+                return all(watch.step(i) >= start + 30 for i in (2, 6))
+            wait_for(values, "agents 2 and 6 past the fake's 30 steps", 120, period=0.2, alive=alive)
+        code, out = finish(run)
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+    assert code == 1, out
+    assert "Traceback" not in out and "KeyError" not in out, out
+    assert "--allow-insecure-rejoin on plain TCP: any process that reaches the router can rejoin" in out, out
+    assert re.search(r"in-process reference: largest state deviation \S+ \(DIFFERS\)", out), out
+    for i in (2, 6):  # both took the fake in: a second life of their edge with agent 1
+        assert len(result(folder, i)["membership"]["edges"]["1"]) == 2, result(folder, i)["membership"]
