@@ -36,9 +36,11 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 
 from agent_runtime.core.errors import ConsensusError
+from agent_runtime.transport import policy as pol_mod
 from agent_runtime.transport import security as sec
-from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, access_control_policy,
-                                              agent_role, create_bundle, load_bundle, secure_init)
+from agent_runtime.transport.policy import access_control_policy, client_policy, direct_policy
+from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, agent_role, create_bundle,
+                                              load_bundle, secure_init)
 from tests.procs import free_port, poll_until, wait_for, wait_matching
 
 # The paper's path graph G1: agent i hears these agents.
@@ -50,6 +52,9 @@ ARRIVE = 10.0     # an upper bound for something that must arrive
 #: and every message they may send (a declaration) travels at a higher priority than a put, so no message of
 #: theirs can follow a forbidden put in order: for them alone "nothing arrived" is "nothing within this long".
 READ_ONLY_SILENCE = 1.0
+#: The same for a forger whose forbidden puts have no later message of its own to be ordered against: its
+#: puts are repeated throughout this long, and nothing of them may arrive.
+SILENCE = 1.0
 
 
 def config(entries) -> zenoh.Config:
@@ -57,6 +62,16 @@ def config(entries) -> zenoh.Config:
     for key, value in entries:
         c.insert_json5(key, value)
     return c
+
+
+def without_own_policy(entries):
+    """A role's entries minus its own access_control: what the router alone enforces (an attacker drops it)."""
+    return [(k, v) for k, v in entries if k != "access_control"]
+
+
+def arrives(pred) -> bool:
+    """Whether ``pred()`` becomes true within ARRIVE s (the tests assert it, with what was seen instead)."""
+    return bool(poll_until(pred, ARRIVE, period=0.01))
 
 
 class Inbox:
@@ -123,11 +138,14 @@ def router(bundle):
 
 @pytest.fixture
 def open_role(bundle, router):
-    """open_role(role) -> a client session of that role, closed after the test."""
+    """open_role(role) -> a client session of that role, closed after the test.
+
+    ``own=False`` leaves out the role's own policy: what the router alone enforces (an attacker drops its own)."""
     opened = []
 
-    def _open(role: str):
-        s = zenoh.open(config(bundle.config_entries(role, connect=[router.endpoint])))
+    def _open(role: str, own: bool = True):
+        entries = bundle.config_entries(role, connect=[router.endpoint])
+        s = zenoh.open(config(entries if own else without_own_policy(entries)))
         opened.append(s)
         return s
 
@@ -135,6 +153,12 @@ def open_role(bundle, router):
     for s in opened:
         if not s.is_closed():
             s.close()
+
+
+@pytest.fixture
+def open_bare(open_role):
+    """open_bare(role) -> a client session of that role without its own policy: only the router's applies."""
+    return lambda role: open_role(role, own=False)
 
 
 # --------------------------------------------------------------------------- the policy (pure)
@@ -187,8 +211,8 @@ def test_policy_lists_every_graph_problem():
 
 
 def test_one_table_row_adds_a_key(monkeypatch):
-    row = sec.Grant("status/{i}", sec.PUT, sec.AGENT, readers=(MONITOR,), subscribe_on="status/*")
-    monkeypatch.setattr(sec, "PERMISSIONS", (*sec.PERMISSIONS, row))
+    row = pol_mod.Grant("status/{i}", pol_mod.PUT, pol_mod.AGENT, readers=(MONITOR,), subscribe_on="status/*")
+    monkeypatch.setattr(pol_mod, "PERMISSIONS", (*pol_mod.PERMISSIONS, row))
     pol = access_control_policy(RUN, IN)
     assert f"{P}/status/3" in _rules(pol, "agent-3", "ingress", "put")
     assert f"{P}/status/*" in _rules(pol, MONITOR, "ingress", "declare_subscriber")
@@ -218,7 +242,7 @@ def test_bundle_files_modes_and_certificates(bundle):
     assert not (bundle.directory / "ca.key").exists()  # the CA key is never written
     manifest = json.loads(bundle.manifest.read_text())
     assert manifest["run_id"] == RUN and manifest["roles"] == list(bundle.roles)
-    assert manifest["access_control"] == access_control_policy(RUN, IN)
+    assert manifest["access_control"] == {ROUTER: access_control_policy(RUN, IN)}
 
 
 def test_no_key_material_outside_the_key_files(bundle):
@@ -357,7 +381,7 @@ def test_secure_init_takes_in_neighbours_from_the_scenario(tmp_path):
     from agent_runtime.core.scenario import load_scenario
 
     union = load_scenario(scen).schedule.union()
-    pol = json.loads(b.manifest.read_text())["access_control"]
+    pol = json.loads(b.manifest.read_text())["access_control"][ROUTER]
     for i in (1, 2, 3, 4):
         heard = {f"consensus/paper/z/{j}" for j, _ in union.in_neighbours(i)}
         assert _rules(pol, agent_role(i), "egress", "put") == heard
@@ -425,8 +449,9 @@ def test_liveliness_tokens_with_history_and_get(bundle, router, open_role):
     for role, s in watchers.items():
         wait_for(lambda role=role: seen[role].keyset("PUT") == everyone,
                  lambda role=role: f"{role}: {seen[role].items}", ARRIVE)
-        got = {str(r.ok.key_expr) for r in s.liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
-        assert got == everyone, role
+        # a get is answered from what the router holds for this client: the same set, once its view has caught up
+        wait_for(lambda s=s: {str(r.ok.key_expr) for r in s.liveliness().get(f"{P}/**", timeout=5)
+                              if r.ok is not None} == everyone, f"{role}: a liveliness get of every token", ARRIVE)
     a[3].liveliness().declare_token(f"{P}/done/3")  # a token declared while they watch
     for role in watchers:
         wait_for(lambda role=role: f"{P}/done/3" in seen[role].keyset("PUT"), role, ARRIVE)
@@ -463,8 +488,8 @@ def _nothing_before(box: Inbox, control: Callable[[], object], forbidden: str) -
 
 
 @pytest.mark.timeout(60)
-def test_agent_cannot_put_on_another_agents_key(router, open_role):
-    a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
+def test_agent_cannot_put_on_another_agents_key(router, open_bare):
+    a1, a2, a3 = open_bare("agent-1"), open_bare("agent-2"), open_bare("agent-3")
     box = Inbox()
     subscribe(a2, f"{P}/z/1", box)
     subscribe(a2, f"{P}/z/3", box)  # agent 2 hears 1 and 3: the control comes on agent 3's own key
@@ -477,8 +502,8 @@ def test_agent_cannot_put_on_another_agents_key(router, open_role):
 
 
 @pytest.mark.timeout(60)
-def test_monitor_and_launcher_cannot_write(router, open_role):
-    a1, a2, mon, lau = open_role("agent-1"), open_role("agent-2"), open_role(MONITOR), open_role(LAUNCHER)
+def test_monitor_and_launcher_cannot_write(router, open_bare):
+    a1, a2, mon, lau = open_bare("agent-1"), open_bare("agent-2"), open_bare(MONITOR), open_bare(LAUNCHER)
     z, tel = Inbox(), Inbox()
     subscribe(a2, f"{P}/z/1", z)
     subscribe(mon, f"{P}/telemetry/*", tel)
@@ -495,9 +520,9 @@ def test_monitor_and_launcher_cannot_write(router, open_role):
 
 
 @pytest.mark.timeout(60)
-def test_foreign_liveliness_tokens_are_not_seen(router, open_role):
-    a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
-    mon, lau = open_role(MONITOR), open_role(LAUNCHER)
+def test_foreign_liveliness_tokens_are_not_seen(router, open_bare):
+    a1, a2, a3 = open_bare("agent-1"), open_bare("agent-2"), open_bare("agent-3")
+    mon, lau = open_bare(MONITOR), open_bare(LAUNCHER)
     live = Inbox()  # (a session always sees its own tokens: the watchers here forge nothing)
     subscribe(a2, f"{P}/**", live, tokens=True)  # with history: tokens that came before it count too
     a2.declare_subscriber(f"{P}/z/1", lambda sample: None)  # agent 2 hears agent 1 (see the late watcher below)
@@ -529,9 +554,9 @@ def test_foreign_liveliness_tokens_are_not_seen(router, open_role):
 
 
 @pytest.mark.timeout(60)
-def test_subscriptions_outside_the_policy_get_nothing(router, open_role):
-    a1, a2, a3 = open_role("agent-1"), open_role("agent-2"), open_role("agent-3")
-    mon = open_role(MONITOR)
+def test_subscriptions_outside_the_policy_get_nothing(router, open_bare):
+    a1, a2, a3 = open_bare("agent-1"), open_bare("agent-2"), open_bare("agent-3")
+    mon = open_bare(MONITOR)
     spy_z3, spy_all, spy_mon, legit = Inbox(), Inbox(), Inbox(), Inbox()
     ctl1, ctl3, ctl_mon, hears1 = Inbox(), Inbox(), Inbox(), Inbox()
     subscribe(a1, f"{P}/z/3", spy_z3)  # 3 is not an in-neighbour of 1
@@ -562,8 +587,8 @@ def test_subscriptions_outside_the_policy_get_nothing(router, open_role):
 
 
 @pytest.mark.timeout(60)
-def test_queries_and_queryables_are_denied(router, open_role):
-    a1, a2 = open_role("agent-1"), open_role("agent-2")
+def test_queries_and_queryables_are_denied(router, open_bare):
+    a1, a2 = open_bare("agent-1"), open_bare("agent-2")
     answered = []
     a2.declare_queryable(f"{P}/z/2", lambda q: (answered.append(1), q.reply(f"{P}/z/2", "secret")))
     local = router.s.declare_queryable(f"{P}/state", lambda q: q.reply(f"{P}/state", "secret"))
@@ -818,3 +843,311 @@ def test_secure_init_into_a_folder_no_file_can_go_to_is_one_line(where):
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert lines[0].startswith(f"error: bundle directory {where}: cannot create its folder {where}"), lines[0]
+# --------------------------------------------------------------------------- every node's own policy
+
+
+def _subjects(policy: dict) -> dict[str, list[str]]:
+    return {s["id"]: s["cert_common_names"] for s in policy["subjects"]}
+
+
+def test_a_clients_own_policy_mirrors_its_routers_rules_for_it():
+    router = access_control_policy(RUN, IN)
+    flip = {"ingress": "egress", "egress": "ingress"}
+    messages = {m for r in router["rules"] for m in r["messages"]}
+    for role in (MONITOR, LAUNCHER, *(agent_role(i) for i in IN)):
+        own = client_policy(RUN, IN, role, ROUTER)
+        assert own["default_permission"] == "deny" and {r["permission"] for r in own["rules"]} == {"allow"}
+        assert _subjects(own) == {ROUTER: [ROUTER]}  # only the router's certificate may speak to it
+        for flow in flip:
+            for m in messages:
+                assert _rules(own, ROUTER, flow, m) == _rules(router, role, flip[flow], m), (role, flow, m)
+    own1 = client_policy(RUN, IN, "agent-1", ROUTER)
+    assert _rules(own1, ROUTER, "egress", "put") == {f"{P}/z/1", f"{P}/telemetry/1", f"{P}/event/1"}
+    assert _rules(own1, ROUTER, "ingress", "put") == {f"{P}/z/2"}  # only its in-neighbour's values come in
+    assert _subjects(client_policy(RUN, IN, "agent-1", "router-west")) == {"router-west": ["router-west"]}
+
+
+def test_a_direct_policy_names_the_neighbours_and_only_the_stage_keys():
+    pol = direct_policy(RUN, IN, 2)  # agent 2 hears 1 and 3; 1 and 3 hear 2
+    assert pol["default_permission"] == "deny" and {r["permission"] for r in pol["rules"]} == {"allow"}
+    assert _subjects(pol) == {"agent-1": ["agent-1"], "agent-3": ["agent-3"]}
+    for j in (1, 3):
+        role = agent_role(j)
+        assert _rules(pol, role, "ingress", "put") == {f"{P}/z/{j}"}  # z/j from j's certificate, nothing else
+        assert _rules(pol, role, "egress", "put") == {f"{P}/z/2"}
+        assert _rules(pol, role, "ingress", "declare_subscriber") == {f"{P}/z/2"}
+        assert _rules(pol, role, "egress", "declare_subscriber") == {f"{P}/z/{j}"}
+    assert {m for r in pol["rules"] for m in r["messages"]} == {"put", "declare_subscriber"}
+    one_way = direct_policy(RUN, {1: [], 2: [1]}, 1)  # 1 is heard by 2 and hears nobody
+    assert _rules(one_way, "agent-2", "ingress", "put") == set()
+    assert _rules(one_way, "agent-2", "egress", "put") == {f"{P}/z/1"}
+    with pytest.raises(SecurityError, match="agent 9"):
+        direct_policy(RUN, IN, 9)
+    zenoh.Config().insert_json5("access_control", json.dumps(pol))
+
+
+def test_sites_give_each_router_the_policy_of_its_own_site(tmp_path):
+    from agent_runtime.transport.layout import parse_site
+
+    sites = [parse_site("west=127.0.0.1:1,2"), parse_site("east=127.0.0.2,localhost:3-4")]
+    b = create_bundle(tmp_path / "b", RUN, IN, sites=sites)
+    assert b.roles == ("router-west", "router-east", MONITOR, LAUNCHER, *(agent_role(i) for i in IN))
+    west, east = b.policies["router-west"], b.policies["router-east"]
+    assert set(_subjects(west)) == {MONITOR, LAUNCHER, "agent-1", "agent-2", "router-east"}
+    assert set(_subjects(east)) == {"agent-3", "agent-4", "router-west"}
+    full = access_control_policy(RUN, IN)
+    for role in ("agent-3", "agent-4"):  # a site's roles keep every rule the one router had for them
+        for m in ("put", "declare_subscriber", "liveliness_token"):
+            for flow in ("ingress", "egress"):
+                assert _rules(east, role, flow, m) == _rules(full, role, flow, m)
+    assert _rules(east, "router-west", "ingress", "put") == {f"{P}/**"}  # routers trust each other
+    assert json.loads(dict(b.config_entries("agent-3"))["connect/endpoints"]) == ["tls/127.0.0.2:7447"]
+    assert json.loads(dict(b.config_entries("router-east"))["connect/endpoints"]) == ["tls/127.0.0.1:7447"]
+    assert json.loads(dict(b.config_entries("router-west"))["connect/endpoints"]) == []
+    own = json.loads(dict(b.config_entries("agent-3"))["access_control"])
+    assert _subjects(own) == {"router-east": ["router-east"]}
+    assert b.layout.direct == {1: "tls/127.0.0.1:7500", 2: "tls/127.0.0.1:7501", 3: "tls/127.0.0.2:7502",
+                               4: "tls/127.0.0.2:7503"}
+    loaded = load_bundle(b.directory)
+    assert loaded.layout == b.layout and loaded.policies == b.policies
+    with pytest.raises(SecurityError) as e:
+        create_bundle(tmp_path / "c", RUN, IN, sites=[parse_site("west=h:1,2"), parse_site("west=h2:2,7")])
+    text = str(e.value)
+    assert "named twice" in text and "2 on west, west" in text and "[7]" in text and "[3, 4] are on no site" in text
+
+
+def test_every_agent_certificate_names_its_host_for_the_neighbours_that_dial_it(bundle):
+    from cryptography import x509
+
+    for role in ("agent-1", MONITOR):
+        cert = x509.load_pem_x509_certificate(bundle.cert(role).read_bytes())
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+        if role == MONITOR:  # never listens
+            assert list(usage) == [x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH]
+            continue
+        assert [str(a) for a in san.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
+        assert x509.oid.ExtendedKeyUsageOID.SERVER_AUTH in list(usage)
+
+
+# --------------------------------------------------------------------------- live: the clients' own policies
+
+
+@pytest.fixture(scope="module")
+def open_router(bundle):
+    """A router of the same CA with no policy of its own: what the clients' own policies alone do."""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    s = zenoh.open(config(without_own_policy(bundle.config_entries(ROUTER, listen=[ep]))))
+    yield Router(s, ep)
+    s.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_clients_own_policy_takes_only_its_keys_and_sends_only_its_own(bundle, open_router):
+    def client(role: str, own: bool = True):
+        entries = bundle.config_entries(role, connect=[open_router.endpoint])
+        return zenoh.open(config(entries if own else without_own_policy(entries)))
+
+    a2, a4, a1, a3 = client("agent-2"), client("agent-4", own=False), client("agent-1", own=False), client("agent-3")
+    try:
+        box, spy = Inbox(), Inbox()
+        for key in (f"{P}/z/1", f"{P}/z/4", f"{P}/telemetry/1", f"{P}/other"):
+            a2.declare_subscriber(key, box)
+        a4.declare_subscriber(f"{P}/z/3", spy)
+        until_arrives(lambda: a1.put(f"{P}/z/1", "ready"), box, "ready")  # agent 2's subscriptions are in place
+
+        def forbidden() -> bool:
+            a4.put(f"{P}/z/4", "forbidden")  # 4 is no in-neighbour of 2: agent 2 refuses it though the router sends it
+            a1.put(f"{P}/telemetry/1", "forbidden")
+            a1.put(f"{P}/other", "forbidden")
+            a3.put(f"{P}/z/1", "forbidden")  # agent 3's own policy: nothing but its own keys leaves it
+            return "forbidden" in box.payloads()
+        assert not poll_until(forbidden, SILENCE), box.items
+        until_arrives(lambda: a3.put(f"{P}/z/3", "three"), spy, "three")  # its own key does leave it
+        a1.put(f"{P}/z/1", "control")
+        assert arrives(lambda: "control" in box.payloads()), box.items
+        assert set(box.payloads()) == {"ready", "control"}, box.items
+    finally:
+        for s in (a1, a2, a3, a4):
+            s.close()
+
+
+@pytest.mark.timeout(60)
+def test_a_client_tells_an_impostor_router_nothing(bundle):
+    """A router that holds a real certificate of the run, but not the router's: the client sends it nothing."""
+    ep = f"tls/127.0.0.1:{free_port()}"
+    entries = dict(bundle.config_entries(ROUTER, listen=[ep]))
+    tls = "transport/link/tls/"
+    for k in ("listen_certificate", "connect_certificate"):
+        entries[tls + k] = json.dumps(str(bundle.cert("agent-3")))
+    for k in ("listen_private_key", "connect_private_key"):
+        entries[tls + k] = json.dumps(str(bundle.key("agent-3")))
+    entries.pop("access_control")
+    impostor = zenoh.open(config(entries.items()))
+    seen, tokens = Inbox(), Inbox()
+    impostor.declare_subscriber(f"{P}/**", seen)
+    impostor.liveliness().declare_subscriber(f"{P}/**", tokens, history=True)
+    try:
+        for own in (True, False):  # the control: without its own policy the same client tells it everything
+            c = zenoh.open(config(bundle.config_entries("agent-2", connect=[ep]) if own
+                                  else without_own_policy(bundle.config_entries("agent-2", connect=[ep]))))
+            tok = c.liveliness().declare_token(f"{P}/alive/2/x")
+
+            def tell() -> bool:
+                c.put(f"{P}/z/2", "secret")
+                c.put(f"{P}/telemetry/2", "secret")
+                return seen.keyset() == {f"{P}/z/2", f"{P}/telemetry/2"}
+            if own:
+                assert not poll_until(lambda: tell() or seen.items or tokens.items, SILENCE), (seen.items, tokens.items)
+            else:
+                assert arrives(tell), seen.items
+                assert arrives(lambda: f"{P}/alive/2/x" in tokens.keyset())
+            tok.undeclare()
+            c.close()
+    finally:
+        impostor.close()
+
+
+# --------------------------------------------------------------------------- live: direct links
+
+
+@pytest.mark.timeout(120)
+def test_direct_sessions_link_only_neighbours_and_take_z_only_from_its_owner(tmp_path):
+    """Agents 1-4 (the path G1) on direct sessions: each links to its neighbours only and gets their values;
+    agent 3's and agent 4's real certificates, without their own policies, cannot make agent 2 take a forged z/1."""
+    from agent_runtime.system.processes import free_listen_ports
+
+    eps = {i: f"tls/127.0.0.1:{port}" for i, port in zip(IN, free_listen_ports(len(IN)))}
+    b = create_bundle(tmp_path / "b", RUN, IN, direct=eps)
+
+    opened = []
+
+    def direct(i: int, own: bool = True, connect=()):
+        listen = [f"tls/127.0.0.1:{free_port()}"] if connect else ()  # a second process with i's certificate
+        entries = b.config_entries(agent_role(i), direct=True, connect=connect, listen=listen)
+        opened.append(zenoh.open(config(entries if own else without_own_policy(entries))))
+        return opened[-1]
+
+    a = {i: direct(i) for i in IN}
+    try:
+        boxes = {i: Inbox() for i in IN}
+        for i, ins in IN.items():
+            for j in ins:
+                a[i].declare_subscriber(f"{P}/z/{j}", boxes[i])
+        names = {i: (lambda i=i: sorted(ln.auth_identifier for ln in a[i].info.links())) for i in IN}
+        for i in IN:  # the larger id dials: one link per pair, both ends named by certificate
+            want = sorted(agent_role(j) for j in set(IN[i]) | {k for k in IN if i in IN[k]})
+            assert arrives(lambda i=i, want=want: names[i]() == want), (i, names[i]())
+
+        def all_heard() -> bool:  # repeated until the subscriptions are known at every writer
+            for i in IN:
+                a[i].put(f"{P}/z/{i}", f"z{i}")
+            return all(set(boxes[i].payloads()) == {f"z{j}" for j in ins} for i, ins in IN.items())
+        assert arrives(all_heard), {i: boxes[i].items for i in IN}
+        # forgers with real certificates of the run, dialing agent 2 directly, their own policies dropped
+        f3 = direct(3, own=False, connect=[eps[2]])  # a neighbour of 2, but z/1 is not its key
+        f4 = direct(4, own=False, connect=[eps[2]])  # not a neighbour of 2 at all
+        assert arrives(lambda: {"agent-3", "agent-4"} <= set(names[2]()))
+        forged_pubs = [f.declare_publisher(f"{P}/z/1") for f in (f3, f4)]
+
+        def forge() -> bool:
+            for f, pub in zip((f3, f4), forged_pubs):
+                f.put(f"{P}/z/1", "forged")
+                pub.put("forged")
+            f4.put(f"{P}/z/3", "forged")
+            return "forged" in boxes[2].payloads()
+        assert not poll_until(forge, SILENCE), boxes[2].items
+        a[1].put(f"{P}/z/1", "control")
+        assert arrives(lambda: "control" in boxes[2].payloads()), boxes[2].items
+        # the ingress rule alone: a victim that announces z/1 to agent 3 too (so agent 3 does send), still refuses
+        entries = dict(b.config_entries("agent-2", direct=True, listen=[f"tls/127.0.0.1:{free_port()}"],
+                                        connect=[]))
+        acl = json.loads(entries["access_control"])
+        rule = next(r for r in acl["rules"] if r["id"] == "agent-3:egress:declare_subscriber")
+        rule["key_exprs"].append(f"{P}/z/1")
+        entries["access_control"] = json.dumps(acl)
+        victim = zenoh.open(config(entries.items()))
+        opened.append(victim)
+        seen = Inbox()
+        victim.declare_subscriber(f"{P}/z/1", seen)
+        victim.declare_subscriber(f"{P}/z/3", seen)
+        ep = json.loads(entries["listen/endpoints"])
+        f3 = direct(3, own=False, connect=ep)
+        assert arrives(lambda: "agent-3" in {ln.auth_identifier for ln in victim.info.links()})
+        forged = f3.declare_publisher(f"{P}/z/1")
+        assert arrives(lambda: forged.matching_status.matching)  # agent 3 knows of the subscription: it sends
+        forged.put("forged")  # then a control on the same link: once it is in, the forged one would be too
+        until_arrives(lambda: f3.put(f"{P}/z/3", "control"), seen, "control")
+        assert set(seen.payloads()) == {"control"}, seen.items
+    finally:
+        for s in opened:
+            if not s.is_closed():
+                s.close()
+
+
+# --------------------------------------------------------------------------- live: a router per site
+
+
+@pytest.mark.timeout(120)
+def test_routers_of_three_sites_carry_the_runs_traffic_and_still_deny(tmp_path):
+    """Sites west (agents 1, 2, the monitor), mid (3), east (4) on loopback, a router each, linked to each other:
+    stage values, telemetry and tokens cross sites; a forger on one site is still denied; an agent that
+    connects to another site's router is let in (same CA) but may say nothing there."""
+    from agent_runtime.transport.layout import Site
+
+    sites = [Site("west", ("127.0.0.1",), (1, 2), free_port()), Site("mid", ("127.0.0.1",), (3,), free_port()),
+             Site("east", ("127.0.0.1",), (4,), free_port())]
+    b = create_bundle(tmp_path / "b", RUN, IN, sites=sites)
+    opened = []
+
+    def node(role: str, own: bool = True, **kw):
+        entries = b.config_entries(role, **kw)
+        opened.append(zenoh.open(config(entries if own else without_own_policy(entries))))
+        return opened[-1]
+
+    try:
+        routers = {s.name: node(f"router-{s.name}") for s in sites}
+        assert arrives(lambda: all(len(r.info.routers_zid()) == 2 for r in routers.values())), \
+            {n: len(r.info.routers_zid()) for n, r in routers.items()}
+        a = {i: node(agent_role(i)) for i in IN}
+        mon = node(MONITOR)
+        z_in = {i: Inbox() for i in IN}
+        for i, ins in IN.items():
+            for j in ins:
+                a[i].declare_subscriber(f"{P}/z/{j}", z_in[i])
+        tel, toks = Inbox(), Inbox()
+        mon.declare_subscriber(f"{P}/telemetry/*", tel)
+        mon.liveliness().declare_subscriber(f"{P}/**", toks, history=True)
+        tokens = [a[i].liveliness().declare_token(f"{P}/alive/{i}/d") for i in IN]
+        pubs = {i: a[i].declare_publisher(f"{P}/z/{i}") for i in IN}
+        for i, p in pubs.items():  # each writer learns of its readers across the sites before it sends
+            assert arrives(lambda p=p: p.matching_status.matching), i
+        for i in IN:
+            pubs[i].put(f"z{i}")
+            a[i].put(f"{P}/telemetry/{i}", f"t{i}")
+        for i, ins in IN.items():
+            assert arrives(lambda i=i, ins=ins: sorted(z_in[i].payloads()) == sorted(f"z{j}" for j in ins)), \
+                (i, z_in[i].items)
+        assert arrives(lambda: tel.keyset() == {f"{P}/telemetry/{i}" for i in IN}), tel.items
+        assert arrives(lambda: toks.keyset("PUT") == {f"{P}/alive/{i}/d" for i in IN}), toks.items
+        east_sees = {str(r.ok.key_expr) for r in a[4].liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
+        assert east_sees == {f"{P}/alive/{i}/d" for i in IN}
+        # a forger on site mid with agent 3's certificate, its own policy dropped: z/1 reaches nobody
+        forger = node("agent-3", own=False)
+        # agent 4's certificate at the west router (not its site): admitted by TLS, refused by west's policy
+        stray = node("agent-4", own=False, connect=b.layout.endpoints(sites[0]))
+        stray.liveliness().declare_token(f"{P}/alive/4/stray")
+
+        def leaked() -> bool:
+            forger.put(f"{P}/z/1", "forged")
+            stray.put(f"{P}/z/4", "stray")
+            return ("forged" in z_in[2].payloads() + z_in[4].payloads() or "stray" in z_in[3].payloads()
+                    + z_in[1].payloads() or f"{P}/alive/4/stray" in toks.keyset())
+        assert not poll_until(leaked, SILENCE), ([z_in[i].items for i in IN], toks.items)
+        pubs[1].put("control")
+        assert arrives(lambda: "control" in z_in[2].payloads())
+        for t in tokens:
+            t.undeclare()
+    finally:
+        for s in reversed(opened):
+            s.close()

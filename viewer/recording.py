@@ -33,7 +33,7 @@ from viewer.entities import (ABSTRACTION, AVERAGE, CONTROLLERS, ERROR, EVENTS, G
                              REPORTS, RUN, SIMULATION, SWITCH_ON_ERROR, SWITCH_ON_LOG10_ERROR, SWITCH_ON_OUTPUTS,
                              SWITCHES, TARGET, TIMELINE, TRACKING, AgentInfo, agent_entity, caption_position,
                              circle_positions, graph_radius)
-from viewer.server import spawn_native_viewer
+from viewer.server import spawn_native_viewer, spawned_viewer_failure
 from viewer.sinks import (DEFAULT_CONNECT_URL, NATIVE_VIEWER_PORT, VIEWER_MODES,  # noqa: F401  (re-exported)
                           WEB_VIEWER_PORT, ViewerSinks, add_viewer_arguments, check_sinks, sinks_from_args)
 
@@ -258,6 +258,8 @@ class Recording:
         except Exception as exc:  # gRPC sinks raise RuntimeError when unreachable
             self._closed = True
             self._rec.disconnect()
+            if "spawn" in self.urls and (failed := spawned_viewer_failure()) is not None:
+                raise failed from None
             raise ViewerError(f"the live viewer ({', '.join(sorted(set(self.urls.values())))}) does not take "
                               f"the recording: {exc}") from None
 

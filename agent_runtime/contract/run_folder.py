@@ -93,6 +93,11 @@ class RunFolder:
         return self.path / "secure"
 
     @property
+    def direct_table(self) -> Path:
+        """Every agent's direct endpoint, for peers without TLS (with TLS the bundle holds them)."""
+        return self.path / "direct.json"
+
+    @property
     def scenario(self) -> Path:
         return self.path / "scenario.json"
 
