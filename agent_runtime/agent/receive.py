@@ -208,10 +208,11 @@ class Receiver:
         """Another incarnation on j's key: a new life of j (True), or refused, or a conflict (docs/membership.md).
 
         A new life only with open membership, once j's life here is over (its edge ended: it left, crashed,
-        stopped or was dropped) and only if a rejoin is allowed: in secure mode the router lets only j's own
-        certificate put on j's key; on plain TCP nothing proves who it is, so it is refused unless
-        ``--allow-insecure-rejoin``.  Another incarnation while j's life goes on is a conflict, except while
-        j's token has vanished and its departure is not yet taken (then the message waits: a joiner repeats).
+        stopped or was dropped) and only if a rejoin is allowed: in secure mode the policies (the router's, a
+        direct session's) let only j's own certificate put on j's key; on plain TCP nothing proves who it is,
+        so it is refused unless ``--allow-insecure-rejoin``.  Another incarnation while j's life goes on is a
+        conflict, except while j's token has vanished and its departure is not yet taken (then the message
+        waits: a joiner repeats).
         """
         ms = self.membership
         if ms is None:
