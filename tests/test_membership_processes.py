@@ -269,7 +269,7 @@ def test_a_fake_let_in_by_allow_insecure_rejoin_is_named_by_the_verdict_not_a_cr
     procs, endpoint = net
     spec = load_scenario(RING)
     run = launch(tmp_path, RING, "fakein", "--insecure", "--allow-insecure-rejoin", "--connect", endpoint,
-                 "--realtime-factor", "2")
+                 "--agent-mode", "client", "--realtime-factor", "2")  # z/<i> through the router, where the fake is
     folder = tmp_path / "fakein"
     alive = {"consensus run": run}
     env = protocol.Envelope("fakein", spec.digest)
