@@ -629,6 +629,9 @@ class AgentResult:
     links: dict[str, list[str]] = field(default_factory=dict)
     #: open membership: {"first", "last": steps computed, "edges": EdgeBook.records(), "flows": {j: [...]}}
     membership: dict | None = None
+    #: timing async: {"h", "steps", "rate", "incarnation", "flushed", "unflushed": {j: size}, "dropped": [j...],
+    #: "counters": {name: n}, "links": {j: {name: n}}} (agent/async_loop.py)
+    asynchronous: dict | None = None
 
     def write(self, path: str | Path | None) -> None:
         if path:
