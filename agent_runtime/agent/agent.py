@@ -10,6 +10,7 @@ every in-neighbour of the union graph.  The parts:
 ``link``           the Zenoh session, publishers, one ring per in-neighbour, tokens,
                    the watchdog that bounds every wait
 ``receive``        decode and check what arrives, put it in its slot, count refusals
+``streams``        one writer, one counter per key: incarnations, sequence numbers, new lives
 ``slots``          stage values by (sender, step, stage), each taken once
 ``presence``       what the liveliness tokens say (``contract/presence.py``, which the
                    monitor and the launcher use too)
@@ -50,7 +51,7 @@ from agent_runtime.contract import protocol
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.presence import Presence
 from agent_runtime.contract.protocol import AgentResult, AgentStatus, EventKind, FaultKind
-from agent_runtime.contract.run_options import RunOptions
+from agent_runtime.contract.run_options import RunOptions, rejoin_note
 from agent_runtime.core.control_law import LocalDynamics
 from agent_runtime.core.errors import AgentFault
 from agent_runtime.core.lockstep import Member, run_lockstep
@@ -108,7 +109,8 @@ class Agent:
                                  monitor_wanted=opts.monitor and opts.telemetry, link=self.link, inbox=self.inbox,
                                  slots=StageSlots(self.union_in, window=window, repeats=spec.open_membership),
                                  presence=Presence(spec.ids, spec.digest), position=self.position,
-                                 events=self.events, rejections=self.rejections)
+                                 events=self.events, rejections=self.rejections,
+                                 rejoin=bool(opts.secure) or opts.insecure_rejoin)
         waiting = dict(agent_id=i, receiver=self.receiver, link=self.link, position=self.position,
                        stage_timeout=opts.stage_timeout, describe_transport=opts.zenoh.describe)
         self.membership: Membership | None = None
@@ -194,6 +196,8 @@ class Agent:
         try:
             log.info("agent %d: run %r, scenario %s (digest %s), in-neighbours %s, waiting at the start barrier",
                      self.i, self.env.run, self.opts.scenario, self.env.digest, list(self.union_in))
+            if ms is not None and (note := rejoin_note(self.opts)):
+                log.warning("agent %d: %s", self.i, note)
             self.barrier()
             if ms is not None and ms.run_in_progress:
                 ms.join()

@@ -88,7 +88,10 @@ class Membership:
         stepping = self.position.phase is Phase.STEPPING
         if msg.kind is MemberKind.DROP and msg.target == self.i:
             lives = self.book.lives.get(j, [])
-            if lives and lives[-1].start <= (msg.step, msg.stage):  # not a drop of an earlier life of ours
+            # not a drop of an earlier life of ours, nor one from a neighbour whose edge this agent has ended
+            # (it is no member here now: each end takes the edge's whole flow out, the sums stay exact)
+            ended = bool(lives) and lives[-1].end is not None and lives[-1].end[0] <= step
+            if lives and lives[-1].start <= (msg.step, msg.stage) and not ended:
                 raise AgentFault(f"agent {self.i}: dropped by agent {j} at step {msg.step} stage {msg.stage} "
                                  "(it found this agent silent); leaving the run", FaultKind.DROPPED, j)
         elif (msg.kind is MemberKind.JOIN and stepping and j in self.in_neighbours
@@ -102,13 +105,11 @@ class Membership:
                 if self.window[0] is None:
                     self.window[0] = msg.step
                 self.book.start(j, msg.step)
-                self.receiver.slots.renew(j, msg.incarnation)
             self.link.put_z(self.link.z_writer.member(MemberKind.ANSWER, msg.step, j, stage=1 if ok else 0))
         elif msg.kind is MemberKind.WAIT:
             self.held_up[j] = time.monotonic()  # j is blocked on its own in-neighbour: not silent itself
         elif msg.kind is MemberKind.ANSWER and msg.target == self.i:
             self.answers[(j, msg.step)] = msg.accepted
-            self.receiver.slots.renew(j, msg.incarnation)
 
     # --- departures ------------------------------------------------------------------
     def depart(self, j: int, step: int, stage: int, why: str) -> None:

@@ -63,6 +63,8 @@ class RunOptions:
     fault_seed: int = 0
     links: str = ROUTED  # how stage values travel (ROUTED | DIRECT)
     direct_table: str | None = None  # without a bundle: a JSON file {agent id: endpoint} of the direct listeners
+    #: open membership on plain TCP: accept a new process on a departed agent's key (docs/membership.md)
+    insecure_rejoin: bool = False
     zenoh: ZenohOptions = field(default_factory=ZenohOptions)
 
     def with_(self, **changes: Any) -> "RunOptions":
@@ -151,13 +153,31 @@ OPTIONS: dict[str, Flag] = {f.name: f for f in (
     Flag("direct_table", "--direct-table", "with --links direct and without --secure: a JSON file "
          "{{\"<agent id>\": \"<endpoint>\"}} naming every agent's direct listener (a bundle holds them otherwise)",
          metavar="FILE"),
+    Flag("insecure_rejoin", "--allow-insecure-rejoin", "open membership without --secure: accept a new process "
+         "on the key of an agent that left as that agent rejoining; nothing proves it is (any process that reaches "
+         "the router can claim it), so by default such a rejoin is refused", kind="true"),
 )}
+
+def rejoin_note(opts: RunOptions) -> str | None:
+    """What open membership cannot protect on plain TCP, in one line (None in secure mode: a certificate proves it).
+
+    A new process on a departed agent's key is that agent's rejoin only if something proves who it is.
+    """
+    if opts.secure:
+        return None
+    if opts.insecure_rejoin:
+        return ("--allow-insecure-rejoin on plain TCP: any process that reaches the router can rejoin as an agent "
+                "that left and set the survivors' numbers")
+    return ("open membership on plain TCP: an agent that left cannot rejoin (nothing proves that a new process on "
+            "its key is that agent; --secure does); --allow-insecure-rejoin accepts one at that risk")
+
 
 SCENARIO_OPTIONS = ("controller", "t_final", "timing", "allow_large")
 FAULT_OPTIONS = ("loss", "delay_ms", "clock_drift", "fault_seed")
 AGENT_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "realtime", "telemetry", "monitor",
-                                    "express", "secure", "design_cache", "links", "direct_table") + FAULT_OPTIONS
-MONITOR_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "secure")
+                                    "express", "secure", "design_cache", "links", "direct_table",
+                                    "insecure_rejoin") + FAULT_OPTIONS
+MONITOR_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "secure", "insecure_rejoin")
 _DEFAULTS = {f.name: f.default for f in fields(RunOptions) if f.name in OPTIONS}
 
 
