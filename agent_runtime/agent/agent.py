@@ -34,7 +34,6 @@ import logging
 import os
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -59,11 +58,11 @@ from agent_runtime.core.lockstep import Member, run_lockstep
 from agent_runtime.core.membership import plan_from_scenario
 from agent_runtime.core.network import initial_state, member
 from agent_runtime.core.scenario import ScenarioSpec
+from agent_runtime.system.processes import memory_mb, process_age
 from agent_runtime.transport.inbox import Inbox, InboxKind
 
 log = logging.getLogger("consensus.agent")
 
-_LAUNCH_TIME = time.monotonic()  # about the process start: the package is imported first thing
 
 
 @dataclass(frozen=True)
@@ -78,16 +77,6 @@ class AgentConfig:
 
 class Stopped(AgentFault):
     """SIGTERM or SIGINT: the launcher (or the user) stops the run."""
-
-
-def rss_mb() -> float | None:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return None
 
 
 class Agent:
@@ -176,7 +165,7 @@ class Agent:
                 if delay > 0:
                     time.sleep(delay)
             if k == first + 1:
-                self.result.launch_to_first_step = time.monotonic() - _LAUNCH_TIME
+                self.result.launch_to_first_step = process_age()
 
         def record(k: int, mem: Member, s: np.ndarray, v: np.ndarray) -> None:
             if tel is not None:
@@ -253,7 +242,7 @@ class Agent:
             self.result.t = self.position.t()
             self.result.rejected = self.rejections.by_reason()
             self.result.conflicts = list(self.receiver.conflicts)
-            self.result.rss_mb = rss_mb()
+            self.result.rss_mb, self.result.pss_mb = memory_mb()
             if ms is not None:
                 self.result.membership = ms.record()
             self.result.write(self.cfg.result)

@@ -20,8 +20,15 @@ from agent_runtime.contract import keys
 from agent_runtime.contract.protocol import FaultKind
 from agent_runtime.core.errors import AgentFault
 
-HELLO_PERIOD = 0.02  # s between barrier hellos
-REFRESH_PERIOD = 0.5  # s between liveliness queries at the barrier (a pushed token can be missed under load)
+HELLO_PERIOD = 0.02  # s between the first barrier hellos
+#: s between later hellos: the period grows by half each time up to this.  Every agent's telemetry hello
+#: crosses the router to the monitor (and the launcher's progress): at 0.02 s, 256 agents sent 25 600
+#: messages/s through it while the rest of them were still trying to connect.
+HELLO_MAX = 0.25
+REFRESH_PERIOD = 0.5  # s before the first liveliness query at the barrier (a pushed token can be missed under load)
+#: s between later queries: the period doubles up to this.  Each query is answered with every token of the run,
+#: 2N of them, so N agents asking every 0.5 s cost the router O(N^2) replies per second (262 000 at N = 256).
+REFRESH_MAX = 8.0
 
 
 def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], in_neighbours: Sequence[int],
@@ -34,16 +41,19 @@ def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], i
     """
     ready_declared = False
     deadline = time.monotonic() + timeout
-    next_refresh = time.monotonic() + REFRESH_PERIOD
+    refresh_period = REFRESH_PERIOD
+    next_refresh = time.monotonic() + refresh_period
     need = set(need)
     in_set = {j for j in in_neighbours if j in need}
     run = link.env.run
     p = receiver.presence
+    hello_period = HELLO_PERIOD
     while True:
         link.put_z(link.z_writer.hello())
         if want_monitor:
             link.put_telemetry(link.tel_writer.telemetry_hello())
-        receiver.wait_any(HELLO_PERIOD)
+        receiver.wait_any(hello_period)
+        hello_period = min(1.5 * hello_period, HELLO_MAX)
         if not ready_declared and receiver.slots.hello >= in_set:
             link.declare_token(keys.ready_key(run, agent_id))
             ready_declared = True
@@ -59,7 +69,8 @@ def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], i
         now = time.monotonic()
         if now > next_refresh:
             link.refresh_tokens()
-            next_refresh = now + REFRESH_PERIOD
+            refresh_period = min(2 * refresh_period, REFRESH_MAX)
+            next_refresh = now + refresh_period
         if now > deadline:
             raise AgentFault(f"agent {agent_id}: start barrier timed out after {timeout:g} s in run {run!r}: "
                              + missing(agent_id, ids, in_neighbours, receiver, want_monitor), FaultKind.BARRIER)

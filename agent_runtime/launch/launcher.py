@@ -23,6 +23,7 @@ SIGTERM, then SIGKILL, on Ctrl-C: no orphan survives.
 from __future__ import annotations
 
 import logging
+import os
 import secrets
 import signal
 import subprocess
@@ -38,13 +39,15 @@ from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.presence import Presence
 from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import AgentProcesses, RunFolder, ViewerReady
-from agent_runtime.contract.run_options import DEFAULT_AGENT_MODE, DIRECT, ROUTED, RunOptions, agent_argv, monitor_argv
+from agent_runtime.contract.run_options import (DEFAULT_AGENT_MODE, DEFAULT_START, DIRECT, ROUTED, RunOptions,
+                                                agent_argv, consensus_argv, monitor_argv)
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.scenario import ScenarioSpec
+from agent_runtime.launch.forks import ForkServer
 from agent_runtime.launch.verdict import Verdict, judge, read_run
 from agent_runtime.system.files import write_json_atomic
 from agent_runtime.system.processes import die_with_parent, free_listen_ports, free_port, stop_process_groups
-from agent_runtime.transport.zenoh_session import open_session
+from agent_runtime.transport.zenoh_session import open_session, router_capacity
 
 log = logging.getLogger("consensus.run")
 
@@ -54,6 +57,10 @@ MONITOR_READY_TIMEOUT = 90.0  # s the monitor may take to attach its live viewer
 #: s past the stage timeout, after the first agent failed, before the launcher stops the rest: each of them
 #: notices within the stage timeout and stops by itself, then needs a moment to send its abort and write its result
 FAULT_SETTLE = 3.0
+#: agents between their start and the start barrier at once; the next starts when one of them is there.  At 256
+#: agents started together on two cores the router's TLS handshakes fell behind the clients' connect timeout
+#: (each got a sliver of CPU); a bounded number starting at once are each quick.
+START_AT_ONCE = max(16, 8 * (os.cpu_count() or 1))
 
 
 @dataclass(frozen=True)
@@ -71,6 +78,7 @@ class LaunchOptions:
     progress: bool = True
     extra_agent_args: dict[int, tuple[str, ...]] = field(default_factory=dict)
     live_viewers: bool = False  # agents start once the monitor's live viewers took the recording (its ready file)
+    start: str = DEFAULT_START  # "fork": agents forked by one fork server (launch/forks.py); "exec": one exec each
 
 
 @dataclass(frozen=True)
@@ -92,7 +100,7 @@ def spawn(cmd: Sequence[str], log_path: Path) -> subprocess.Popen:
                                 preexec_fn=die_with_parent, start_new_session=True)
 
 
-def stop_all(procs: dict[str, subprocess.Popen], grace: float = STOP_GRACE) -> None:
+def stop_all(procs: dict, grace: float = STOP_GRACE) -> None:
     """SIGTERM every child still running (each leads its own process group), SIGKILL what is left after ``grace``."""
     stop_process_groups(procs.values(), grace)
 
@@ -216,38 +224,55 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     folder = opts.folder
     folder.path.mkdir(parents=True, exist_ok=True)
     run = opts.run
+    # first, before any certificate, key or session of the run exists: nothing of those can reach a forked agent
+    forks = (ForkServer(folder.path / "fork-server.log", scenario=run.scenario, controller=run.controller,
+                        t_final=run.t_final) if opts.start == "fork" else None)
     scheme = "tcp" if opts.insecure else "tls"
     endpoint = f"{scheme}/127.0.0.1:{free_port()}" if opts.own_router else None
     peers = opts.agent_mode == "peer"  # direct links between neighbours: every agent's direct endpoint, fixed now
     direct = _direct_endpoints(spec, scheme, folder, opts.insecure) if peers else None
     bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint, direct)
     own = None
+    procs: dict[str, subprocess.Popen] = {}
     if opts.own_router:
-        router_entries = ()
-        if bundle is not None:
-            from agent_runtime.transport.security import ROUTER
-
-            router_entries = bundle.config_entries(ROUTER, listen=[endpoint])
-        own = open_session(run.zenoh.override(mode="router", connect=(), listen=(endpoint,)), router_entries)
+        # The router is a process of its own: in the launcher's process its threads also ran the progress
+        # callbacks (Python, under the GIL), and at 256 agents it accepted the agents' TLS links too slowly
+        # for their connect timeout.
+        router_z = run.zenoh.override(mode="router", connect=(), listen=(endpoint,))
+        capacity = router_capacity(len(spec.agents) + 2)  # the monitor and the launcher dial it too
+        secure = ["--secure", str(bundle.directory)] if bundle is not None else []
+        procs["router"] = spawn(consensus_argv("router", *secure, *router_z.to_args(),
+                                               *(f for k, v in capacity for f in ("--zenoh-cfg", f"{k}={v}"))),
+                                folder.path / "router.log")
         child_z = run.zenoh.override(mode="client", connect=(endpoint,), listen=None)
-        log.info("zenoh router on %s (loopback only, multicast scouting off)", endpoint)
+        own_z = child_z.override(listen=())
+        log.info("zenoh router on %s (loopback only, multicast scouting off), pid %d", endpoint,
+                 procs["router"].pid)
     else:
         child_z = run.zenoh
-        own_entries = ()
-        if bundle is not None:
-            from agent_runtime.transport.security import LAUNCHER
+        own_z = run.zenoh.override(mode="client", listen=())
+    own_entries = ()
+    if bundle is not None:
+        from agent_runtime.transport.security import LAUNCHER
 
-            own_entries = bundle.config_entries(LAUNCHER, connect=list(run.zenoh.connect or ()))
-        own = open_session(run.zenoh.override(mode="client", listen=()), own_entries)
+        own_entries = bundle.config_entries(LAUNCHER, connect=list(own_z.connect or ()))
+    try:
+        own = open_session(own_z, own_entries)
+    except ConnectionError:
+        stop_all(procs)
+        if forks is not None:
+            forks.close()
+        raise
     child_run = run.with_(secure=str(bundle.directory) if bundle is not None else None, zenoh=child_z,
                           design_cache=run.design_cache or str(_fresh_design_cache(folder)),
                           links=DIRECT if peers else ROUTED,
                           direct_table=str(folder.direct_table.resolve()) if peers and bundle is None else None)
-    procs: dict[str, subprocess.Popen] = {}
     t0 = time.monotonic()
     env = protocol.Envelope(run.run_id, spec.digest)
     try:
-        progress = Progress(own, spec, env, run.telemetry) if opts.progress else None
+        # the tokens tell the staggered start who is up; shown only with opts.progress
+        watch = Progress(own, spec, env, run.telemetry and opts.progress)
+        progress = watch if opts.progress else None
         if run.monitor and run.telemetry:
             viewer_args = list(opts.viewer_args)
             if "--out" in viewer_args:  # whoever launched the run decided about an existing file already
@@ -259,12 +284,24 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
                                                   viewer_args=viewer_args), folder.monitor_log)
             if opts.live_viewers:
                 wait_for_viewer(procs["monitor"], folder)
+        starting: set[int] = set()  # started, not yet at the barrier (no alive token), still running
         for a in spec.agents:
+            while True:
+                with watch._lock:
+                    starting -= watch.presence.alive
+                starting = {i for i in starting if procs[f"agent {i}"].poll() is None}
+                if len(starting) < START_AT_ONCE:
+                    break
+                time.sleep(0.02)
             cmd = agent_argv(child_run, a.id, result=str(folder.agent_result(a.id)),
                              steps_log=str(folder.async_log(a.id)) if spec.is_async else None)
-            procs[f"agent {a.id}"] = spawn(cmd + list(opts.extra_agent_args.get(a.id, ())), folder.agent_log(a.id))
+            cmd += list(opts.extra_agent_args.get(a.id, ()))
+            name = f"agent {a.id}"
+            procs[name] = forks.fork(name, cmd, folder.agent_log(a.id)) if forks else spawn(cmd, folder.agent_log(a.id))
+            starting.add(a.id)
         AgentProcesses.started(run.run_id, {a.id: (procs[f"agent {a.id}"].pid, procs[f"agent {a.id}"].args)
-                                            for a in spec.agents}).write(folder.agents)
+                                            for a in spec.agents},
+                               shown=forks.argv if forks else None).write(folder.agents)
         security = "plain TCP (--insecure: no authentication)" if bundle is None else "mutual TLS + access control"
         security += ", agents linked directly to their neighbours" if peers else ", stage values through the router"
         print(f"run {run.run_id}: {len(spec.agents)} agent processes + "
@@ -278,13 +315,16 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         print(f"the partial recording is kept: {kept}" if kept else "no recording was written", file=sys.stderr)
         return Launched(ExitCode.INTERRUPTED, None)
     finally:
-        stop_all(procs)
+        stop_all({name: p for name, p in procs.items() if name != "router"})
         folder.agents.unlink(missing_ok=True)  # its pids mean nothing now: `consensus leave` must not signal them
         if own is not None:
             try:
                 own.close()
             except Exception:
                 pass
+        stop_all(procs)  # the router last: the launcher's session closes over a live link
+        if forks is not None:
+            forks.close()
     exit_codes = {a.id: procs[f"agent {a.id}"].returncode for a in spec.agents}
     verdict = judge(spec, folder, read_run(folder, spec, monitor="monitor" in procs, exit_codes=exit_codes),
                     wall=time.monotonic() - t0, controller=run.controller, recording=opts.rrd,
@@ -340,7 +380,7 @@ def _monitor_failure(folder: RunFolder, code: int) -> str:
 
 def _wait(opts: LaunchOptions, spec: ScenarioSpec, procs: dict[str, subprocess.Popen],
           progress: Progress | None) -> None:
-    agents = {name: p for name, p in procs.items() if name != "monitor"}
+    agents = {name: p for name, p in procs.items() if name.startswith("agent ")}
     tty = sys.stderr.isatty()
     last_print = 0.0
     first_failure: float | None = None
@@ -351,6 +391,8 @@ def _wait(opts: LaunchOptions, spec: ScenarioSpec, procs: dict[str, subprocess.P
         failed = [n for n, c in codes.items() if c not in (None, 0)]
         if failed and first_failure is None:
             first_failure = time.monotonic()
+            log.warning("%s exited with status %s first; the others stop within the stage timeout",
+                        failed[0], codes[failed[0]])
         # Agents stop by themselves when a neighbour fails; past a grace period, stop the rest. With open
         # membership a failed agent is a departure: the others go on (each of their waits is bounded).
         if (first_failure is not None and not spec.open_membership
