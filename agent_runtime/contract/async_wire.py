@@ -126,16 +126,7 @@ def decode_async(payload: bytes, env: Envelope, *, key_sender: int, m: int, neig
             raise _fail(Reject.TYPE, f"a lockstep stage value (step {msg.step} stage {msg.stage}) in an "
                         "asynchronous run")
         return msg
-    magic, ver, typ, run, dig, sender, inc, seq, k, flags, mm = STAGE_HEADER.unpack_from(payload)
-    if ver != SCHEMA_VERSION:
-        raise _fail(Reject.SCHEMA, f"{ver}, expected {SCHEMA_VERSION}")
-    if run != env.run_hash:
-        raise _fail(Reject.RUN, f"a message of another run (run hash {run.hex()}), expected {env.run!r}")
-    if dig != env.digest_bytes:
-        raise _fail(Reject.DIGEST, f"{dig.hex()}, expected {env.digest!r} (the sender runs a different scenario "
-                    "or options)")
-    if sender != key_sender:
-        raise _fail(Reject.SENDER_KEY, f"sender {sender} on the key of agent {key_sender}")
+    magic, ver, typ, run, dig, sender, inc, seq, k, flags, mm = protocol.checked_header(payload, env, key_sender)
     if typ == ACK_TYPE:
         return _ack(payload, key_sender, inc, seq, k, flags, mm, neighbours)
     if typ != FLOW_TYPE:

@@ -478,15 +478,11 @@ def decode_z(payload: bytes, env: Envelope, *, key_sender: int,
     return _explain_z(payload, env, key_sender, m)
 
 
-def _explain_z(payload: bytes, env: Envelope, key_sender: int,
-               m: int) -> StageMessage | AbortMessage | MemberMessage:
-    """Decode a message that missed the fast path: an abort, or the ``WireError`` that says what is wrong."""
-    if len(payload) > MAX_STAGE_BYTES:
-        raise _fail(Reject.TOO_LARGE, f"{len(payload)} bytes, at most {MAX_STAGE_BYTES} expected")
-    if len(payload) < STAGE_HEADER_SIZE or payload[:2] != STAGE_MAGIC:
-        raise _fail(Reject.MALFORMED, f"{len(payload)} bytes that are not a stage message "
-                    f"(starting {brief(bytes(payload[:8]))})")
-    magic, ver, typ, run, dig, sender, inc, seq, k, s, mm = STAGE_HEADER.unpack_from(payload)
+def checked_header(payload: bytes, env: Envelope, key_sender: int) -> tuple:
+    """The binary header of a message on ``z/<key_sender>`` (its size and magic checked by the caller), or
+    the ``WireError`` for another schema, run, scenario or sender: what every message type is checked for."""
+    header = STAGE_HEADER.unpack_from(payload)
+    _magic, ver, _typ, run, dig, sender = header[:6]
     if ver != SCHEMA_VERSION:
         raise _fail(Reject.SCHEMA, f"{ver}, expected {SCHEMA_VERSION}")
     if run != env.run_hash:
@@ -496,6 +492,18 @@ def _explain_z(payload: bytes, env: Envelope, key_sender: int,
                     "or options)")
     if sender != key_sender:
         raise _fail(Reject.SENDER_KEY, f"sender {sender} on the key of agent {key_sender}")
+    return header
+
+
+def _explain_z(payload: bytes, env: Envelope, key_sender: int,
+               m: int) -> StageMessage | AbortMessage | MemberMessage:
+    """Decode a message that missed the fast path: an abort, or the ``WireError`` that says what is wrong."""
+    if len(payload) > MAX_STAGE_BYTES:
+        raise _fail(Reject.TOO_LARGE, f"{len(payload)} bytes, at most {MAX_STAGE_BYTES} expected")
+    if len(payload) < STAGE_HEADER_SIZE or payload[:2] != STAGE_MAGIC:
+        raise _fail(Reject.MALFORMED, f"{len(payload)} bytes that are not a stage message "
+                    f"(starting {brief(bytes(payload[:8]))})")
+    magic, ver, typ, run, dig, sender, inc, seq, k, s, mm = checked_header(payload, env, key_sender)
     if typ == ABORT_TYPE:
         if len(payload) != STAGE_HEADER_SIZE + _CULPRIT.size or s not in FAULT_OF_CODE:
             raise _fail(Reject.FIELD, f"an abort of {len(payload)} bytes with fault code {s}")
