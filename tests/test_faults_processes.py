@@ -14,11 +14,13 @@ import pytest
 
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.protocol import Reject
+from agent_runtime.contract.run_folder import AgentProcesses, RunFolder
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
+from agent_runtime.system.processes import process_identity
 from tests.procs import (Watch, agent_cmd, client, consensus, direct_table, injector, monitor_cmd, paper_variant,
-                         pids_with, result, wait_matching, wait_routed, wait_running)
+                         pids_with, result, wait_for, wait_matching, wait_routed, wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(180)]
 
@@ -104,8 +106,10 @@ def test_launcher_reports_a_dead_agent_and_exits_nonzero(tmp_path):
                            start_new_session=True)
     try:
         launched_under_way(run, tmp_path / "lf", scen, "lf")
-        (pid,) = [p for p in pids_with("agent", "2", "lf") if "--id" in Path(f"/proc/{p}/cmdline").read_text()]
-        os.kill(pid, signal.SIGKILL)
+        folder = RunFolder(tmp_path, "lf")  # which process is which agent: the launcher's agents file (a forked
+        agents = wait_for(lambda: folder.agents.exists() and AgentProcesses.read(folder.agents, "lf").agents,
+                          "the agents file", 60, alive={"consensus run": run})  # agent shows its server's argv
+        os.kill(agents[2].pid, signal.SIGKILL)
         out, err = run.communicate(timeout=60)
     finally:
         if run.poll() is None:
@@ -113,6 +117,8 @@ def test_launcher_reports_a_dead_agent_and_exits_nonzero(tmp_path):
     assert run.returncode == 1, out + err
     assert "FAILED" in out and "agent 2 died" in out, out
     assert pids_with("--run-id", "lf") == [], "orphan processes"
+    left = [i for i, ident in agents.items() if (now := process_identity(ident.pid)) and now.start == ident.start]
+    assert left == [], f"orphan agents {left}"
 
 
 def test_ctrl_c_stops_every_child(tmp_path):
