@@ -273,7 +273,7 @@ class ForkServer:
             except ValueError:
                 continue
             with self.changed:
-                if "code" in msg:
+                if msg.get("code") is not None:  # a child's exit, by its field
                     self._codes[int(msg["pid"])] = int(msg["code"])
                 elif msg.get("name") is not None:
                     self._answers[msg["name"]] = msg
