@@ -318,7 +318,8 @@ def simulate_async(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], fa
     return _result(spec, naive, faults, runs, sim)
 
 
-def _components(spec: ScenarioSpec, members: list[int]) -> list[list[int]]:
+def components(spec: ScenarioSpec, members: list[int]) -> list[list[int]]:
+    """The connected components of the scenario's graph among ``members`` (each sorted, by smallest id)."""
     g = spec.schedule.modes[spec.schedule.used_modes[0]]
     left, out = set(members), []
     while left:
@@ -340,7 +341,7 @@ def _result(spec: ScenarioSpec, naive: bool, faults: FaultSpec, runs: Mapping[in
     y0 = spec.initial_outputs()
     finishers = [i for i in ids if runs[i].departed is None]
     targets: dict[int, np.ndarray] = {}
-    for comp in _components(spec, finishers):
+    for comp in components(spec, finishers):
         idx = [ids.index(i) for i in comp]
         value = invariant.target(w[idx], y0[idx])
         targets.update({i: value for i in comp})

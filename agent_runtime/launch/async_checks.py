@@ -23,6 +23,7 @@ from agent_runtime.contract.async_log import AsyncLog, read_async_log
 from agent_runtime.contract.protocol import AgentResult, AgentStatus
 from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core import invariant
+from agent_runtime.core.async_network import components
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.scenario import ScenarioSpec
 from agent_runtime.launch.checks import Check, CheckKind
@@ -34,18 +35,7 @@ COUNTERS_SHOWN = ("sent", "lost", "delayed", "superseded", "duplicate", "retrans
 
 def finisher_components(spec: ScenarioSpec, finishers: list[int]) -> list[list[int]]:
     """The connected components of the scenario's graph among the agents that finished."""
-    g = spec.schedule.modes[spec.schedule.used_modes[0]]
-    left, out = set(finishers), []
-    while left:
-        todo, comp = [min(left)], set()
-        while todo:
-            i = todo.pop()
-            if i not in comp:
-                comp.add(i)
-                todo += [j for j, _ in g.in_neighbours(i) if j in left and j not in comp]
-        left -= comp
-        out.append(sorted(comp))
-    return out
+    return components(spec, finishers)
 
 
 def async_targets(spec: ScenarioSpec, results: Mapping[int, AgentResult | str]) -> dict[int, np.ndarray]:
