@@ -116,6 +116,7 @@ def test_the_losses_are_the_fates_the_fault_seed_gives_and_the_counters_add_up(l
     spec = load_scenario(SMALL, t_final=float(T_FINAL))
     f = FaultSpec(loss=0.2, delay_ms=(0.0, 20.0), clock_drift=0.01, fault_seed=seed)
     total = {"sent": 0, "lost": 0}
+    superseded = 0
     for i in spec.ids:
         a = json.loads(folder.agent_result(i).read_text())["asynchronous"]
         n, h = spec.n_steps_of(i), spec.h_of(i)
@@ -129,9 +130,15 @@ def test_the_losses_are_the_fates_the_fault_seed_gives_and_the_counters_add_up(l
             total["lost"] += link.get("lost", 0) + link.get("resent lost", 0)
         c = a["counters"]
         assert c["sent"] == sum(x["sent"] + x.get("resent sent", 0) for x in a["links"].values())
-        assert c["new"] > 0 and c.get("superseded", 0) > 0  # reordering really happened on the wire
+        assert c["new"] > 0
+        # copies overtake each other only from a neighbour that steps faster than the largest delay (20 ms):
+        # agent 5 hears only agents 1 and 4 (h = 0.02), so it may see no reordering at all
+        if any(spec.h_of(j) < 0.020 for j in map(int, a["links"])):
+            assert c.get("superseded", 0) > 0, f"agent {i}: no reordering seen, {c}"
+        superseded += c.get("superseded", 0)
         assert c["undelivered"] == 0
     assert 0.15 < total["lost"] / total["sent"] < 0.25
+    assert superseded > 100  # reordering really happened on the wire
     assert f"{total['sent']} sent, {total['lost']} lost" in proc.stdout
 
 

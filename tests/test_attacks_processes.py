@@ -416,7 +416,9 @@ def test_forged_events_with_a_copied_incarnation_are_a_conflict_named_in_the_sum
     """The attacker reads agent 3's incarnation from its telemetry (plain TCP) and sends events first, with
     higher numbers: they cannot be told from the real ones when they come, but the real stream that follows
     goes back in its numbers: a conflict, named, and the recording is not clean (the monitor exits 1)."""
-    run = tmp_run("copyev", monitor=True)
+    # 20 s of wall time: the forged events must come while agent 3 still has its real DONE to send (at 5 s, a
+    # loaded machine let agent 3 finish first, and then nothing follows the forgery to betray it)
+    run = tmp_run("copyev", monitor=True, t_final="40.0")
     run.start_all()
     run.wait_running()
     session = run.attacker()
@@ -441,6 +443,7 @@ def test_forged_events_with_a_copied_incarnation_are_a_conflict_named_in_the_sum
         wait_matching(events, "the monitor's subscription")
         events.put(forger.event(EventKind.FAULT, 100, 1.0, "agent 3 died"))
         events.put(forger.event(EventKind.DONE, 2000, 20.0, "agent 3 done at step 2000"))
+        status_then = result(run.tmp, 3)["status"]
         codes = run.wait_agents()
         mcode = run.procs.wait("monitor", 60)
     finally:
@@ -450,6 +453,7 @@ def test_forged_events_with_a_copied_incarnation_are_a_conflict_named_in_the_sum
     run.assert_identical_to_reference()
     summary = MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary)
     assert summary.rows == {str(i): run.spec.n_steps + 1 for i in IDS}  # every real step, once
+    assert status_then == "running", "agent 3 had finished before the forgery went out: the race did not happen"
     out_of_order = [c for c in summary.conflicts if "events of agent 3 out of order" in c]
     assert out_of_order and "agent 3 done at step 2000" in out_of_order[0], summary.conflicts
     assert summary.rejected.get(str(Reject.SEQUENCE), 0) >= 1, summary.rejected

@@ -399,6 +399,7 @@ def test_the_web_viewer_in_a_browser_shows_the_served_run_while_it_goes(tmp_path
     if exe is None:
         pytest.skip("no chromium executable (Debian: apt-get install -y chromium)")
     try:
+        from playwright.sync_api import Error as PlaywrightError
         from playwright.sync_api import sync_playwright
     except ImportError:
         pytest.skip("playwright is not installed (pip install playwright)")
@@ -412,11 +413,20 @@ def test_the_web_viewer_in_a_browser_shows_the_served_run_while_it_goes(tmp_path
                 page.goto(url, wait_until="commit", timeout=120_000)  # the page opens while the agents design
                 shot = tmp_path / "web.png"
 
+                capture_errors: list[str] = []
+
                 def shown() -> bool:  # the page's pixels: the browser says nothing else of what it drew
-                    page.screenshot(path=str(shot), timeout=120_000)
+                    try:
+                        page.screenshot(path=str(shot), timeout=120_000)
+                    except PlaywrightError as err:
+                        # a busy or restarting GPU process refuses one capture ("Unable to capture
+                        # screenshot", seen on CI): not drawn yet, the next try says
+                        capture_errors.append(str(err).splitlines()[0])
+                        return False
                     return drawn(shot) and still_running(run)
-                wait_for(shown, lambda: f"every agent drawn in the page; pixels {agent_pixels(shot)}", 400, period=3,
-                         alive={"consensus run": run.proc})
+                wait_for(shown, lambda: f"every agent drawn in the page; pixels "
+                         f"{agent_pixels(shot) if shot.exists() else None}; failed captures {capture_errors[-3:]}",
+                         400, period=3, alive={"consensus run": run.proc})
                 assert not_blank(shot) > 10
                 if SHOTS:
                     a_little_later(run)
