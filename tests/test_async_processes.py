@@ -38,6 +38,7 @@ pytestmark = [pytest.mark.processes, pytest.mark.timeout(300)]
 SMALL = ROOT / "tests" / "data" / "async-small.toml"
 T_FINAL = "20"  # the simulator reaches |e| ~ 1e-9 here under these faults; 1e-6 leaves room for a loaded machine
 FAULTS = ("--loss", "0.2", "--delay-ms", "0:20", "--clock-drift", "0.01")
+CRASH_GRACE = 2.0  # s of silence after which the crash test's survivors take a vanished neighbour as departed
 SPEED = ("--realtime-factor", "1")  # at 2 a machine at load 10 left steps seconds late (|e| 5e-5 at T = 20)
 
 
@@ -152,9 +153,11 @@ def test_a_crash_with_continue_leaves_the_survivors_at_their_own_average(tmp_pat
     scenario = tmp_path / "async-continue.toml"
     scenario.write_text(text)
     folder = RunFolder(tmp_path, "crash")
+    # a crash and a cut look the same to a receiver (its token vanishes, it falls silent): a short grace
+    # makes the survivors take the silence as a departure well before the end (the default outlasts a 20 s cut)
     proc = subprocess.Popen(consensus("run", str(scenario), "--t-final", T_FINAL, *SPEED, *FAULTS, "--fault-seed",
-                                      "5", "--runs-dir", str(tmp_path), "--run-id", "crash", "--out",
-                                      str(tmp_path / "crash.rrd")),
+                                      "5", "--silence-grace", str(CRASH_GRACE), "--runs-dir", str(tmp_path),
+                                      "--run-id", "crash", "--out", str(tmp_path / "crash.rrd")),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
     try:
         _wait_for("agent 3's step 400 (t = 2 s)", lambda: _steps_logged(folder, 3) >= 400, proc)
@@ -173,6 +176,9 @@ def test_a_crash_with_continue_leaves_the_survivors_at_their_own_average(tmp_pat
         assert abs(r["final_y"][0] - target) <= 1e-6, f"agent {i}: y(T) = {r['final_y']}, survivors' {target}"
         assert r["asynchronous"]["dropped"] == ([3] if i in (2, 4) else []), f"agent {i}"  # 3's neighbours: 2, 4
         assert r["asynchronous"]["flushed"]
+        if i in (2, 4):  # it waited out the grace in silence before it dropped agent 3
+            assert r["asynchronous"]["silence"]["longest_of"] == 3
+            assert r["asynchronous"]["silence"]["longest_s"] >= CRASH_GRACE
     start = math.fsum(w[i] * y0[i] for i in survivors)
     end = math.fsum(w[i] * results[i]["final_z"][0] for i in survivors)
     assert abs(end - start) / math.fsum(abs(w[i] * y0[i]) for i in survivors) <= 1e-12

@@ -10,9 +10,12 @@ in virtual time:
   (``AsyncReceiver``: the newest of each neighbour is kept by sequence), then takes in, steps,
   writes the step log's entry (``contract/async_log.py``) and only then publishes (``FaultySender``:
   the injected faults are applied there), so every message anyone can use is in the log;
-* a neighbour gone (its token vanished, or its abort) before its final message: with
-  ``on_departure = "continue"`` its edge's terms are dropped (``AsyncAgent.drop``, exact by
-  construction); with "stop" the agent stops as in the lockstep;
+* a neighbour gone before its final message: its own word (an abort, "left") ends the edge at once;
+  a vanished token does not by itself (a link cut longer than the Zenoh lease vanishes it too): the
+  neighbour is kept until it has also been silent for ``--silence-grace`` wall seconds
+  (``core/async_silence.SilenceWatch``); a message or its token coming back within the grace was only
+  delay.  Then, with ``on_departure = "continue"`` its edge's terms are dropped (``AsyncAgent.drop``,
+  exact by construction); with "stop" the agent stops as in the lockstep;
 * the end: at its own t_final the bounded flush (retransmit the final message every h_i to the
   neighbours that have not acknowledged it, acknowledge every final received, settle on news),
   then ``done/<i>`` and acknowledgements until every neighbour is done or gone; what could not be
@@ -33,7 +36,7 @@ from agent_runtime.agent.link import Link
 from agent_runtime.agent.receive import Rejections
 from agent_runtime.agent.slots import StageSlots
 from agent_runtime.agent.state import Phase, Position
-from agent_runtime.agent.telemetry import Events, TelemetryBuffer
+from agent_runtime.agent.telemetry import Backlog, Events, TelemetryBuffer
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.async_log import AsyncLogWriter
 from agent_runtime.contract.async_wire import AckPacket, FlowPacket
@@ -43,6 +46,7 @@ from agent_runtime.contract.protocol import AgentResult, AgentStatus, EventKind,
 from agent_runtime.contract.run_options import faults_of
 from agent_runtime.core.async_faults import clock_rate
 from agent_runtime.core.async_flows import AsyncAgent, AsyncSetup, Receipt
+from agent_runtime.core.async_silence import SilenceWatch
 from agent_runtime.core.control_law import LocalDynamics
 from agent_runtime.core.errors import AgentFault
 from agent_runtime.core.scenario import ScenarioSpec
@@ -52,6 +56,9 @@ from agent_runtime.transport.inbox import Inbox, InboxKind
 log = logging.getLogger("consensus.agent")
 
 IDLE_SLICE = 0.05  # s: the longest single wait between looks at the rings (tokens and stops wake it at once)
+#: wall s of telemetry kept for a resend after a cut: more than the zenoh lease (about 10 s), in which puts are
+#: lost without the session knowing
+TELEMETRY_KEEP = 30.0
 RING_DEPTH = 256  # per neighbour: the ring drops the oldest when full, and only the newest is ever used
 
 
@@ -82,7 +89,7 @@ class AsyncAgentProcess:
         self.position = Position(self.h)
         self.inbox = Inbox()
         self.link = Link(opts, self.env, origin, i, self.neighbours, ring_depth=RING_DEPTH, inbox=self.inbox,
-                         union={j: tuple(k for k, _ in g.in_neighbours(j)) for j in spec.ids})
+                         union={j: tuple(k for k, _ in g.in_neighbours(j)) for j in spec.ids}, block_z=False)
         self.events = Events(self.link.event_writer, self.link.put_event, self.h)
         self.rejections = Rejections(i, opts.run_id, self.position, self.events)
         self.receiver = AsyncReceiver(
@@ -99,6 +106,8 @@ class AsyncAgentProcess:
         self.received: Counter[str] = Counter()  # what became of the flow messages that arrived (Receipt names)
         self.dropped: list[int] = []
         self._handled: set[int] = set()  # neighbours whose departure was acted on
+        self.silence = SilenceWatch(opts.silence_grace, self.neighbours, time.monotonic())  # reset at the start
+        self.backlog = Backlog(TELEMETRY_KEEP)
         self._t0 = 0.0
         self.late = 0.0  # wall s: the most a step came after its time on the agent's clock
         self.late_at = 0  # at which step
@@ -125,6 +134,8 @@ class AsyncAgentProcess:
     def _on_flow(self, j: int, packet: FlowPacket) -> None:
         msg, agent = packet.message, self.agent
         receipt = agent.receive(msg)
+        if receipt is not Receipt.CONFLICT:
+            self.silence.heard(j, time.monotonic())
         self.received[receipt.name.lower()] += 1
         if receipt is Receipt.CONFLICT:
             text = agent.conflict_text(msg)
@@ -134,14 +145,20 @@ class AsyncAgentProcess:
             self.sender.ack(agent.ack_of(msg), self._local_now())
 
     def _on_ack(self, j: int, packet: AckPacket) -> None:
+        self.silence.heard(j, time.monotonic())
         self.received["acks" if self.agent.receive_ack(packet.ack) else "acks for another life"] += 1
 
     def _departures(self) -> None:
-        """Act on neighbours gone before their final message: drop their edges, or stop (the policy)."""
-        r, agent = self.receiver, self.agent
+        """Act on neighbours gone before their final message: drop their edges, or stop (the policy).
+
+        An abort is the neighbour's own word: acted on at once.  A vanished token only starts the watch:
+        the neighbour departs when it has been silent for the grace as well (``SilenceWatch``).
+        """
+        r, agent, watch = self.receiver, self.agent, self.silence
         for j, abort in list(r.aborted.items()):
             if j not in self._handled:
                 self._handled.add(j)
+                watch.forget(j, time.monotonic())
                 self._depart(j, f"it stopped ({abort.fault}"
                              + (f" because of agent {abort.culprit})" if abort.culprit is not None else ")"),
                              FaultKind.ABORTED)
@@ -151,12 +168,26 @@ class AsyncAgentProcess:
             held = agent.inbox.get(j)
             if (held is not None and held.final) or j in r.presence.finished:  # it finished: nothing left it
                 self._handled.add(j)
+                watch.forget(j)
                 continue
+            if j in r.presence.alive:  # its token came back (a cut shorter than the grace): only delay
+                r.gone_at.pop(j, None)
+                watch.token_back(j)
+                log.info("agent %d: neighbour %d's token is back after %.1f s of silence", self.i, j,
+                         watch.silent_for(j, time.monotonic()))
+                continue
+            watch.token_gone(j, r.gone_at[j])
+        now = time.monotonic()
+        for j in watch.expired(now):
+            silent = watch.silent_for(j, now)
             if r.still_gone(j):
                 self._handled.add(j)
-                self._depart(j, "its liveliness token vanished before its final message", FaultKind.DIED)
-            else:
-                r.gone_at.pop(j, None)
+                watch.forget(j, now)
+                self._depart(j, f"its liveliness token vanished and it has been silent for {silent:.1f} s, "
+                             f"beyond the silence grace of {watch.grace:g} s, before its final message",
+                             FaultKind.DIED)
+            else:  # a liveliness query finds it after all: keep it (still_gone put its token back)
+                watch.token_back(j)
 
     def _depart(self, j: int, why: str, kind: FaultKind) -> None:
         agent = self.agent
@@ -182,11 +213,17 @@ class AsyncAgentProcess:
         n = self.setup.n_steps
         put_telemetry = self.link.put_telemetry
 
+        backlog, matched = self.backlog, self.link.telemetry_matched
+
         def row(k: int) -> None:
             if tel is not None:
                 payload = tel.add(k, agent.s, agent.consensus_input(), final=k == n)
                 if payload is not None:
                     put_telemetry(payload)
+                    now = time.monotonic()
+                    backlog.add(now, tel.last)
+                    for fields in backlog.resend_due(now, matched()):  # the monitor's route is back after a cut
+                        put_telemetry(tel.encode(fields))
 
         if steps_log is not None:
             steps_log.initial(agent.s)
@@ -254,6 +291,7 @@ class AsyncAgentProcess:
                           link=self.link, receiver=self.receiver, timeout=opts.barrier_timeout,
                           want_monitor=opts.monitor and opts.telemetry)
             self._t0 = time.monotonic()
+            self.silence = SilenceWatch(opts.silence_grace, self.neighbours, self._t0)  # silences count from t = 0
             self.position.phase = Phase.STEPPING
             self.sender = FaultySender(self.i, self.neighbours, self.faults, self.link.z_writer, self.link.put_z,
                                        self.speed)
@@ -308,11 +346,14 @@ class AsyncAgentProcess:
         counters.update(self.received)
         counters.update(self.receiver.counts)
         counters["undelivered"] = undelivered
+        if self.backlog.resends:
+            counters["telemetry resent"] = self.backlog.resent
         r.asynchronous = {
             "h": self.h, "steps": agent.k, "n_steps": self.setup.n_steps, "rate": self.rate,
             "late_s": self.late, "late_at": self.late_at,
             "incarnation": self.setup.incarnation, "flushed": agent.flushed(),
             "unflushed": {str(j): size for j, size in agent.unflushed().items()}, "dropped": list(self.dropped),
+            "silence": self.silence.summary(time.monotonic()),
             "counters": dict(counters),
             "links": {str(j): dict(c) for j, c in (self.sender.per_link.items() if self.sender else ())}}
 

@@ -70,8 +70,12 @@ class Link:
 
     def __init__(self, opts: RunOptions, env: protocol.Envelope, origin: protocol.Origin, agent_id: int,
                  in_neighbours: Sequence[int], ring_depth: int, inbox: Inbox,
-                 union: Mapping[int, Sequence[int]]) -> None:
+                 union: Mapping[int, Sequence[int]], block_z: bool = True) -> None:
         self.opts = opts
+        #: the stage values' congestion control: BLOCK in the lockstep (every value is needed); timing async
+        #: passes False (DROP): its values are cumulative, a dropped one is loss, and a put must never hold
+        #: the stepping thread (over a dead link zenoh 1.10 blocked a put for 5 s before closing the link)
+        self.block_z = block_z
         self.env = env
         self.i = agent_id
         self.in_neighbours = tuple(in_neighbours)
@@ -109,7 +113,8 @@ class Link:
         self.zsession = zs = s if direct_entries is None else self._open_direct(direct_entries)
         block = zenoh.CongestionControl.BLOCK
         run = self.env.run
-        self.z_pub = zs.declare_publisher(keys.z_key(run, self.i), congestion_control=block, express=self.opts.express)
+        self.z_pub = zs.declare_publisher(keys.z_key(run, self.i), express=self.opts.express,
+                                          congestion_control=block if self.block_z else zenoh.CongestionControl.DROP)
         self.tel_pub = s.declare_publisher(keys.telemetry_key(run, self.i), congestion_control=block)
         self.event_pub = s.declare_publisher(keys.event_key(run, self.i), congestion_control=block)
         self.rings.update({j: zs.declare_subscriber(keys.z_key(run, j), zenoh.handlers.RingChannel(self.ring_depth))
@@ -160,6 +165,13 @@ class Link:
 
     def put_telemetry(self, payload: bytes) -> None:
         self.tel_pub.put(payload)
+
+    def telemetry_matched(self) -> bool:
+        """Does the telemetry publisher have a matching subscriber (the monitor's) now?"""
+        try:
+            return bool(self.tel_pub.matching_status.matching)
+        except Exception:  # a closing session
+            return False
 
     def put_event(self, payload: bytes) -> None:
         self.event_pub.put(payload)

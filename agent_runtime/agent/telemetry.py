@@ -1,6 +1,7 @@
 """What the agent tells the monitor: telemetry rows in batches, and typed events."""
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -44,11 +45,52 @@ class TelemetryBuffer:
             self.gv.append(dyn.gain_of(v))
         if len(self.t) < self.every and k < self.n_steps and not final:
             return None
-        payload = self.writer.telemetry(self._k0, self.t, self.y, self.z, self.u, self.V if self.with_v else None,
-                                        self.gv if self.with_v else None)
+        self.last = (self._k0, self.t, self.y, self.z, self.u, self.V if self.with_v else None,
+                     self.gv if self.with_v else None)
+        payload = self.writer.telemetry(*self.last)
         self._k0 += len(self.t)
         self._clear()
         return payload
+
+    def encode(self, fields: tuple) -> bytes:
+        """A batch's fields (``last``) again, under the writer's next sequence number (a resend)."""
+        return self.writer.telemetry(*fields)
+
+
+class Backlog:
+    """Timing async: the telemetry batches the monitor may have missed, resent when its route is back.
+
+    Over a cut longer than the zenoh lease, a batch put while the session still believed in its link is
+    lost with the link, and one put after it has no route.  So the batches of the last ``keep`` wall
+    seconds are kept while the publisher has a matching subscriber (the monitor); from the moment it has
+    none, nothing is pruned; when it has one again, everything kept is resent (``resend_due``).  The
+    monitor's ledger takes a resent batch's rows it lacks and counts the rows it holds, identical, as a
+    retransmission (``TelemetryLedger.add``).  ``keep`` must outlast the lease (about 10 s).
+    """
+
+    def __init__(self, keep: float) -> None:
+        self.keep = keep
+        self._kept: deque[tuple[float, tuple]] = deque()
+        self._lost = False
+        self.resent = 0  # batches resent
+        self.resends = 0  # times the route came back
+
+    def add(self, now: float, fields: tuple) -> None:
+        self._kept.append((now, fields))
+
+    def resend_due(self, now: float, matching: bool) -> list[tuple]:
+        """After a put: the batches to resend now (the route came back), else [] (pruned to ``keep``)."""
+        if not matching:
+            self._lost = True
+            return []
+        if self._lost:
+            self._lost = False
+            self.resends += 1
+            self.resent += len(self._kept)
+            return [fields for _, fields in self._kept]
+        while self._kept and self._kept[0][0] < now - self.keep:
+            self._kept.popleft()
+        return []
 
 
 class Events:

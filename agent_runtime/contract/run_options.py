@@ -19,6 +19,7 @@ from typing import Any
 
 from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.async_faults import FaultSpec, fault_problems, parse_delay_ms
+from agent_runtime.core.async_silence import DEFAULT_GRACE, grace_problems
 from agent_runtime.core.control_law import CONTROLLERS
 from agent_runtime.core.errors import ConsensusError, raise_if
 from agent_runtime.core.scenario_schema import TIMINGS
@@ -61,6 +62,8 @@ class RunOptions:
     delay_ms: str = "0:0"  # "LO:HI" milliseconds (of the run's virtual time), checked by faults_of
     clock_drift: float = 0.0
     fault_seed: int = 0
+    #: timing async: wall seconds a neighbour whose token vanished may stay silent before it counts as departed
+    silence_grace: float = DEFAULT_GRACE
     links: str = ROUTED  # how stage values travel (ROUTED | DIRECT)
     direct_table: str | None = None  # without a bundle: a JSON file {agent id: endpoint} of the direct listeners
     #: open membership on plain TCP: accept a new process on a departed agent's key (docs/membership.md)
@@ -143,6 +146,10 @@ OPTIONS: dict[str, Flag] = {f.name: f for f in (
          "0.01 (default {default:g})", type=float, metavar="D"),
     Flag("fault_seed", "--fault-seed", "timing async: seeds the faults, apart from the scenario's own seed that "
          "draws x0 (default {default})", type=int, metavar="N"),
+    Flag("silence_grace", "--silence-grace", "timing async: a neighbour whose liveliness token vanished counts as "
+         "departed only after S wall seconds without a message of it (a link cut longer than the zenoh lease "
+         "vanishes the token of a live neighbour; a crash looks the same); then on_departure acts "
+         "(default {default:g})", type=_positive, metavar="S"),
     Flag("design_cache", "--design-cache", "agents with the same plant and design options compute their design "
          "once, sharing it in DIR, and at most one design process per core runs at once (consensus run gives "
          "<run folder>/designs)", metavar="DIR"),
@@ -176,7 +183,7 @@ SCENARIO_OPTIONS = ("controller", "t_final", "timing", "allow_large")
 FAULT_OPTIONS = ("loss", "delay_ms", "clock_drift", "fault_seed")
 AGENT_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "realtime", "telemetry", "monitor",
                                     "express", "secure", "design_cache", "links", "direct_table",
-                                    "insecure_rejoin") + FAULT_OPTIONS
+                                    "insecure_rejoin", "silence_grace") + FAULT_OPTIONS
 MONITOR_OPTIONS = SCENARIO_OPTIONS + ("stage_timeout", "barrier_timeout", "secure", "insecure_rejoin")
 _DEFAULTS = {f.name: f.default for f in fields(RunOptions) if f.name in OPTIONS}
 
@@ -235,7 +242,8 @@ def design_argv(opts: RunOptions, agent_id: int) -> list[str]:
 
 
 def faults_of(opts: Any, ids: Iterable[int] | None = None) -> FaultSpec:
-    """The ``FaultSpec`` the fault options ask for (a ``RunOptions`` or parsed arguments), every problem at once."""
+    """The ``FaultSpec`` the fault options ask for (a ``RunOptions`` or parsed arguments), every problem at once
+    (the silence grace, the other option only timing async reads, is checked here too)."""
     problems = []
     try:
         delay = parse_delay_ms(getattr(opts, "delay_ms", "0:0"))
@@ -245,6 +253,7 @@ def faults_of(opts: Any, ids: Iterable[int] | None = None) -> FaultSpec:
     faults = FaultSpec(loss=getattr(opts, "loss", 0.0), delay_ms=delay, clock_drift=getattr(opts, "clock_drift", 0.0),
                        fault_seed=getattr(opts, "fault_seed", 0))
     problems += [f"--{p}" for p in fault_problems(faults, ids)]
+    problems += [f"--{p}" for p in grace_problems(getattr(opts, "silence_grace", DEFAULT_GRACE))]
     raise_if(problems, ConsensusError, header=f"{len(problems)} problem(s) with the injected faults")
     return faults
 

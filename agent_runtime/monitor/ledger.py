@@ -104,6 +104,7 @@ class TelemetryLedger:
         self.grid_done = 0
         self.rows_done = {i: 0 for i in self.ids}
         self.w = np.array([spec.weight(i) for i in self.ids])
+        self.resent_rows = 0  # timing async: rows that came again, identical, in a resent batch
 
     # --- who is expected when ---------------------------------------------------------------
     @property
@@ -253,10 +254,15 @@ class TelemetryLedger:
             same = (np.array_equal(self.y[k0:k0 + rows, a][held], y[held])
                     and np.array_equal(self.z[k0:k0 + rows, a][held], z[held])
                     and np.array_equal(self.u[k0:k0 + rows, a][held], u[held]))
-            if same and held.all():
+            if same and self.is_async:
+                # timing async: the agent resends what the monitor may have missed in a cut, under a new sequence
+                # number (agent/telemetry.Backlog): the rows held are the same, the others are taken
+                self.resent_rows += int(held.sum())
+            elif same and held.all():
                 raise self._refuse(Reject.DUPLICATE, f"agent {j} steps {k0}..{k0 + rows - 1} again")
-            raise self._refuse(Reject.OVERLAP, f"conflicting telemetry for agent {j} at steps {k0}..{k0 + rows - 1}: "
-                               "two processes claim its id, or an injector", conflict=not same)
+            else:
+                raise self._refuse(Reject.OVERLAP, f"conflicting telemetry for agent {j} at steps {k0}.."
+                                   f"{k0 + rows - 1}: two processes claim its id, or an injector", conflict=not same)
         self.last_seq[j] = batch.seq
         self.y[k0:k0 + rows, a] = y
         self.z[k0:k0 + rows, a] = z

@@ -177,7 +177,10 @@ class Monitor:
             return True
         if kind is InboxKind.TOKEN:
             _, tok, appeared = item
-            if self.presence.update(tok, appeared) is Change.GONE:
+            change = self.presence.update(tok, appeared)
+            if appeared and tok.agent in self.vanished and tok.agent in self.presence.alive:
+                del self.vanished[tok.agent]  # back after a cut (timing async goes on through one)
+            if change is Change.GONE:
                 j = tok.agent
                 self.vanished.setdefault(j, time.monotonic())
                 # a done token means it finished every step: its end is no departure
