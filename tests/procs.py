@@ -383,10 +383,11 @@ def run_options(scenario: str | Path, run_id: str, endpoint: str, *, mode: str =
 
 
 def agent_cmd(scenario: str | Path, agent: int, run_id: str, endpoint: str, *, mode: str = "client",
-              result: str | None = None, **options: Any) -> list[str]:
-    """Agent ``agent``'s command line, as the launcher builds it (``run_options.agent_argv``)."""
+              result: str | None = None, steps_log: str | None = None, **options: Any) -> list[str]:
+    """Agent ``agent``'s command line, as the launcher builds it (``run_options.agent_argv``; ``steps_log``:
+    timing async, its step log)."""
     opts = run_options(scenario, run_id, endpoint, mode=mode, **options)
-    return agent_argv(opts, agent, result=result or result_path(Path(), agent).name)
+    return agent_argv(opts, agent, result=result or result_path(Path(), agent).name, steps_log=steps_log)
 
 
 def monitor_cmd(scenario: str | Path, run_id: str, endpoint: str, out: str, **options: Any) -> list[str]:

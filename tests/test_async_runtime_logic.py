@@ -104,6 +104,25 @@ def test_the_async_ledger_keys_rows_by_agent_and_own_step():
     assert rows.max_abs_error[0] == pytest.approx(np.abs(y0 - (w @ y0) / w.sum()).max(), rel=1e-12)
 
 
+def test_the_async_ledger_takes_a_resent_batch_after_a_cut_and_refuses_one_with_other_values():
+    spec = load_scenario(SMALL, t_final=0.04)
+    led = TelemetryLedger(spec)
+    led.add(_rows(spec, 3, 0, 3, 0))  # steps 0..2 arrived; 3..5 were lost in a cut
+    led.add(_rows(spec, 3, 6, 3, 2))  # steps 6..8 after it
+    assert not led.agent_complete(3)
+    led.add(_rows(spec, 3, 0, 3, 3))  # resent after the cut: held, identical rows are a retransmission
+    led.add(_rows(spec, 3, 3, 3, 4))  # the lost rows, resent
+    assert led.agent_complete(3) and led.resent_rows == 3 and not led.conflicts
+    changed = _rows(spec, 3, 3, 3, 5)
+    changed.z[1] += 1e-9
+    with pytest.raises(WireError) as info:
+        led.add(changed)  # the same steps with another value: a second writer, named
+    assert info.value.reason is Reject.OVERLAP and led.conflicts
+    with pytest.raises(WireError) as info:
+        led.add(_rows(spec, 3, 0, 3, 4))  # a sequence number that does not increase: still a replay
+    assert info.value.reason is Reject.SEQUENCE
+
+
 def _write_logs(tmp: Path, run, spec, dyn) -> RunFolder:
     folder = RunFolder(tmp, "r")
     folder.path.mkdir()

@@ -44,6 +44,7 @@ check per module).
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -62,7 +63,7 @@ from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
 from tests.procs import (ROOT, Procs, agent_cmd, consensus, endpoint_port, monitor_cmd, paper_variant, poll_until,
-                         result, router_cmd, wait_listening, wait_running)
+                         result, router_cmd, wait_for, wait_listening, wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(150)]
 
@@ -248,8 +249,10 @@ def procs(fabric, tmp_path) -> Iterator[Procs]:
                 fabric.uncut(side)
 
 
-def start_run(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_id: str, **agent_options) -> None:
-    """A secure bundle for the router's address in R, then router and monitor in R, agents on their sides."""
+def start_run(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_id: str,
+              sides: dict[int, str] = SIDE, steps_logs: bool = False, **agent_options) -> None:
+    """A secure bundle for the router's address in R, then router and monitor in R, agents on their sides
+    (``steps_logs``: timing async, each agent writes its step log where ``RunFolder.at(folder)`` reads it)."""
     bundle = folder / "bundle"
     made = subprocess.run(consensus("secure", "init", str(scenario), str(bundle), "--run-id", run_id,
                                     "--host", ADDR["R"]), capture_output=True, text=True, timeout=120, check=False)
@@ -258,9 +261,10 @@ def start_run(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_id
     # read in R's namespace through the router's /proc entry: the port listens there, held by the router
     wait_listening(endpoint_port(ENDPOINT), router, "router", lambda: procs.log("router"), timeout=30)
     procs.start("monitor", fabric.inside("R", monitor_cmd(scenario, run_id, ENDPOINT, "run.rrd", secure=str(bundle))))
-    for i, side in SIDE.items():
+    for i, side in sides.items():
+        steps = RunFolder.at(folder).async_log(i).name if steps_logs else None
         procs.start(f"agent-{i}", fabric.inside(side, agent_cmd(scenario, i, run_id, ENDPOINT, secure=str(bundle),
-                                                                **agent_options)))
+                                                                steps_log=steps, **agent_options)))
 
 
 def wait_started(procs: Procs, folder: Path) -> None:
@@ -374,6 +378,71 @@ def test_long_cut_of_namespace_b_stops_everyone_naming_the_cut(fabric, procs, tm
     problems = _blame_problems(results)
     if problems:
         raise WrongCulprit("the faults do not name the side of the cut:\n  " + "\n  ".join(problems))
+
+
+# --------------------------------------------------------------------------- timing async through a 20 s cut
+
+ASYNC_SIDE = {1: "A", 2: "A", 3: "B", 4: "B", 5: "B"}  # async-small's edges 1-5, 2-3 and 2-4 cross the cut
+ASYNC_CUT = 20.0  # s the cable of B is out: longer than the zenoh lease (about 10 s), so every token vanishes
+#: the run's horizon at the wall clock's pace: the cut starts after t = 3 s and ends by about t = 25 s; from
+#: there the simulator re-converges to |e| ~ 1e-9 in about 20 s, and 50 s leaves room for a loaded machine
+ASYNC_T_FINAL = "50.0"
+
+
+@pytest.mark.timeout(400)
+def test_an_async_run_survives_a_20_s_cut_and_reaches_the_exact_average(fabric, procs, tmp_path):
+    from agent_runtime.contract.protocol import AgentResult
+    from agent_runtime.launch.async_checks import async_checks, async_targets
+    from tests.test_async_processes import SMALL, _steps_logged, independent_target
+
+    scen = tmp_path / "async-cut.toml"
+    scen.write_text(SMALL.read_text().replace("t_final = 16.0", f"t_final = {ASYNC_T_FINAL}", 1))
+    spec = load_scenario(scen)
+    assert spec.is_async and spec.t_final == float(ASYNC_T_FINAL) and not spec.open_membership  # a departure stops
+    folder = RunFolder.at(tmp_path)
+    start_run(fabric, procs, tmp_path, scen, "netns-async", sides=ASYNC_SIDE, steps_logs=True, realtime=1.0)
+    # the cut falls inside the run: every agent has logged its steps to t = 3 s (a file, not a time)
+    wait_for(lambda: all(_steps_logged(folder, i) * spec.h_of(i) >= 3.0 for i in ASYNC_SIDE), "every agent at t = 3 s",
+             120, alive=procs.procs)
+    fabric.cut("B")
+    try:
+        assert not fabric.is_up("B")
+        time.sleep(ASYNC_CUT)  # the length of the cut, not a wait for anything
+    finally:
+        fabric.restore("B")
+    still = [i for i in ASYNC_SIDE if procs.procs[f"agent-{i}"].poll() is None]
+    assert len(still) == len(ASYNC_SIDE), f"an agent stopped during the cut: only {still} still run"
+    for i in ASYNC_SIDE:
+        assert procs.wait(f"agent-{i}", 150) == 0, procs.log(f"agent-{i}")
+    assert procs.wait("monitor", 60) == 0, procs.log("monitor")
+
+    target, w, y0 = independent_target(scen)
+    results = {i: result(tmp_path, i) for i in ASYNC_SIDE}
+    for i, r in results.items():
+        a = r["asynchronous"]
+        assert r["status"] == "done" and a["dropped"] == [], (i, r)
+        assert abs(r["final_y"][0] - target) <= 1e-6, f"agent {i}: y(T) = {r['final_y']}, target {target}"
+        assert a["flushed"] and a["unflushed"] == {}, (i, a)
+        assert sum(r["rejected"].values()) == 0 and r["conflicts"] == [], (i, r)
+        # the silence it saw: a neighbour across the cut unheard for the whole cut at least, whose token
+        # vanished (the cut outlasts the lease) and came back within the grace
+        silence = a["silence"]
+        print(f"agent {i} ({ASYNC_SIDE[i]}): silence {silence}")
+        assert silence["longest_s"] >= ASYNC_CUT and silence["came_back"] >= 1 and silence["pending"] == [], (i, a)
+        assert silence["token_losses"] >= 1 and silence["grace_s"] > ASYNC_CUT
+    start = math.fsum(w[i] * y0[i] for i in w)
+    end = math.fsum(w[i] * results[i]["final_z"][0] for i in w)
+    assert abs(end - start) / math.fsum(abs(w[i] * y0[i]) for i in w) <= 1e-12
+    # the launcher's own checks of an async run: FLOWS (target, drift, flush) and REPLAY (bit for bit)
+    agent_results = {i: AgentResult.read(folder.agent_result(i)) for i in ASYNC_SIDE}
+    checks = async_checks(spec, folder, agent_results, async_targets(spec, agent_results))
+    assert [c.kind for c in checks] == ["flows", "replay"]
+    for c in checks:
+        assert c.passed, (c.kind, c.failures, c.shown)
+    assert checks[1].figures["identical"] and checks[1].figures["torn"] == []
+    s = json.loads(folder.monitor_summary.read_text())
+    assert s["status"] == "complete" and s["complete"], s
+    assert {int(i): n for i, n in s["rows"].items()} == {i: spec.n_steps_of(i) + 1 for i in ASYNC_SIDE}, s["rows"]
 
 
 # --------------------------------------------------------------------------- three sites, a router each
