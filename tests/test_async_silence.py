@@ -77,5 +77,12 @@ def test_the_backlog_resends_everything_kept_once_the_route_to_the_monitor_is_ba
     again = b.resend_due(200.0, matching=True)  # the route is back: all kept, from 30 s before the last good put
     assert [f[1] for f in again] == [70, 80, 90, 100, 110, 120, 200]
     assert (b.resends, b.resent) == (1, 7)
+    b.add(205.0, ("batch", 205))
+    assert b.resend_due(205.0, matching=True) == []  # not pruned until the second resend
     b.add(210.0, ("batch", 210))
-    assert b.resend_due(210.0, matching=True) == []  # once
+    second = b.resend_due(210.0, matching=True)  # `again` (10 s) later, once more: the first may have been misrouted
+    assert [f[1] for f in second] == [70, 80, 90, 100, 110, 120, 200, 205, 210]
+    assert (b.resends, b.resent) == (1, 16)
+    b.add(220.0, ("batch", 220))
+    assert b.resend_due(220.0, matching=True) == []  # then pruned as before, and no more resends
+    assert b.resend_due(300.0, matching=True) == []

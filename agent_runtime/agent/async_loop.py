@@ -171,7 +171,7 @@ class AsyncAgentProcess:
                 watch.forget(j)
                 continue
             if j in r.presence.alive:  # its token came back (a cut shorter than the grace): only delay
-                r.gone_at.pop(j, None)
+                watch.token_gone(j, r.gone_at.pop(j))  # both changes may come in one look (the router's late word)
                 watch.token_back(j)
                 log.info("agent %d: neighbour %d's token is back after %.1f s of silence", self.i, j,
                          watch.silent_for(j, time.monotonic()))

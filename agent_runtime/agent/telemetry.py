@@ -63,15 +63,19 @@ class Backlog:
     Over a cut longer than the zenoh lease, a batch put while the session still believed in its link is
     lost with the link, and one put after it has no route.  So the batches of the last ``keep`` wall
     seconds are kept while the publisher has a matching subscriber (the monitor); from the moment it has
-    none, nothing is pruned; when it has one again, everything kept is resent (``resend_due``).  The
+    none, nothing is pruned; when it has one again, everything kept is resent (``resend_due``), and once
+    more ``again`` s later: over TLS, zenoh 1.10 routed some puts under other keys for a few seconds
+    after a reconnection (docs/async.md, "A cut, and the grace"), the first resend among them.  The
     monitor's ledger takes a resent batch's rows it lacks and counts the rows it holds, identical, as a
     retransmission (``TelemetryLedger.add``).  ``keep`` must outlast the lease (about 10 s).
     """
 
-    def __init__(self, keep: float) -> None:
+    def __init__(self, keep: float, again: float = 10.0) -> None:
         self.keep = keep
+        self.again = again
         self._kept: deque[tuple[float, tuple]] = deque()
         self._lost = False
+        self._again_at: float | None = None  # when the second resend is due
         self.resent = 0  # batches resent
         self.resends = 0  # times the route came back
 
@@ -83,13 +87,15 @@ class Backlog:
         if not matching:
             self._lost = True
             return []
-        if self._lost:
+        if self._lost or (self._again_at is not None and now >= self._again_at):
+            self._again_at = now + self.again if self._lost else None
+            self.resends += self._lost
             self._lost = False
-            self.resends += 1
             self.resent += len(self._kept)
             return [fields for _, fields in self._kept]
-        while self._kept and self._kept[0][0] < now - self.keep:
-            self._kept.popleft()
+        if self._again_at is None:  # pruned only once the second resend is out
+            while self._kept and self._kept[0][0] < now - self.keep:
+                self._kept.popleft()
         return []
 
 
