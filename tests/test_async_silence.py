@@ -35,6 +35,22 @@ def test_a_message_or_the_token_coming_back_within_the_grace_was_only_delay():
     assert (s["token_losses"], s["came_back"], s["longest_s"], s["longest_of"]) == (2, 2, 9.0, 2)
 
 
+def test_a_token_gone_while_messages_go_on_is_one_loss_and_one_return_and_never_a_departure():
+    w = SilenceWatch(10.0, [5], now=0.0)
+    for k in range(1, 20):  # the caller notices the same vanishing at every step; messages keep coming
+        w.token_gone(5, at=0.5)
+        w.heard(5, float(k))
+        assert w.expired(float(k)) == []
+    w.token_gone(5, at=0.5)
+    assert w.expired(28.5) == [] and w.expired(29.0) == [5]  # 10 s after its last message (at 19 s)
+    s = w.summary(20.0)
+    assert (s["token_losses"], s["came_back"]) == (1, 1)
+    w.token_back(5)
+    w.token_gone(5, at=21.0)  # a second vanishing
+    w.heard(5, 21.5)
+    assert (w.token_losses, w.came_back) == (2, 2)
+
+
 def test_the_longest_silence_counts_one_going_on_and_one_ended_by_a_departure():
     w = SilenceWatch(5.0, [1, 4], now=0.0)
     w.heard(1, 2.0)

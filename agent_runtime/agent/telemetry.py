@@ -88,9 +88,11 @@ class Backlog:
             self._lost = True
             return []
         if self._lost or (self._again_at is not None and now >= self._again_at):
-            self._again_at = now + self.again if self._lost else None
-            self.resends += self._lost
-            self._lost = False
+            if self._lost:  # the route is back: now, and once more ``again`` s later
+                self._again_at, self._lost = now + self.again, False
+                self.resends += 1
+            else:
+                self._again_at = None
             self.resent += len(self._kept)
             return [fields for _, fields in self._kept]
         if self._again_at is None:  # pruned only once the second resend is out

@@ -34,6 +34,8 @@ def grace_problems(grace: object) -> list[str]:
 class _Heard:
     last: float  # when the neighbour was last heard from (or when the watch started)
     vanished: float | None = None  # when its token vanished, while it has not been heard from since
+    loss: float | None = None  # the vanishing last counted (the caller notices one loss again and again)
+    returned: bool = True  # that loss has been counted as a return
 
 
 class SilenceWatch:
@@ -45,10 +47,10 @@ class SilenceWatch:
             raise ValueError(problems[0])
         self.grace = float(grace)
         self._of = {j: _Heard(now) for j in neighbours}
-        self.came_back = 0  # silences with the token gone that ended by a message or the token's return
+        self.came_back = 0  # token losses that ended by a message or the token's return
         self.longest = 0.0  # s: the longest gap between two messages of one neighbour
         self.longest_of: int | None = None
-        self.token_losses = 0  # how many times a neighbour's token vanished
+        self.token_losses = 0  # how many times a neighbour's token vanished (each vanishing once)
 
     def heard(self, j: int, now: float) -> None:
         """A message of j arrived (any valid one: it is alive and its link carries)."""
@@ -59,22 +61,29 @@ class SilenceWatch:
             self.longest, self.longest_of = now - h.last, j
         if h.vanished is not None:
             h.vanished = None
-            self.came_back += 1
+            self._returned(h)
         h.last = now
+
+    def _returned(self, h: _Heard) -> None:
+        if not h.returned:
+            h.returned = True
+            self.came_back += 1
 
     def token_gone(self, j: int, at: float) -> None:
         """j's liveliness token vanished at ``at`` (a second notice of the same loss changes nothing)."""
         h = self._of.get(j)
         if h is not None and h.vanished is None:
             h.vanished = at
-            self.token_losses += 1
+            if at != h.loss:  # a new vanishing (messages may go on arriving while the token stays gone)
+                h.loss, h.returned = at, False
+                self.token_losses += 1
 
     def token_back(self, j: int) -> None:
         """j's token is there again: no departure pending; its silence goes on until its next message."""
         h = self._of.get(j)
         if h is not None and h.vanished is not None:
             h.vanished = None
-            self.came_back += 1
+            self._returned(h)
 
     def silent_for(self, j: int, now: float) -> float:
         return now - self._of[j].last
