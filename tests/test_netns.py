@@ -38,6 +38,10 @@ but such a query then runs to its timeout, while the router's own answer ends
 it at once; and two agents waiting on each other's neighbours time out in the
 same millisecond, so the one that is committed to stop says so first.
 
+An asynchronous run (``timing = "async"``, five agents, A holding 1 and 2 and B holding 3, 4 and 5)
+must instead go on through a 20 s cut of B and reach the exact average after it: a vanished token
+is no departure within the silence grace (docs/async.md, "A cut, and the grace").
+
 Needs root and ``ip netns``; without them the tests skip, saying why (one
 check per module).
 """
