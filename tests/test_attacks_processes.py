@@ -35,6 +35,9 @@ pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 IDS = (1, 2, 3, 4)
 RING = SCENARIOS / "membership-ring.toml"
 MODES = ("routed", "direct")  # stage values through the router (clients), or on direct links (peers)
+#: for the attacks on the monitor's keys (telemetry, events, its token): those go through the router in both
+#: modes, only the stage values take another path, so one mode, the default (``consensus run``'s), tests them
+MONITOR_PATH = pytest.mark.parametrize("links", ["direct"])
 
 
 class Attacker:
@@ -316,6 +319,7 @@ def test_tokens_of_strangers_and_forged_departures_change_nothing(tmp_run):
     run.assert_identical_to_reference()
 
 
+@MONITOR_PATH
 def test_a_fake_monitor_token_leaves_an_incomplete_recording_that_says_so(tmp_run):
     # 20 s at the wall clock's pace: the real monitor, started late (seconds to start on a loaded machine), must
     # still find the run going, or it hears no agent at all and gives up at its barrier
@@ -342,6 +346,7 @@ def test_a_fake_monitor_token_leaves_an_incomplete_recording_that_says_so(tmp_ru
 # --------------------------------------------------------------------------- the monitor's inputs
 
 
+@MONITOR_PATH
 def test_forged_events_and_telemetry_are_refused_counted_and_fail_the_recording(tmp_run):
     run = tmp_run("forgemon", monitor=True)
     run.start_all()
@@ -376,6 +381,7 @@ def test_forged_events_and_telemetry_are_refused_counted_and_fail_the_recording(
     assert summary.rejected == {str(Reject.INCARNATION): 2 + len(batches)}, summary.rejected
 
 
+@MONITOR_PATH
 def test_a_monitor_that_rejected_anything_exits_1_and_says_why(tmp_run):
     """By hand, plain TCP: junk and foreign messages on the monitor's keys change no row, and still fail it.
 
@@ -412,6 +418,7 @@ def test_a_monitor_that_rejected_anything_exits_1_and_says_why(tmp_run):
         assert f"1 {reason}" in last, last
 
 
+@MONITOR_PATH
 def test_forged_events_with_a_copied_incarnation_are_a_conflict_named_in_the_summary(tmp_run):
     """The attacker reads agent 3's incarnation from its telemetry (plain TCP) and sends events first, with
     higher numbers: they cannot be told from the real ones when they come, but the real stream that follows
