@@ -156,11 +156,12 @@ def test_consensus_leave_announces_the_last_step(tmp_path):
 def test_a_late_joiner_enters_with_its_own_output_and_the_average_includes_it(tmp_path, net):
     procs, endpoint = net
     scen = tmp_path / "late.toml"
-    scen.write_text(RING.read_text().replace("x0 = [3.0]", "x0 = [3.0]\njoin_at = 5.0"))
-    spec = load_scenario(scen)
-    # at the wall clock's pace: the joiner, started once the others step, has 5 s to start and design (seconds
-    # on a loaded machine) before its step 500 comes; at 2x it was late by 29 steps once, at load 10
-    flags = dict(monitor=False, realtime=1.0)
+    scen.write_text(RING.read_text().replace("x0 = [3.0]", "x0 = [3.0]\njoin_at = 10.0"))
+    spec = load_scenario(scen, t_final=35.0)
+    # at the wall clock's pace: the joiner, started once the others step, has 10 s to start and design (seconds
+    # on a loaded machine) before its step 1000 comes; with 5 s it was late by 114 steps once on CI, in two
+    # pytest workers at load 11 (at 2x, by 29 steps at load 10); 25 s after the join to agree, as before
+    flags = dict(monitor=False, realtime=1.0, t_final=35.0)
     first = (1, 2, 3, 4, 5)
     for i in first:  # the run starts without its scheduled joiner
         procs.start(f"agent-{i}", agent_cmd(scen, i, "late", endpoint, **flags))
@@ -168,7 +169,7 @@ def test_a_late_joiner_enters_with_its_own_output_and_the_average_includes_it(tm
     procs.start("agent-6", agent_cmd(scen, 6, "late", endpoint, **flags))  # started by hand, while they run
     for i in spec.ids:
         assert procs.wait(f"agent-{i}", 200) == 0, procs.log(f"agent-{i}")
-    assert result(tmp_path, 6)["membership"]["first"] == 500
+    assert spec.window(6)[0] == 1000 and result(tmp_path, 6)["membership"]["first"] == 1000  # as scheduled
     average = np.mean([entry(spec, i) for i in spec.ids])
     for i in spec.ids:
         assert abs(result(tmp_path, i)["final_y"][0] - average) < CONVERGED, (i, result(tmp_path, i)["final_y"])
