@@ -158,15 +158,16 @@ def test_a_late_joiner_enters_with_its_own_output_and_the_average_includes_it(tm
     scen = tmp_path / "late.toml"
     scen.write_text(RING.read_text().replace("x0 = [3.0]", "x0 = [3.0]\njoin_at = 10.0"))
     spec = load_scenario(scen, t_final=35.0)
-    # at the wall clock's pace: the joiner, started once the others step, has 10 s to start and design (seconds
-    # on a loaded machine) before its step 1000 comes; with 5 s it was late by 114 steps once on CI, in two
-    # pytest workers at load 11 (at 2x, by 29 steps at load 10); 25 s after the join to agree, as before
+    # at the wall clock's pace, 25 s after the join to agree. The joiner's process starts with the others and
+    # waits for the run to come near its step 1000: started only once they stepped, its start and design
+    # (an exec'd design worker) came too late at load 11 in two pytest workers, by 114 steps with join_at = 5 s
+    # and by 27 with 10 s, and it then joined by handshake where it was offered, not as scheduled
     flags = dict(monitor=False, realtime=1.0, t_final=35.0)
     first = (1, 2, 3, 4, 5)
-    for i in first:  # the run starts without its scheduled joiner
+    for i in first:  # the run starts without its scheduled joiner: the barrier waits for these five only
         procs.start(f"agent-{i}", agent_cmd(scen, i, "late", endpoint, **flags))
+    procs.start("agent-6", agent_cmd(scen, 6, "late", endpoint, **flags))
     wait_running(tmp_path, first, alive=procs.procs, log=lambda i: procs.log(f"agent-{i}"))
-    procs.start("agent-6", agent_cmd(scen, 6, "late", endpoint, **flags))  # started by hand, while they run
     for i in spec.ids:
         assert procs.wait(f"agent-{i}", 200) == 0, procs.log(f"agent-{i}")
     assert spec.window(6)[0] == 1000 and result(tmp_path, 6)["membership"]["first"] == 1000  # as scheduled

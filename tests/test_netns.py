@@ -143,6 +143,15 @@ class Fabric:
     def restore(self, side: str) -> None:
         ip("-n", self.names["R"], "link", "set", PORT[side], "up")
 
+    def cut_for(self, side: str, seconds: float) -> None:
+        """The cable of ``side`` out for ``seconds`` (the length of the cut, not a wait for anything), then back."""
+        self.cut(side)
+        try:
+            assert not self.is_up(side)
+            time.sleep(seconds)
+        finally:
+            self.restore(side)
+
     def cut_between(self, side: str, other: str) -> None:
         """Drop every packet between two sites, both ways, with nftables inside ``side`` (the rest stays up)."""
         rules = (f"table inet {NFT_TABLE} {{\n"
@@ -302,12 +311,7 @@ def test_two_second_cut_mid_run_is_survived_bit_identical(fabric, procs, tmp_pat
     # 12 s of simulated time at 3x the wall clock: a 4 s window for the cut
     start_run(fabric, procs, tmp_path, scen, "netns-blip", stage_timeout=STAGE_TIMEOUT, realtime=3.0)
     wait_started(procs, tmp_path)
-    fabric.cut("B")
-    try:
-        assert not fabric.is_up("B")
-        time.sleep(BLIP)  # the length of the cut, not a wait for anything
-    finally:
-        fabric.restore("B")
+    fabric.cut_for("B", BLIP)
     still = [n for n in ("agent-1", "agent-2", "agent-3", "agent-4") if procs.procs[n].poll() is None]
     assert len(still) == 4, f"the cut did not fall inside the run: only {still} were still running"
     for i in SIDE:
@@ -410,12 +414,7 @@ def test_an_async_run_survives_a_20_s_cut_and_reaches_the_exact_average(fabric, 
     # the cut falls inside the run: every agent has logged its steps to t = 3 s (a file, not a time)
     wait_for(lambda: all(_steps_logged(folder, i) * spec.h_of(i) >= 3.0 for i in ASYNC_SIDE), "every agent at t = 3 s",
              120, alive=procs.procs)
-    fabric.cut("B")
-    try:
-        assert not fabric.is_up("B")
-        time.sleep(ASYNC_CUT)  # the length of the cut, not a wait for anything
-    finally:
-        fabric.restore("B")
+    fabric.cut_for("B", ASYNC_CUT)
     still = [i for i in ASYNC_SIDE if procs.procs[f"agent-{i}"].poll() is None]
     assert len(still) == len(ASYNC_SIDE), f"an agent stopped during the cut: only {still} still run"
     for i in ASYNC_SIDE:
