@@ -57,12 +57,15 @@ class SilenceWatch:
         h = self._of.get(j)
         if h is None:
             return
-        if now - h.last > self.longest:
-            self.longest, self.longest_of = now - h.last, j
+        self._gap(j, now - h.last)
         if h.vanished is not None:
             h.vanished = None
             self._returned(h)
         h.last = now
+
+    def _gap(self, j: int, gap: float) -> None:
+        if gap > self.longest:
+            self.longest, self.longest_of = gap, j
 
     def _returned(self, h: _Heard) -> None:
         if not h.returned:
@@ -100,8 +103,8 @@ class SilenceWatch:
         """j's edge ended: it is watched no more.  ``now`` (a departure): its silence until now counts as one;
         without it (it finished) the quiet after its final message is no silence."""
         h = self._of.pop(j, None)
-        if h is not None and now is not None and now - h.last > self.longest:
-            self.longest, self.longest_of = now - h.last, j
+        if h is not None and now is not None:
+            self._gap(j, now - h.last)
 
     def summary(self, now: float) -> dict:
         """What the agent's result reports (the longest silence counts one still going on)."""
