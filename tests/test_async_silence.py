@@ -99,6 +99,13 @@ def test_the_backlog_resends_everything_kept_once_the_route_to_the_monitor_is_ba
     second = b.resend_due(210.0, matching=True)  # `again` (10 s) later, once more: the first may have been misrouted
     assert [f[1] for f in second] == [70, 80, 90, 100, 110, 120, 200, 205, 210]
     assert (b.resends, b.resent) == (1, 16)
-    b.add(220.0, ("batch", 220))
-    assert b.resend_due(220.0, matching=True) == []  # then pruned as before, and no more resends
+    b.add(215.0, ("batch", 215))
+    assert b.resend_due(215.0, matching=True) == []  # still not pruned: one resend is left
+    b.add(221.0, ("batch", 221))
+    third = b.resend_due(221.0, matching=True)  # 20 s after the return, the last time
+    assert [f[1] for f in third] == [70, 80, 90, 100, 110, 120, 200, 205, 210, 215, 221]
+    assert (b.resends, b.resent) == (1, 27)
+    b.add(230.0, ("batch", 230))
+    assert b.resend_due(230.0, matching=True) == []  # then pruned as before, and no more resends
+    assert [f[1] for _, f in b._kept] == [200, 205, 210, 215, 221, 230]
     assert b.resend_due(300.0, matching=True) == []

@@ -64,18 +64,18 @@ class Backlog:
     lost with the link, and one put after it has no route.  So the batches of the last ``keep`` wall
     seconds are kept while the publisher has a matching subscriber (the monitor); from the moment it has
     none, nothing is pruned; when it has one again, everything kept is resent (``resend_due``), and once
-    more ``again`` s later: over TLS, zenoh 1.10 routed some puts under other keys for a few seconds
-    after a reconnection (docs/async.md, "A cut, and the grace"), the first resend among them.  The
+    more at each delay of ``again`` after that: over TLS, zenoh 1.10 routed some puts under other keys
+    for seconds after a reconnection (docs/async.md, "A cut, and the grace"), a resend among them.  The
     monitor's ledger takes a resent batch's rows it lacks and counts the rows it holds, identical, as a
     retransmission (``TelemetryLedger.add``).  ``keep`` must outlast the lease (about 10 s).
     """
 
-    def __init__(self, keep: float, again: float = 10.0) -> None:
+    def __init__(self, keep: float, again: tuple[float, ...] = (10.0, 20.0)) -> None:
         self.keep = keep
-        self.again = again
+        self.again = tuple(sorted(again))
         self._kept: deque[tuple[float, tuple]] = deque()
         self._lost = False
-        self._again_at: float | None = None  # when the second resend is due
+        self._due: list[float] = []  # when the later resends are due, earliest first
         self.resent = 0  # batches resent
         self.resends = 0  # times the route came back
 
@@ -87,15 +87,15 @@ class Backlog:
         if not matching:
             self._lost = True
             return []
-        if self._lost or (self._again_at is not None and now >= self._again_at):
-            if self._lost:  # the route is back: now, and once more ``again`` s later
-                self._again_at, self._lost = now + self.again, False
+        if self._lost or (self._due and now >= self._due[0]):
+            if self._lost:  # the route is back: now, and at each delay of ``again`` from now
+                self._due, self._lost = [now + d for d in self.again], False
                 self.resends += 1
             else:
-                self._again_at = None
+                self._due = [t for t in self._due if t > now]
             self.resent += len(self._kept)
             return [fields for _, fields in self._kept]
-        if self._again_at is None:  # pruned only once the second resend is out
+        if not self._due:  # pruned only once the last resend is out
             while self._kept and self._kept[0][0] < now - self.keep:
                 self._kept.popleft()
         return []
