@@ -190,3 +190,14 @@ def test_a_component_check_passes_on_the_reference_and_fails_on_a_drift_or_a_mis
     assert not drifted.passed and "its sum drifted by" in drifted.failures[0]
     missing = component_check(spec, comp, targets[comp[0]], {i: v for i, v in y.items() if i != comp[-1]}, z)
     assert missing.failures == (f"component {sorted(comp)}: agents {[comp[-1]]} did not finish",)
+
+
+def test_rows_per_agent_of_a_large_run_are_named_up_to_eight_then_counted():
+    from agent_runtime.contract.protocol import MonitorSummary, rows_text
+
+    rows = {str(i): (51 if i % 2 else 0) for i in range(1, 257)}
+    text = rows_text(rows)
+    assert text.startswith("{'1': 51, '2': 0,") and "'8': 0, ..." in text and "'9'" not in text
+    assert "124 more with 0" in text and "124 more with 51" in text  # 248 not named, by their count
+    assert len(MonitorSummary(run="r", rows=rows, expected_rows=51).verdict()) < 200
+    assert rows_text({"2": 20}) == "{'2': 20}"  # a small run: as it always read

@@ -146,3 +146,48 @@ def test_with_a_single_try_a_client_without_its_router_fails_at_once():
     one_try = (("connect/timeout_ms", '{"router": -1, "peer": -1, "client": 0}'),)
     with pytest.raises(ConnectionError, match="Unable to connect"):
         open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{free_port()}",), settings=one_try))
+
+
+def test_a_liveliness_query_answered_by_more_tokens_than_zenohs_reply_fifo_ends_with_every_one():
+    """600 tokens answer (zenoh's default reply FIFO holds 256, and a full one blocked ``get`` for ever: the
+    256-agent start stalled so): ``ask_liveliness`` returns, its query ends, its replies are those tokens.
+
+    Not asserted: every one of the 600.  zenoh answered a part now and then (273 of 600 in one try of
+    about twenty); the runtime asks again and takes pushed tokens too, so a query is a best effort."""
+    import threading
+
+    from agent_runtime.contract import keys
+    from agent_runtime.contract.zenoh_options import ZenohOptions
+    from agent_runtime.system.processes import free_port
+    from agent_runtime.transport.zenoh_session import ask_liveliness, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(ZenohOptions(mode="router", connect=(), listen=(endpoint,)))
+    owner = open_session(ZenohOptions(connect=(endpoint,)))
+    asker = open_session(ZenohOptions(connect=(endpoint,)))
+    try:
+        wanted = {keys.alive_key("big", i, "d1") for i in range(1, 601)}
+        tokens = [owner.liveliness().declare_token(k) for k in sorted(wanted)]
+        seen: set[str] = set()
+        # like an agent: a liveliness subscriber with history, whose copy of the tokens also answers queries
+        sub = asker.liveliness().declare_subscriber(keys.tokens_all("big"), lambda s: seen.add(str(s.key_expr)),
+                                                    history=True)
+        wait_for(lambda: seen >= wanted, "the asker's subscriber has every token", 60)
+        got: list[str] = []
+        outcome: dict = {}
+
+        def ask() -> None:  # in a thread: a regression blocks here, and the test says so instead of hanging
+            outcome["ended"] = ask_liveliness(asker, keys.tokens_all("big"), 2.0,
+                                              lambda r: got.append(str(r.ok.key_expr)) if r.ok is not None else None)
+        caller = threading.Thread(target=ask, daemon=True)
+        caller.start()
+        caller.join(60)
+        assert not caller.is_alive(), "ask_liveliness blocked its caller"
+        assert outcome["ended"].wait(60), "the query never ended"
+        assert got and set(got) <= wanted and len(got) == len(set(got)), (len(got), len(set(got)))
+        sub.undeclare()
+        for t in tokens:
+            t.undeclare()
+    finally:
+        for s in (asker, owner, router):
+            s.close()

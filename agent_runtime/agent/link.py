@@ -35,12 +35,13 @@ from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.run_options import DIRECT, RunOptions
 from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.transport.inbox import Inbox, InboxKind
-from agent_runtime.transport.zenoh_session import open_session
+from agent_runtime.transport.zenoh_session import ask_liveliness, open_session
 
 log = logging.getLogger("consensus.agent")
 
 WATCH_PERIOD = 0.05  # s between the watchdog's looks at the deadline of the stepping thread's wait
 ROUTER_QUERY_TIMEOUT = 2.0  # s for the router to answer the liveliness query of a waiting agent
+QUERY_END_SLACK = 1.0  # s past a query's timeout before the caller stops waiting for zenoh to end it
 CLOSE_WAIT = 2.0  # s to let the session close; over a dead link zenoh's own close times out after 10 s
 
 
@@ -216,23 +217,33 @@ class Link:
             self.poke()
 
     def refresh_tokens(self) -> None:
-        """Ask for the tokens again: a token pushed before a link was up can be missed under load."""
+        """Ask for the tokens again: a token pushed before a link was up can be missed under load.
+
+        The replies come in as pushed tokens do (``_on_token``); the caller does not wait for them.
+        """
+        def on_reply(reply) -> None:
+            if reply.ok is not None:
+                self._on_token(reply.ok)
         try:
-            for reply in self.session.liveliness().get(keys.tokens_all(self.env.run), timeout=0.2):
-                if reply.ok is not None:
-                    self._on_token(reply.ok)
+            ask_liveliness(self.session, keys.tokens_all(self.env.run), 0.2, on_reply)
         except Exception as exc:  # best effort: the pushed tokens still count
             log.debug("agent %d: liveliness query failed: %s", self.i, exc)
 
     def tokens_now(self, key: str, timeout: float) -> list[keys.Token] | None:
         """The tokens on ``key`` that answer a liveliness query now (None if the query failed)."""
+        found: list[keys.Token] = []
+        run = self.env.run
+
+        def on_reply(reply) -> None:
+            if reply.ok is not None and (t := keys.parse_token(str(reply.ok.key_expr), run)) is not None:
+                found.append(t)
         try:
-            replies = self.session.liveliness().get(key, timeout=timeout)
-            return [t for r in replies if r.ok is not None
-                    and (t := keys.parse_token(str(r.ok.key_expr), self.env.run)) is not None]
+            ended = ask_liveliness(self.session, key, timeout, on_reply)
         except Exception as exc:
             log.debug("agent %d: liveliness query failed: %s", self.i, exc)
             return None
+        ended.wait(timeout + QUERY_END_SLACK)  # zenoh ends it at its timeout; the slack covers a busy machine
+        return list(found)
 
     def is_alive(self, j: int) -> bool:
         """Does j's alive token answer a query now?  Asked before blaming j: a forged token that came and went

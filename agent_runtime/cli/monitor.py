@@ -9,7 +9,7 @@ from pathlib import Path
 from agent_runtime.cli.common import (check_writable, default_run_id, linger_text, load, run_id_arg, run_id_of,
                                       run_options, scenario_args, serving_text, warn_insecure)
 from agent_runtime.contract.exit_codes import ExitCode
-from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
+from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary, rows_text
 from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, RunFolder, ViewerReady
 from agent_runtime.contract.run_options import MONITOR_OPTIONS, SCENARIO_OPTIONS, add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments
@@ -103,7 +103,7 @@ def _monitor(args, spec, run_id, sinks, opts, role_entries, mlog, server) -> int
         return ExitCode.INTERRUPTED
     where = sinks.save or "the viewer"
     print(f"monitor: recording {summary.verdict()} -> {where}; rows per agent "
-          f"{summary.rows}" + (f"; conflicts {summary.conflicts}" if summary.conflicts else "")
+          f"{rows_text(summary.rows)}" + (f"; conflicts {summary.conflicts}" if summary.conflicts else "")
           + (f"; viewer: {summary.viewer_error}" if summary.viewer_error else ""), file=sys.stderr)
     if server is not None and sinks.serve_linger > 0:
         print(f"monitor: serving the run at {server.web_url} {linger_text(sinks.serve_linger)}", file=sys.stderr,

@@ -58,6 +58,7 @@ import math
 import os
 import reprlib
 import struct
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -194,6 +195,22 @@ _brief.maxlevel = 2
 def brief(value: Any) -> str:
     """A bounded rendering of anything that arrived (never the whole of a huge list)."""
     return _brief.repr(value)
+
+
+ROWS_SHOWN = 8  # agents whose row count a line names before it says how many more
+
+
+def rows_text(rows: dict[str, int]) -> str:
+    """Rows per agent for a terminal line: every agent up to ``ROWS_SHOWN``, then the rest grouped by count.
+
+    A 256-agent run printed all 256 pairs on one line, the monitor's log and the verdict each.
+    """
+    if len(rows) <= ROWS_SHOWN:
+        return str(rows)
+    shown = dict(list(rows.items())[:ROWS_SHOWN])
+    rest = Counter(list(rows.values())[ROWS_SHOWN:])
+    more = ", ".join(f"{k} more with {n}" for n, k in sorted(rest.items()))
+    return str(shown)[:-1] + f", ... {more}}}"
 
 
 @dataclass(frozen=True)
@@ -688,7 +705,7 @@ class MonitorSummary:
         """One phrase: complete, or what is wrong (rows missing, conflicts, messages refused)."""
         if not self.complete:
             short = {i: n for i, n in self.rows.items() if n != self.expected_rows}
-            return (f"INCOMPLETE (rows per agent {short or self.rows} of {self.expected_rows}"
+            return (f"INCOMPLETE (rows per agent {rows_text(short or self.rows)} of {self.expected_rows}"
                     + (f"; {len(self.conflicts)} conflicts" if self.conflicts else "") + ")")
         if self.rejected:
             reasons = ", ".join(f"{n} {r}" for r, n in sorted(self.rejected.items()))

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from agent_runtime.contract.exit_codes import ExitCode
-from agent_runtime.contract.protocol import AgentResult, AgentStatus, MonitorStatus, MonitorSummary
+from agent_runtime.contract.protocol import AgentResult, AgentStatus, MonitorStatus, MonitorSummary, rows_text
 from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core import invariant
 from agent_runtime.core.errors import ConsensusError
@@ -228,14 +228,14 @@ def _recording_checks(folder: RunFolder, mon: MonitorSummary | str, where: str, 
         failures.append(f"the monitor stopped: {mon.error or 'it gave no reason'} (see {folder.monitor_log})")
     if not mon.complete:
         short = {i: n for i, n in mon.rows.items() if n != mon.expected_rows}
-        failures.append(f"{name} is incomplete: rows per agent {short or mon.rows} of {mon.expected_rows}"
+        failures.append(f"{name} is incomplete: rows per agent {rows_text(short or mon.rows)} of {mon.expected_rows}"
                         + (f"; conflicts: {mon.conflicts}" if mon.conflicts else ""))
     if mon.rejected:
         failures.append(f"the monitor rejected {sum(mon.rejected.values())} messages ({_reasons(mon.rejected)})")
     changes = "".join(f"\n  membership: {change}" for change in mon.membership)
     state = ("INCOMPLETE" if not mon.complete else
              "complete but NOT CLEAN (it rejected messages)" if mon.rejected else "complete")
-    line = f"{name}: {state}, rows per agent {mon.rows}{changes}"
+    line = f"{name}: {state}, rows per agent {rows_text(mon.rows)}{changes}"
     out = [Check(CheckKind.RECORDING, name, {"complete": mon.complete, "clean": mon.clean, "rows": dict(mon.rows),
                                              "expected_rows": mon.expected_rows, "rejected": dict(mon.rejected),
                                              "status": mon.status, "error": mon.error},

@@ -34,7 +34,7 @@ import numpy as np
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.contract.protocol import (Event, EventKind, FaultKind, MonitorStatus, MonitorSummary, Reject,
-                                             TelemetryBatch)
+                                             TelemetryBatch, rows_text)
 from agent_runtime.contract.run_options import RunOptions
 from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.errors import AgentFault, ConsensusError, WireError
@@ -396,7 +396,7 @@ class Monitor:
             elif s.complete:
                 self.sink.log_event(t_end, "warning", f"recording {s.verdict()}")
             else:
-                why = f"conflicts: {s.conflicts}" if s.conflicts else f"rows per agent {rows}"
+                why = f"conflicts: {s.conflicts}" if s.conflicts else f"rows per agent {rows_text({str(i): n for i, n in rows.items()})}"
                 self.sink.log_event(t_end, "warning", f"recording incomplete: {why}")
             for i, steps in sorted(self.ledger.leftover_rows().items()):
                 self._log_rows(i, steps, None)  # steps that never completed: logged as they are
