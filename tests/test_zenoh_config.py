@@ -148,12 +148,11 @@ def test_with_a_single_try_a_client_without_its_router_fails_at_once():
         open_session(ZenohOptions(connect=(f"tcp/127.0.0.1:{free_port()}",), settings=one_try))
 
 
-def test_a_liveliness_query_answered_by_more_tokens_than_zenohs_reply_fifo_ends_with_every_one():
-    """600 tokens answer (zenoh's default reply FIFO holds 256, and a full one blocked ``get`` for ever: the
-    256-agent start stalled so): ``ask_liveliness`` returns, its query ends, its replies are those tokens.
 
-    Not asserted: every one of the 600.  zenoh answered a part now and then (273 of 600 in one try of
-    about twenty); the runtime asks again and takes pushed tokens too, so a query is a best effort."""
+def test_a_liveliness_query_answered_by_more_tokens_than_zenohs_reply_fifo_ends_and_keeps_at_most_its_room():
+    """600 tokens answer (zenoh's default reply FIFO holds 256, and a full one blocked ``get`` for ever: the
+    256-agent start stalled so): ``ask_liveliness`` ends with every token it has room for, and with a ring
+    of 100 (a flood of strangers' tokens) it ends too, with 100 of them."""
     import threading
 
     from agent_runtime.contract import keys
@@ -173,18 +172,21 @@ def test_a_liveliness_query_answered_by_more_tokens_than_zenohs_reply_fifo_ends_
         sub = asker.liveliness().declare_subscriber(keys.tokens_all("big"), lambda s: seen.add(str(s.key_expr)),
                                                     history=True)
         wait_for(lambda: seen >= wanted, "the asker's subscriber has every token", 60)
-        got: list[str] = []
-        outcome: dict = {}
+        answers: dict[int, list[list[str]]] = {2000: [], 100: []}
 
-        def ask() -> None:  # in a thread: a regression blocks here, and the test says so instead of hanging
-            outcome["ended"] = ask_liveliness(asker, keys.tokens_all("big"), 2.0,
-                                              lambda r: got.append(str(r.ok.key_expr)) if r.ok is not None else None)
-        caller = threading.Thread(target=ask, daemon=True)
-        caller.start()
-        caller.join(60)
-        assert not caller.is_alive(), "ask_liveliness blocked its caller"
-        assert outcome["ended"].wait(60), "the query never ended"
-        assert got and set(got) <= wanted and len(got) == len(set(got)), (len(got), len(set(got)))
+        def ask(room: int) -> None:  # in a thread: a regression blocks here, and the test says so instead of hanging
+            answers[room].append([str(s.key_expr) for s in ask_liveliness(asker, keys.tokens_all("big"), 2.0, room)])
+        for room in (2000, 100):
+            for _ in range(5):  # zenoh answers a query with fewer tokens now and then (once none): a few tries
+                caller = threading.Thread(target=ask, args=(room,), daemon=True)
+                caller.start()
+                caller.join(60)
+                assert not caller.is_alive(), f"ask_liveliness with room for {room} blocked its caller"
+                if len(answers[room][-1]) == min(room, 600):
+                    break
+        for room, tries in answers.items():
+            assert all(len(a) <= room and len(set(a)) == len(a) and set(a) <= wanted for a in tries), room
+            assert max(map(len, tries)) == min(room, 600), (room, [len(a) for a in tries])
         sub.undeclare()
         for t in tokens:
             t.undeclare()

@@ -41,7 +41,8 @@ log = logging.getLogger("consensus.agent")
 
 WATCH_PERIOD = 0.05  # s between the watchdog's looks at the deadline of the stepping thread's wait
 ROUTER_QUERY_TIMEOUT = 2.0  # s for the router to answer the liveliness query of a waiting agent
-QUERY_END_SLACK = 1.0  # s past a query's timeout before the caller stops waiting for zenoh to end it
+TOKENS_PER_AGENT = 3  # alive, ready, done (contract/keys.py)
+REPLY_SLACK = 64  # replies past the run's own tokens a liveliness query keeps (the monitor's, strangers')
 CLOSE_WAIT = 2.0  # s to let the session close; over a dead link zenoh's own close times out after 10 s
 
 
@@ -217,33 +218,26 @@ class Link:
             self.poke()
 
     def refresh_tokens(self) -> None:
-        """Ask for the tokens again: a token pushed before a link was up can be missed under load.
-
-        The replies come in as pushed tokens do (``_on_token``); the caller does not wait for them.
-        """
-        def on_reply(reply) -> None:
-            if reply.ok is not None:
-                self._on_token(reply.ok)
+        """Ask for the tokens again: a token pushed before a link was up can be missed under load."""
         try:
-            ask_liveliness(self.session, keys.tokens_all(self.env.run), 0.2, on_reply)
+            for sample in ask_liveliness(self.session, keys.tokens_all(self.env.run), 0.2, self._replies):
+                self._on_token(sample)
         except Exception as exc:  # best effort: the pushed tokens still count
             log.debug("agent %d: liveliness query failed: %s", self.i, exc)
 
     def tokens_now(self, key: str, timeout: float) -> list[keys.Token] | None:
         """The tokens on ``key`` that answer a liveliness query now (None if the query failed)."""
-        found: list[keys.Token] = []
-        run = self.env.run
-
-        def on_reply(reply) -> None:
-            if reply.ok is not None and (t := keys.parse_token(str(reply.ok.key_expr), run)) is not None:
-                found.append(t)
         try:
-            ended = ask_liveliness(self.session, key, timeout, on_reply)
+            found = ask_liveliness(self.session, key, timeout, self._replies)
         except Exception as exc:
             log.debug("agent %d: liveliness query failed: %s", self.i, exc)
             return None
-        ended.wait(timeout + QUERY_END_SLACK)  # zenoh ends it at its timeout; the slack covers a busy machine
-        return list(found)
+        return [t for s in found if (t := keys.parse_token(str(s.key_expr), self.env.run)) is not None]
+
+    @property
+    def _replies(self) -> int:
+        """Room for every token of the run (alive, ready, done per agent; the monitor's), and some."""
+        return TOKENS_PER_AGENT * len(self.union) + REPLY_SLACK
 
     def is_alive(self, j: int) -> bool:
         """Does j's alive token answer a query now?  Asked before blaming j: a forged token that came and went

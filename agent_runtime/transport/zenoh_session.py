@@ -25,9 +25,7 @@ session for the direct links is opened here too, from its own entries only.
 from __future__ import annotations
 
 import json
-import logging
-import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 from agent_runtime.contract.zenoh_options import DEFAULT_ROUTER, LOOPBACK_ANY_PORT, ZenohOptions
 
@@ -39,8 +37,6 @@ CLIENT_CONNECT = {"timeout_ms": {"router": -1, "peer": -1, "client": 30000},
 #: Handshakes a router lets wait at once (zenoh's ``transport/unicast/accept_pending``, 100 by default;
 #: beyond it a connecting client is dropped): a run's router is sized for every process that will dial it.
 ACCEPT_SLACK = 16
-
-log = logging.getLogger("consensus.zenoh")
 
 
 def router_capacity(n_processes: int) -> tuple[tuple[str, str], ...]:
@@ -104,25 +100,19 @@ def open_session(opts: ZenohOptions, role_entries: Sequence[tuple[str, str]] = (
         raise ConnectionError(f"cannot open a zenoh session ({opts.describe()}): {exc}") from None
 
 
-def ask_liveliness(session, key: str, timeout: float, on_reply: Callable[[object], None]) -> threading.Event:
-    """A liveliness query whose replies go to ``on_reply`` as they come; the event is set when it has ended.
+
+def ask_liveliness(session, key: str, timeout: float, capacity: int) -> list:
+    """The samples of the tokens on ``key`` that answer a liveliness query, once it has ended (<= ``timeout``).
 
     Never zenoh's default reply channel: its FIFO holds 256 replies, and when more tokens answer (a run
     of 128 agents has 2N + 1 of them, and anyone may declare more) ``get`` blocks its caller for ever,
-    inside zenoh, with the session's locks held (zenoh-python 1.10; the 256-agent start stalled so).
-    ``on_reply`` runs on a zenoh thread (or in the caller, for replies the session has itself), called
-    directly: keep it short, never blocking.  Not through zenoh-python's indirect thread: with it, the query
-    ended (its drop) with a third of 600 replies lost, in 3 of 10 tries here; direct, 10 of 10 complete.
+    inside zenoh (zenoh-python 1.10; the 256-agent start stalled so).  A ring of ``capacity`` never
+    blocks: past it the oldest replies are dropped, so a flood of tokens costs answers, never a hang.
+    Not a callback either: one called directly runs on zenoh's receiving thread and waits for the GIL
+    there (256 agents at the barrier then lost their links under load 50), and zenoh-python's indirect
+    one lost a third of 600 replies in 3 of 10 queries here.
     """
     import zenoh
 
-    ended = threading.Event()
-
-    def safe(reply) -> None:
-        try:
-            on_reply(reply)
-        except Exception as exc:  # a reply we cannot use is no reason to lose the others
-            log.debug("liveliness reply on %s dropped: %s", key, exc)
-
-    session.liveliness().get(key, zenoh.handlers.Callback(safe, ended.set, indirect=False), timeout=timeout)
-    return ended
+    replies = session.liveliness().get(key, zenoh.handlers.RingChannel(capacity), timeout=timeout)
+    return [r.ok for r in replies if r.ok is not None]
