@@ -201,3 +201,22 @@ def test_rows_per_agent_of_a_large_run_are_named_up_to_eight_then_counted():
     assert "124 more with 0" in text and "124 more with 51" in text  # 248 not named, by their count
     assert len(MonitorSummary(run="r", rows=rows, expected_rows=51).verdict()) < 200
     assert rows_text({"2": 20}) == "{'2': 20}"  # a small run: as it always read
+
+
+def test_agent_ids_of_a_large_run_are_named_up_to_twelve_then_counted():
+    from agent_runtime.contract.protocol import ids_text
+
+    assert ids_text(range(256, 0, -1)) == "[1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, ... 244 more]"
+    assert ids_text({3, 1}) == "[1, 3]"  # a small run: as it always read
+
+
+def test_a_barrier_asks_for_the_few_ready_tokens_it_lacks_and_for_every_token_only_when_stalled():
+    from agent_runtime.agent.barrier import REFRESH_FEW, refresh_keys
+    from agent_runtime.contract import keys
+
+    assert refresh_keys("r", {5, 3}, False, "dg", progressed=True) == [
+        keys.ready_key("r", 3), keys.ready_key("r", 5), keys.monitor_key("r", "dg")]
+    assert refresh_keys("r", {5}, True, "dg", progressed=False) == [keys.ready_key("r", 5)]
+    many = set(range(1, REFRESH_FEW + 2))
+    assert refresh_keys("r", many, True, "dg", progressed=True) == []  # tokens still come: no query of all 3N
+    assert refresh_keys("r", many, True, "dg", progressed=False) == [keys.tokens_all("r")]

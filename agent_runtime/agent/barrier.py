@@ -17,7 +17,7 @@ from collections.abc import Collection, Sequence
 from agent_runtime.agent.link import Link
 from agent_runtime.agent.receive import Receiver
 from agent_runtime.contract import keys
-from agent_runtime.contract.protocol import FaultKind
+from agent_runtime.contract.protocol import FaultKind, ids_text
 from agent_runtime.core.errors import AgentFault
 
 HELLO_PERIOD = 0.02  # s between the first barrier hellos
@@ -29,6 +29,8 @@ REFRESH_PERIOD = 0.5  # s before the first liveliness query at the barrier (a pu
 #: s between later queries: the period doubles up to this.  Each query is answered with every token of the run,
 #: 2N of them, so N agents asking every 0.5 s cost the router O(N^2) replies per second (262 000 at N = 256).
 REFRESH_MAX = 8.0
+#: missing agents up to which a query asks for their ready tokens one by one, not for every token of the run
+REFRESH_FEW = 8
 
 
 def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], in_neighbours: Sequence[int],
@@ -48,6 +50,7 @@ def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], i
     run = link.env.run
     p = receiver.presence
     hello_period = HELLO_PERIOD
+    seen_at_refresh = 0
     while True:
         link.put_z(link.z_writer.hello())
         if want_monitor:
@@ -68,12 +71,27 @@ def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], i
             return
         now = time.monotonic()
         if now > next_refresh:
-            link.refresh_tokens()
+            seen = len(p.alive) + len(p.ready)
+            wanted = refresh_keys(run, need - p.ready, p.monitor or not want_monitor, link.env.digest,
+                                  progressed=seen > seen_at_refresh)
+            if wanted:
+                link.refresh_tokens(wanted)
+            seen_at_refresh = seen
             refresh_period = min(2 * refresh_period, REFRESH_MAX)
             next_refresh = now + refresh_period
         if now > deadline:
             raise AgentFault(f"agent {agent_id}: start barrier timed out after {timeout:g} s in run {run!r}: "
                              + missing(agent_id, ids, in_neighbours, receiver, want_monitor), FaultKind.BARRIER)
+
+
+def refresh_keys(run: str, lacking: Collection[int], monitor_seen: bool, digest: str, progressed: bool) -> list[str]:
+    """What a barrier's liveliness query asks for: the few ready tokens it lacks, one by one; every token of
+    the run only when many are lacking and none came since the last query (each such query is answered with
+    all 3N tokens: at N = 256, 256 agents asking so loaded the router and the machine until links dropped)."""
+    if len(lacking) <= REFRESH_FEW:
+        return [keys.ready_key(run, j) for j in sorted(lacking)] + ([] if monitor_seen else
+                                                                    [keys.monitor_key(run, digest)])
+    return [] if progressed else [keys.tokens_all(run)]
 
 
 def missing(agent_id: int, ids: Sequence[int], in_neighbours: Sequence[int], receiver: Receiver,
@@ -84,13 +102,13 @@ def missing(agent_id: int, ids: Sequence[int], in_neighbours: Sequence[int], rec
     parts = []
     absent = sorted(set(ids) - p.alive)
     if absent:
-        parts.append(f"agents {absent} are not present")
+        parts.append(f"agents {ids_text(absent)} are not present")
     not_ready = sorted(set(ids) - p.ready - set(absent))
     if not_ready:
-        parts.append(f"agents {not_ready} are not ready (no hello from all their in-neighbours)")
+        parts.append(f"agents {ids_text(not_ready)} are not ready (no hello from all their in-neighbours)")
     unheard = sorted(set(in_neighbours) - receiver.slots.hello)
     if unheard:
-        parts.append(f"no hello reached this agent from its in-neighbours {unheard}")
+        parts.append(f"no hello reached this agent from its in-neighbours {ids_text(unheard)}")
     for j, other in sorted(p.foreign.items()):
         parts.append(f"agent {j} runs scenario digest {other}, this agent has {digest}: start every "
                      "agent with the same scenario file and the same options")

@@ -217,11 +217,12 @@ class Link:
             self.inbox.put(InboxKind.TOKEN, tok, sample.kind == self._put_kind)
             self.poke()
 
-    def refresh_tokens(self) -> None:
-        """Ask for the tokens again: a token pushed before a link was up can be missed under load."""
+    def refresh_tokens(self, wanted: Sequence[str]) -> None:
+        """Ask for tokens again (key expressions): a token pushed before a link was up can be missed under load."""
         try:
-            for sample in ask_liveliness(self.session, keys.tokens_all(self.env.run), 0.2, self._replies):
-                self._on_token(sample)
+            for key in wanted:
+                for sample in ask_liveliness(self.session, key, 0.2, self._replies):
+                    self._on_token(sample)
         except Exception as exc:  # best effort: the pushed tokens still count
             log.debug("agent %d: liveliness query failed: %s", self.i, exc)
 

@@ -59,7 +59,7 @@ import os
 import reprlib
 import struct
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -198,6 +198,15 @@ def brief(value: Any) -> str:
 
 
 ROWS_SHOWN = 8  # agents whose row count a line names before it says how many more
+IDS_SHOWN = 12  # agent ids a line names before it says how many more
+
+
+def ids_text(ids: Iterable[int]) -> str:
+    """Agent ids for a line of text, in order: up to ``IDS_SHOWN`` of them, then how many more."""
+    ordered = sorted(ids)
+    if len(ordered) <= IDS_SHOWN:
+        return str(ordered)
+    return "[" + ", ".join(map(str, ordered[:IDS_SHOWN])) + f", ... {len(ordered) - IDS_SHOWN} more]"
 
 
 def rows_text(rows: dict[str, int]) -> str:

@@ -34,7 +34,7 @@ import numpy as np
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.contract.protocol import (Event, EventKind, FaultKind, MonitorStatus, MonitorSummary, Reject,
-                                             TelemetryBatch, rows_text)
+                                             TelemetryBatch, ids_text, rows_text)
 from agent_runtime.contract.run_options import RunOptions
 from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.errors import AgentFault, ConsensusError, WireError
@@ -239,7 +239,7 @@ class Monitor:
             if time.monotonic() > deadline:
                 raise AgentFault(f"monitor: start barrier timed out after {self.cfg.barrier_timeout:g} s in run "
                                  f"{self.env.run!r}: no telemetry hello from agents "
-                                 f"{sorted(need - self._heard)}", FaultKind.BARRIER)
+                                 f"{ids_text(need - self._heard)}", FaultKind.BARRIER)
             try:
                 self._handle(self.inbox.get(0.05))
             except Empty:
