@@ -41,6 +41,7 @@ log = logging.getLogger("consensus.agent")
 
 WATCH_PERIOD = 0.05  # s between the watchdog's looks at the deadline of the stepping thread's wait
 ROUTER_QUERY_TIMEOUT = 2.0  # s for the router to answer the liveliness query of a waiting agent
+ALIVE_QUERIES = 2  # liveliness queries for one neighbour's token before it counts as gone
 TOKENS_PER_AGENT = 3  # alive, ready, done (contract/keys.py)
 REPLY_SLACK = 64  # replies past the run's own tokens a liveliness query keeps (the monitor's, strangers')
 CLOSE_WAIT = 2.0  # s to let the session close; over a dead link zenoh's own close times out after 10 s
@@ -243,20 +244,23 @@ class Link:
     def is_alive(self, j: int) -> bool:
         """Does j's alive token answer a query now?  Asked before blaming j: a forged token that came and went
         must not kill a live neighbour."""
-        return bool(self.tokens_now(keys.alive_key(self.env.run, j, self.env.digest), timeout=0.5))
+        key = keys.alive_key(self.env.run, j, self.env.digest)
+        # twice if need be: zenoh 1.10 now and then ends a liveliness query with no reply at all (seen under load)
+        return any(self.tokens_now(key, timeout=0.5) for _ in range(ALIVE_QUERIES))
 
     def router_reachable(self) -> bool:
-        """Does any other process of the run answer through the router?
+        """Does the router answer this agent's liveliness query now?
 
-        A session sees its own tokens; and a client cut off from its router still answers a liveliness
-        query from its liveliness subscriber's copy of the others' tokens until its lease expires (seen
-        with zenoh 1.10), the query then ending only at its timeout.  The router's final reply ends it
-        before: so only a query that ended early counts as an answer.
+        A client cut off from its router still answers a liveliness query from its own copy of the
+        tokens until its lease expires (seen with zenoh 1.10), the query then ending only at its timeout;
+        the router's final reply ends it before: so only a query that ended early counts as an answer.
+        The query asks for this agent's own token only: one reply.  Asking for every token of the run
+        (3N replies, N agents asking at once at the end of a run) took the router past the timeout at
+        N = 256, and 172 agents of 256 said they were cut off.
         """
         started = time.monotonic()
-        found = self.tokens_now(keys.tokens_all(self.env.run), timeout=ROUTER_QUERY_TIMEOUT)
-        answered = time.monotonic() - started < 0.9 * ROUTER_QUERY_TIMEOUT
-        return found is None or (answered and any(t.agent != self.i for t in found))
+        found = self.tokens_now(keys.alive_key(self.env.run, self.i, self.env.digest), timeout=ROUTER_QUERY_TIMEOUT)
+        return found is None or time.monotonic() - started < 0.9 * ROUTER_QUERY_TIMEOUT
 
     # --- closing ---------------------------------------------------------------------
     def close(self) -> None:

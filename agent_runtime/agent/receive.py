@@ -275,7 +275,8 @@ class Receiver:
         """Ask again before blaming j: a forged token that came and went must not kill a live neighbour."""
         if j in self.successor:
             return True  # another process spoke on its key after its token vanished: the old one is gone
-        if self.link.is_alive(j):
+        # its token came back (pushed: a link that dropped and came back), or a query finds it now
+        if j in self.presence.alive or self.link.is_alive(j):
             self.gone_at.pop(j, None)
             self.presence.back(j)
             return False
