@@ -26,6 +26,20 @@ def _viewer_verdict(config: pytest.Config) -> object:
     return config.stash[_VIEWER]
 
 
+#: The files of real process runs, longest first (their wall times in the suite here: 300-450 s for the
+#: first three).  xdist's ``--dist loadfile`` hands whole files to the two workers in collection order,
+#: so the long ones go first and the short files fill the tail: in alphabetical order the membership
+#: file ran alone on one worker for the last minutes while the other had nothing left.
+SLOW_FIRST = ("test_attacks_processes.py", "test_membership_processes.py", "test_netns.py",
+              "test_async_processes.py", "test_faults_processes.py", "test_live_viewer.py",
+              "test_runtime_processes.py", "test_readback_salvage.py")
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: k for k, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))  # stable: a file's tests as written
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item: pytest.Item) -> None:
     # tryfirst: skip before the test's fixtures start agent processes for nothing.
