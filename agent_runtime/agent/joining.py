@@ -35,6 +35,7 @@ log = logging.getLogger("consensus.agent")
 OFFER_AHEAD = 25  # steps ahead of its own at which a member offers a joiner an edge
 LEAVE_AHEAD = 2  # steps ahead at which an agent told to leave announces its last one
 JOIN_PERIOD = 0.1  # s between a joiner's requests
+JOIN_READ = 0.002  # s between a joiner's reads of its rings while it waits for an offer
 
 
 class Membership:
@@ -222,9 +223,15 @@ class Membership:
         deadline = time.monotonic() + self.barrier_timeout
         log.info("agent %d: the run is in progress: asking its neighbours %s to join", self.i,
                  list(self.in_neighbours))
+        ask_at = 0.0
         while self.window[0] is None:
-            self.link.put_z(self.link.z_writer.member(MemberKind.JOIN, HELLO_STEP, self.i))
-            self.receiver.wait_any(JOIN_PERIOD)
+            if (now := time.monotonic()) >= ask_at:
+                self.link.put_z(self.link.z_writer.member(MemberKind.JOIN, HELLO_STEP, self.i))
+                ask_at = now + JOIN_PERIOD
+            # the neighbours step meanwhile: their stage values fill this agent's rings, which drop the oldest,
+            # so an offer among them must be read within a few of their steps (read every 0.1 s, the offer was
+            # pushed out in about half the rejoins at 200 steps/s, and the offerer waited a stage timeout)
+            self.receiver.wait_any(JOIN_READ)
             if time.monotonic() > deadline:
                 raise AgentFault(f"agent {self.i}: no neighbour offered to let it join within "
                                  f"{self.barrier_timeout:g} s in run {self.link.env.run!r}", FaultKind.BARRIER)
