@@ -16,10 +16,12 @@ import time
 import tomllib
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from agent_runtime import api
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.async_log import read_async_log
 from agent_runtime.contract.async_wire import encode_flow
@@ -58,18 +60,31 @@ def run(tmp: Path, run_id: str, scenario: Path, *extra: str, timeout: float = 24
                           capture_output=True, text=True, timeout=timeout, cwd=tmp)
 
 
-@pytest.fixture(scope="module", params=[3, 8])
+@pytest.fixture(scope="module", params=[(3, "cli"), (8, "api")], ids=["seed3-cli", "seed8-api"])
 def lossy_run(request, tmp_path_factory):
-    """`consensus run` of the small async scenario under loss, delay and clock drift, once per fault seed."""
-    seed = request.param
+    """The small async scenario under loss, delay and clock drift, once per fault seed: by `consensus run`, and by
+    ``api.run`` (the same launcher and checks, from Python); what it printed, and the API's report."""
+    seed, entry = request.param
     tmp = tmp_path_factory.mktemp(f"async-{seed}")
-    proc = run(tmp, "lossy", SMALL, *FAULTS, "--fault-seed", str(seed))
-    return tmp, RunFolder(tmp, "lossy"), proc, seed
+    report = None
+    if entry == "cli":
+        proc = run(tmp, "lossy", SMALL, *FAULTS, "--fault-seed", str(seed))
+        out = SimpleNamespace(returncode=proc.returncode, stdout=proc.stdout + proc.stderr)
+    else:
+        report = api.run(SMALL, runs_dir=tmp, run_id="lossy", out=tmp / "lossy.rrd", t_final=float(T_FINAL),
+                         realtime=float(SPEED[1]), loss=0.2, delay_ms="0:20", clock_drift=0.01, fault_seed=seed)
+        out = SimpleNamespace(returncode=report.exit_code, stdout=report.summary)
+    return tmp, RunFolder(tmp, "lossy"), out, seed, report
 
 
 def test_an_async_run_reaches_the_target_of_its_initial_outputs_with_its_sum_exact(lossy_run):
-    tmp, folder, proc, seed = lossy_run
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    tmp, folder, proc, seed, report = lossy_run
+    assert proc.returncode == 0, proc.stdout
+    if report is not None:  # the API's verdict: the async checks, each passed
+        assert report.ok and [c.kind for c in report.verdict.checks if c.kind in ("flows", "replay")] == [
+            "flows", "replay"], report.summary
+        assert all(c.passed for c in report.verdict.checks), [(c.kind, c.failures) for c in report.verdict.checks]
+        assert report.recording == tmp / "lossy.rrd" and report.recording.exists()
     target, w, y0 = independent_target(SMALL)
     results = {i: json.loads(folder.agent_result(i).read_text()) for i in w}
     for i, r in results.items():
@@ -84,7 +99,7 @@ def test_an_async_run_reaches_the_target_of_its_initial_outputs_with_its_sum_exa
 
 
 def test_every_trajectory_replays_bit_for_bit_from_the_step_logs(lossy_run):
-    tmp, folder, proc, seed = lossy_run
+    tmp, folder, proc, seed, _ = lossy_run
     spec = load_scenario(SMALL, t_final=float(T_FINAL))
     logs = {i: read_async_log(folder.async_log(i)) for i in spec.ids}
     dyn = dynamics_of(spec)
@@ -100,7 +115,7 @@ def test_every_trajectory_replays_bit_for_bit_from_the_step_logs(lossy_run):
 
 
 def test_the_recording_holds_every_step_of_every_agent_at_its_own_times(lossy_run):
-    tmp, folder, proc, seed = lossy_run
+    tmp, folder, proc, seed, _ = lossy_run
     spec = load_scenario(SMALL, t_final=float(T_FINAL))
     tab = read_trajectories(str(tmp / "lossy.rrd"))
     for i in spec.ids:
@@ -113,7 +128,7 @@ def test_the_recording_holds_every_step_of_every_agent_at_its_own_times(lossy_ru
 
 
 def test_the_losses_are_the_fates_the_fault_seed_gives_and_the_counters_add_up(lossy_run):
-    tmp, folder, proc, seed = lossy_run
+    tmp, folder, proc, seed, _ = lossy_run
     spec = load_scenario(SMALL, t_final=float(T_FINAL))
     f = FaultSpec(loss=0.2, delay_ms=(0.0, 20.0), clock_drift=0.01, fault_seed=seed)
     total = {"sent": 0, "lost": 0}
@@ -155,26 +170,37 @@ def _wait_for(what: str, cond, proc: subprocess.Popen, timeout: float = 120.0) -
     wait_for(cond, what, timeout, alive={"the run": proc})
 
 
-def test_a_crash_with_continue_leaves_the_survivors_at_their_own_average(tmp_path):
-    text = SMALL.read_text().replace('timing = "async"', 'timing = "async"\non_departure = "continue"', 1)
+def _continue_scenario(tmp_path: Path) -> Path:
     scenario = tmp_path / "async-continue.toml"
-    scenario.write_text(text)
-    folder = RunFolder(tmp_path, "crash")
-    # a crash and a cut look the same to a receiver (its token vanishes, it falls silent): a short grace
-    # makes the survivors take the silence as a departure well before the end (the default outlasts a 20 s cut)
+    scenario.write_text(SMALL.read_text().replace('timing = "async"', 'timing = "async"\non_departure = "continue"', 1))
+    return scenario
+
+
+def _signal_agent_3(tmp_path: Path, scenario: Path, run_id: str, signum: int, *extra: str) -> tuple[int, str]:
+    """`consensus run` of ``scenario`` under the faults; ``signum`` to agent 3 at its step 400 (t = 2 s)."""
+    folder = RunFolder(tmp_path, run_id)
     proc = subprocess.Popen(consensus("run", str(scenario), "--t-final", T_FINAL, *SPEED, *FAULTS, "--fault-seed",
-                                      "5", "--silence-grace", str(CRASH_GRACE), "--runs-dir", str(tmp_path),
-                                      "--run-id", "crash", "--out", str(tmp_path / "crash.rrd")),
+                                      "5", *extra, "--runs-dir", str(tmp_path), "--run-id", run_id,
+                                      "--out", str(tmp_path / f"{run_id}.rrd")),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
     try:
         _wait_for("agent 3's step 400 (t = 2 s)", lambda: _steps_logged(folder, 3) >= 400, proc)
-        pid = AgentProcesses.read(folder.agents, "crash").agents[3].pid
-        os.kill(pid, signal.SIGKILL)  # a crash: no last word, its token vanishes with its session
+        os.kill(AgentProcesses.read(folder.agents, run_id).agents[3].pid, signum)
         out, _ = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, out
+    return proc.returncode, out
+
+
+def test_a_crash_with_continue_leaves_the_survivors_at_their_own_average(tmp_path):
+    scenario = _continue_scenario(tmp_path)
+    folder = RunFolder(tmp_path, "crash")
+    # a crash and a cut look the same to a receiver (its token vanishes, it falls silent): a short grace
+    # makes the survivors take the silence as a departure well before the end (the default outlasts a 20 s cut);
+    # SIGKILL is a crash: no last word, its token vanishes with its session
+    code, out = _signal_agent_3(tmp_path, scenario, "crash", signal.SIGKILL, "--silence-grace", str(CRASH_GRACE))
+    assert code == 0, out
     survivors = [1, 2, 4, 5]
     target, w, y0 = independent_target(scenario, survivors)
     results = {i: json.loads(folder.agent_result(i).read_text()) for i in survivors}
@@ -192,6 +218,48 @@ def test_a_crash_with_continue_leaves_the_survivors_at_their_own_average(tmp_pat
     crashed = read_async_log(folder.async_log(3))
     assert 400 <= crashed.states.shape[0] - 1 < 4000  # it stepped, then stopped for good
     assert "bit-identical" in out  # the survivors' and the crashed agent's logs replay, whatever it held
+
+
+def test_a_sigterm_in_async_is_a_leave_its_neighbours_act_on_at_once_and_the_survivors_stay_exact(tmp_path):
+    """SIGTERM is the agent's own word (an abort of kind "stopped"): its neighbours drop the edge at once,
+    long before the default silence grace (60 s, beyond this 20 s run) could count a silence as a departure."""
+    scenario = _continue_scenario(tmp_path)
+    folder = RunFolder(tmp_path, "leave")
+    code, out = _signal_agent_3(tmp_path, scenario, "leave", signal.SIGTERM)
+    assert code == 0, out  # on_departure = "continue": the survivors' run is a whole run
+    leaver = json.loads(folder.agent_result(3).read_text())
+    assert leaver["status"] == "stopped" and "SIGTERM" in leaver["error"], leaver
+    survivors = [1, 2, 4, 5]
+    target, w, y0 = independent_target(scenario, survivors)
+    results = {i: json.loads(folder.agent_result(i).read_text()) for i in survivors}
+    for i, r in results.items():
+        a = r["asynchronous"]
+        assert r["status"] == "done" and a["flushed"], (i, r)
+        assert a["dropped"] == ([3] if i in (2, 4) else []), f"agent {i}: {a['dropped']}"  # 3's neighbours
+        assert abs(r["final_y"][0] - target) <= 1e-6, f"agent {i}: y(T) = {r['final_y']}, survivors' {target}"
+        assert a["silence"]["grace_s"] == 60.0  # the default: no silence could have dropped agent 3 by T
+    for i in (2, 4):
+        assert f"agent {i} dropped neighbour 3" in folder.agent_log(i).read_text(errors="replace")
+        assert "it stopped (stopped)" in folder.agent_log(i).read_text(errors="replace")
+    start = math.fsum(w[i] * y0[i] for i in survivors)
+    end = math.fsum(w[i] * results[i]["final_z"][0] for i in survivors)
+    assert abs(end - start) / math.fsum(abs(w[i] * y0[i]) for i in survivors) <= 1e-12
+    assert "bit-identical" in out
+
+
+def test_a_sigterm_in_async_with_on_departure_stop_stops_every_agent_naming_the_one_that_left(tmp_path):
+    folder = RunFolder(tmp_path, "stop")
+    code, out = _signal_agent_3(tmp_path, SMALL, "stop", signal.SIGTERM)  # the file's policy: stop
+    assert code == 1, out
+    results = {i: json.loads(folder.agent_result(i).read_text()) for i in (1, 2, 3, 4, 5)}
+    assert results[3]["status"] == "stopped" and "SIGTERM" in results[3]["error"], results[3]
+    for i in (2, 4):  # its neighbours stop on its own word, naming it
+        r = results[i]
+        assert r["status"] == "fault" and r["culprit"] == 3 and r["fault"] == "aborted", (i, r)
+        assert "neighbour agent 3 is gone" in r["error"] and 'on_departure = "stop"' in r["error"], r["error"]
+    for i, theirs in ((1, (2, 5)), (5, (4, 1))):  # the rest stop on the next word: no one runs on in a torn network
+        assert results[i]["status"] == "fault" and results[i]["culprit"] in theirs, (i, results[i])
+    assert "agent 3" in out
 
 
 def test_a_forged_flow_message_is_a_conflict_naming_its_sender(tmp_path):

@@ -158,9 +158,9 @@ class Progress:
             if len(alive) < n:
                 missing = sorted(set(self.spec.ids) - alive)
                 return (f"  designing / connecting: {len(alive)}/{n} agents at the start barrier"
-                        f"{_some(' (waiting for agents ', missing, ')')}")
+                        f" (waiting for agents {protocol.ids_text(missing)})")
             not_yet = sorted(set(self.spec.ids) - ready)
-            return f"  start barrier: {len(ready)}/{n} agents ready{_some(' (not yet ', not_yet, ')')}"
+            return f"  start barrier: {len(ready)}/{n} agents ready (not yet {protocol.ids_text(not_yet)})"
         frac = done / self.total
         if self.spec.is_async:  # each agent its own number of steps: the least advanced by its own horizon
             frac = min(self.rows[i] / (self.spec.n_steps_of(i) + 1) for i in self.spec.ids)
@@ -172,13 +172,6 @@ class Progress:
             rate = f"  {per_s:6.0f} steps/s"
             eta = f"  ETA {max(self.total - done, 0) / per_s:5.1f} s"
         return f"  [{bar:<30}] {100 * frac:5.1f}%  step {max(done - 1, 0)}/{self.spec.n_steps}{rate}{eta}"
-
-
-def _some(prefix: str, ids: list[int], suffix: str) -> str:
-    if not ids:
-        return ""
-    shown = ", ".join(map(str, ids[:8])) + (", ..." if len(ids) > 8 else "")
-    return f"{prefix}{shown}{suffix}"
 
 
 def _interrupt(signum, frame):
