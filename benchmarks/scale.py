@@ -141,12 +141,17 @@ def main() -> None:
     p.add_argument("--start", default="fork", choices=("fork", "exec"))
     p.add_argument("--barrier-timeout", type=float, default=300.0, help="s (default 300: a 256-agent start)")
     p.add_argument("--timeout", type=float, default=900.0, help="s per case before it is stopped")
+    p.add_argument("--keep", type=Path, default=None,
+                   help="keep every run folder (logs, results, recording) in this directory, for a look afterwards")
     args = p.parse_args()
     ns = [16] if args.quick else [int(x) for x in args.ns.split(",")]
     topologies = ["ring"] if args.quick else args.topologies.split(",")
     steps = 10 if args.quick else args.steps
     cases = []
     with tempfile.TemporaryDirectory(prefix="scale-") as tmp:
+        if args.keep is not None:
+            args.keep.mkdir(parents=True, exist_ok=True)
+            tmp = str(args.keep)
         for n in ns:
             for topology in topologies:
                 print(f"{topology}-{n}: running (load {os.getloadavg()[0]:.1f})", file=sys.stderr, flush=True)
@@ -163,7 +168,8 @@ def main() -> None:
              "load": round(c["load_before"][0], 1)} for c in cases]
     print_table(rows)
     path = write_results("scale_quick" if args.quick else "scale",
-                         {"args": {k: v for k, v in vars(args).items() if k != "out"}, "cases": cases}, args.out)
+                         {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "out"},
+                          "cases": cases}, args.out)
     print(f"wrote {path}", file=sys.stderr)
     if not all(c["exit_code"] == 0 for c in cases):
         raise SystemExit(1)

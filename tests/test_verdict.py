@@ -220,3 +220,31 @@ def test_a_barrier_asks_for_the_few_ready_tokens_it_lacks_and_for_every_token_on
     many = set(range(1, REFRESH_FEW + 2))
     assert refresh_keys("r", many, True, "dg", progressed=True) == []  # tokens still come: no query of all 3N
     assert refresh_keys("r", many, True, "dg", progressed=False) == [keys.tokens_all("r")]
+
+
+def test_a_barrier_stops_its_hellos_once_its_out_neighbours_are_ready_and_the_monitor_is_there():
+    """Each wait of the loop is one tick of a script: out-neighbour 2 is ready after tick 2, the monitor
+    after tick 3, the whole run after tick 6.  A hello is sent only while someone still needs it."""
+    from types import SimpleNamespace
+
+    from agent_runtime.agent.barrier import start_barrier
+
+    sent = []
+    p = SimpleNamespace(ready=set(), alive=set(), monitor=False)
+    script = {2: lambda: p.ready.add(2), 3: lambda: setattr(p, "monitor", True), 6: lambda: p.ready.update({1, 3, 4})}
+    ticks = iter(range(1, 100))
+
+    def wait_any(timeout):
+        script.get(next(ticks), lambda: None)()
+
+    link = SimpleNamespace(env=SimpleNamespace(run="r", digest="dg"), z_writer=SimpleNamespace(hello=lambda: "z"),
+                           tel_writer=SimpleNamespace(telemetry_hello=lambda: "tel"), put_z=sent.append,
+                           put_telemetry=sent.append, declare_token=lambda key: sent.append(f"token {key}"),
+                           refresh_tokens=lambda keys: None)
+    receiver = SimpleNamespace(presence=p, slots=SimpleNamespace(hello={4}), aborted={}, wait_any=wait_any)
+    start_barrier(agent_id=1, ids=[1, 2, 3, 4], need={1, 2, 3, 4}, in_neighbours=[4], out_neighbours=[2], link=link,
+                  receiver=receiver, timeout=60.0, want_monitor=True)
+    hellos = [s for s in sent if not s.startswith("token")]
+    # loop 1: both; loop 2 (2 not yet ready): both; loop 3 (2 ready, no monitor): telemetry only; then none
+    assert hellos == ["z", "tel", "z", "tel", "tel"], sent
+    assert sum(s.startswith("token") for s in sent) == 1  # its own ready token, once

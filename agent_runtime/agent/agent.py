@@ -137,7 +137,8 @@ class Agent:
         spec, ms = self.spec, self.membership
         # with open membership the run starts without its scheduled joiners: they enter at their step
         need = {i for i in spec.ids if ms is None or spec.window(i)[0] == 0}
-        start_barrier(agent_id=self.i, ids=spec.ids, need=need, in_neighbours=self.union_in, link=self.link,
+        start_barrier(agent_id=self.i, ids=spec.ids, need=need, in_neighbours=self.union_in,
+                      out_neighbours=self.union_out, link=self.link,
                       receiver=self.receiver, timeout=self.opts.barrier_timeout,
                       want_monitor=self.opts.monitor and self.opts.telemetry,
                       run_in_progress=(lambda: ms.run_in_progress) if ms is not None else (lambda: False))

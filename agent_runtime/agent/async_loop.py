@@ -288,6 +288,7 @@ class AsyncAgentProcess:
                      self.i, self.env.run, self.h, self.setup.n_steps, self.rate, self.faults.describe(),
                      list(self.neighbours))
             start_barrier(agent_id=self.i, ids=spec.ids, need=set(spec.ids), in_neighbours=self.neighbours,
+                          out_neighbours=self.neighbours,  # undirected: the same
                           link=self.link, receiver=self.receiver, timeout=opts.barrier_timeout,
                           want_monitor=opts.monitor and opts.telemetry)
             self._t0 = time.monotonic()

@@ -34,12 +34,18 @@ REFRESH_FEW = 8
 
 
 def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], in_neighbours: Sequence[int],
-                  link: Link, receiver: Receiver, timeout: float, want_monitor: bool,
+                  out_neighbours: Sequence[int], link: Link, receiver: Receiver, timeout: float, want_monitor: bool,
                   run_in_progress=lambda: False) -> None:
     """Return when every agent of ``need`` is ready and the monitor is there (or the run is already going).
 
     Raises an ``AgentFault`` (``BARRIER``) naming what is missing after ``timeout`` seconds, or
     (``ABORTED``) as soon as an in-neighbour gave up.
+
+    The hellos stop once no one needs them: an out-neighbour declares its ready token only after a
+    hello of each of its in-neighbours came, so once every out-neighbour of ``need`` is ready, this
+    agent's hellos have all arrived; and the monitor declares its token only after every agent's
+    telemetry hello came.  A long wait at the barrier (a large run still starting) then costs the
+    waiting agents no messages, only tokens.
     """
     ready_declared = False
     deadline = time.monotonic() + timeout
@@ -51,10 +57,14 @@ def start_barrier(*, agent_id: int, ids: Sequence[int], need: Collection[int], i
     p = receiver.presence
     hello_period = HELLO_PERIOD
     seen_at_refresh = 0
+    out_set = {j for j in out_neighbours if j in need}
+    first = True
     while True:
-        link.put_z(link.z_writer.hello())
-        if want_monitor:
+        if first or not out_set <= p.ready:
+            link.put_z(link.z_writer.hello())
+        if want_monitor and (first or not p.monitor):
             link.put_telemetry(link.tel_writer.telemetry_hello())
+        first = False
         receiver.wait_any(hello_period)
         hello_period = min(1.5 * hello_period, HELLO_MAX)
         if not ready_declared and receiver.slots.hello >= in_set:
