@@ -452,14 +452,15 @@ def test_an_async_run_survives_a_20_s_cut_and_reaches_the_exact_average(fabric, 
     refused = {f"agent {i}": r["rejected"] for i, r in results.items() if r["rejected"]}
     if s["rejected"]:
         refused["monitor"] = s["rejected"]
+    assert all(set(n) <= MISROUTED for n in refused.values()), refused  # a key's refusals only (below)
+    # the monitor exits 1 when it refused something itself (its recording is then not clean), else 0
+    assert monitor_exit == (1 if s["rejected"] else 0), (s["rejected"], procs.log("monitor"))
+    if not s["rejected"]:  # nothing misrouted reached the monitor: every row of every agent, the cut's resent
+        assert s["complete"] and short == {} and s["status"] == "complete", (short, s)
     if refused:  # the numbers are right (above); what remains is zenoh's, not ours: said, not hidden
-        assert all(set(n) <= MISROUTED for n in refused.values()) and monitor_exit == 1, (refused, procs.log("monitor"))
         # a misrouted telemetry batch is refused, so rows may be missing even after the resends: said too
         pytest.xfail(f"zenoh 1.10 over TLS put messages under other keys after the clients reconnected; refused at "
                      f"the boundary: {refused}; rows missing at the monitor: {short or 'none'} (docs/async.md)")
-    # nothing misrouted: every row of every agent, those of the cut resent (agent/telemetry.Backlog)
-    assert s["complete"] and short == {}, (short, s)
-    assert monitor_exit == 0 and s["status"] == "complete", procs.log("monitor")
 
 
 # --------------------------------------------------------------------------- three sites, a router each
