@@ -253,10 +253,11 @@ def test_a_sigterm_in_async_with_on_departure_stop_stops_every_agent_naming_the_
     assert code == 1, out
     results = {i: json.loads(folder.agent_result(i).read_text()) for i in (1, 2, 3, 4, 5)}
     assert results[3]["status"] == "stopped" and "SIGTERM" in results[3]["error"], results[3]
-    for i in (2, 4):  # its neighbours stop on its own word, naming it
+    for i, other in ((2, 4), (4, 2)):  # its neighbours stop on its word, or on the other's that relays it
         r = results[i]
-        assert r["status"] == "fault" and r["culprit"] == 3 and r["fault"] == "aborted", (i, r)
-        assert "neighbour agent 3 is gone" in r["error"] and 'on_departure = "stop"' in r["error"], r["error"]
+        assert r["status"] == "fault" and r["fault"] == "aborted" and r["culprit"] in (3, other), (i, r)
+        assert "agent 3" in r["error"] and 'on_departure = "stop"' in r["error"], r["error"]
+    assert 3 in (results[2]["culprit"], results[4]["culprit"])  # the first to stop heard it from agent 3 itself
     for i, theirs in ((1, (2, 5)), (5, (4, 1))):  # the rest stop on the next word: no one runs on in a torn network
         assert results[i]["status"] == "fault" and results[i]["culprit"] in theirs, (i, results[i])
     assert "agent 3" in out
