@@ -328,11 +328,14 @@ class Monitor:
     # --- the loop -------------------------------------------------------------------------
     def _finished(self, quiet_since: float) -> bool:
         quiet = time.monotonic() - quiet_since
-        if self.ledger.complete:  # every step is in: wait for the agents' last words (sent right after)
+        if self.ledger.complete:
+            # Every step is in: wait for every agent's last words, which it sends before its session (and its
+            # token) goes, and which may come up to LAST_WORDS after the token's end (another route).  Not
+            # only for a "done": a forged "done" with a copied incarnation would otherwise end the recording
+            # before the real events that contradict it arrive (seen under load: the forgery went unnamed).
             now = time.monotonic()
             silent = {j for j, at in self.vanished.items() if now - at > LAST_WORDS}
-            return (self.said_over - set(self.vanished)) | silent | self.done >= set(self.spec.ids) or \
-                quiet > self.cfg.stage_timeout
+            return silent >= set(self.spec.ids) or quiet > self.cfg.stage_timeout
         unfinished = {i for i in self.spec.ids if not self.ledger.agent_complete(i)}
         # An agent that did not say why it is over (its token vanished, or it said it is done) may have sent
         # its last rows and words before its token went: they travel on other keys and may come later (seen
