@@ -17,9 +17,10 @@ an agent id, or with a sequence number that does not increase, is refused.
 "clean" that nothing was rejected as well (a refused message means someone
 else spoke on the run's keys: the monitor then exits 1, by hand as under
 ``consensus run``).
-The monitor stops when the recording is complete, or when every agent that
-is not complete has finished, failed or left and nothing arrived for a
-while; it never waits for a message forever.
+The monitor stops when the recording is complete and every agent's token is
+gone (its last words come before), or when every agent that is not complete
+has finished, failed or left and nothing arrived for a while; it never waits
+for a message forever.
 """
 from __future__ import annotations
 
