@@ -238,7 +238,7 @@ def run_one(scenario: Path, timing: str, factor: float | None, t_final: float, w
     out: dict[str, Any] = {"timing": timing, "factor": factor, "t_final": t_final, "wall_s": wall,
                            "exit_codes": codes, "done": len(done), "n": len(spec.ids), "load_before": load_before,
                            "relay_connections": relay_connections, "relay_mb": relay_bytes / 1e6,
-                           "failed": {i: tails[i] for i in tails}}
+                           "failed": tails}
     if len(done) != len(spec.ids):
         out["ok"] = False
         return out

@@ -168,8 +168,7 @@ def main() -> None:
              "load": round(c["load_before"][0], 1)} for c in cases]
     print_table(rows)
     path = write_results("scale_quick" if args.quick else "scale",
-                         {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k != "out"},
-                          "cases": cases}, args.out)
+                         {"args": {k: v for k, v in vars(args).items() if k != "out"}, "cases": cases}, args.out)
     print(f"wrote {path}", file=sys.stderr)
     if not all(c["exit_code"] == 0 for c in cases):
         raise SystemExit(1)
