@@ -260,6 +260,36 @@ def test_survivors_of_a_departure_reach_the_average_of_their_own_entry_values(sm
     assert all(same_bits(again[i].states, res.runs[i].states) for i in survivors)
 
 
+def test_a_scheduled_join_and_leave_on_the_agents_own_clocks_keep_the_finishers_sum_exact(tmp_path) -> None:
+    text = SMALL.read_text().replace('timing = "async"', 'timing = "async"\non_departure = "continue"', 1)
+    text = text.replace("id = 3\n", "id = 3\nleave_at = 4.0\n", 1).replace("id = 5\n", "id = 5\njoin_at = 2.0\n", 1)
+    (tmp_path / "members.toml").write_text(text)
+    spec = load_scenario(tmp_path / "members.toml", t_final=20.0)
+    dyn = dynamics_of(spec)
+    res = simulate_async(spec, dyn, FAULTS)
+    h3, h5 = spec.h_of(3), spec.h_of(5)
+    joiner, leaver = res.runs[5], res.runs[3]
+    # the joiner enters at its step 2 / h_5 from x0, z = y there; the leaver publishes its state at t = 4, then goes
+    assert joiner.first == round(2.0 / h5) and joiner.published[0].seq == joiner.first
+    assert joiner.published[0].t == 2.0 and joiner.t_local[0] == 2.0
+    assert same_bits(joiner.states[0], dyn[5].initial_state(spec.agent(5).x0, spec.agent(5).xi0))
+    assert leaver.departed is not None and leaver.steps == round(4.0 / h3) and not leaver.published[-1].final
+    for i in (1, 4):  # agent 5's neighbours used nothing of it before it entered
+        assert min(seq for used in res.runs[i].record.steps for j, _, seq in used if j == 5) >= joiner.first
+    finishers = [1, 2, 4, 5]
+    w = {i: spec.weight(i) for i in spec.ids}
+    y0 = {a.id: float((np.asarray(a.plant.C) @ np.asarray(a.x0))[0]) for a in spec.agents}
+    value = math.fsum(w[i] * y0[i] for i in finishers) / math.fsum(w[i] for i in finishers)
+    total = math.fsum(w[i] * res.runs[i].final_z[0] for i in finishers)
+    assert abs(total - math.fsum(w[i] * y0[i] for i in finishers)) <= 1e-12 * sum(w[i] * abs(y0[i]) for i in finishers)
+    for i in finishers:
+        assert abs(float(dyn[i].output(res.runs[i].states[-1])[0]) - value) <= 1e-6, i
+    assert res.flush_complete and abs(res.largest_error) <= 1e-6
+    again = replay_network(async_setups(spec, dyn), initial_states(spec, dyn),
+                           {i: r.record for i, r in res.runs.items()})
+    assert all(same_bits(again[i].states, res.runs[i].states) for i in spec.ids)
+
+
 def test_staggered_starts_and_several_output_channels(small) -> None:
     spec = load_scenario(MIMO, timing="async", t_final=3.0)
     dyn = dynamics_of(spec)

@@ -263,6 +263,51 @@ def test_a_sigterm_in_async_with_on_departure_stop_stops_every_agent_naming_the_
     assert "agent 3" in out
 
 
+def _membership_scenario(tmp_path: Path) -> Path:
+    """The small scenario with agent 5 joining at its t = 2 and agent 3 leaving at its t = 4 (own clocks)."""
+    text = _continue_scenario(tmp_path).read_text()
+    text = text.replace("id = 3\n", "id = 3\nleave_at = 4.0\n", 1).replace("id = 5\n", "id = 5\njoin_at = 2.0\n", 1)
+    scenario = tmp_path / "async-members.toml"
+    scenario.write_text(text)
+    return scenario
+
+
+def test_a_scheduled_join_and_leave_keep_the_sum_exact_and_the_finishers_at_their_own_average(tmp_path):
+    scenario = _membership_scenario(tmp_path)
+    proc = run(tmp_path, "members", scenario, *FAULTS, "--fault-seed", "5")
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out
+    folder = RunFolder(tmp_path, "members")
+    spec = load_scenario(scenario, t_final=float(T_FINAL))
+    finishers = [1, 2, 4, 5]
+    target, w, y0 = independent_target(scenario, finishers)  # agent 5 enters with its own output C x0
+    results = {i: json.loads(folder.agent_result(i).read_text()) for i in spec.ids}
+    h3, h5 = spec.h_of(3), spec.h_of(5)
+    assert results[3]["status"] == "left" and results[3]["step"] == round(4.0 / h3), results[3]
+    for i in finishers:
+        r = results[i]
+        assert r["status"] == "done", r
+        assert abs(r["final_y"][0] - target) <= 1e-6, f"agent {i}: y(T) = {r['final_y']}, its component's {target}"
+        assert r["asynchronous"]["flushed"] and r["asynchronous"]["dropped"] == ([3] if i in (2, 4) else [])
+    start = math.fsum(w[i] * y0[i] for i in finishers)
+    end = math.fsum(w[i] * results[i]["final_z"][0] for i in finishers)
+    assert abs(end - start) / math.fsum(abs(w[i] * y0[i]) for i in finishers) <= 1e-12
+    # the joiner's life begins at its step 400 from x0, and nobody used a value of it before that
+    first5, n5 = round(2.0 / h5), spec.n_steps_of(5)
+    log5 = read_async_log(folder.async_log(5))
+    assert log5.states.shape[0] == n5 - first5 + 1
+    assert log5.states[0, -1] == y0[5]  # z_5 = y_5 = C_5 x_5(0) at its entry
+    for i in (1, 4):  # its neighbours
+        used = [seq for step in read_async_log(folder.async_log(i)).record.steps for j, _, seq in step if j == 5]
+        assert used and min(used) >= first5, f"agent {i} used agent 5's sequence {min(used)} before its entry"
+    tab = read_trajectories(str(tmp_path / "members.rrd"))
+    for i, (k0, k1) in {3: (0, round(4.0 / h3)), 5: (first5, n5), 1: (0, spec.n_steps_of(1))}.items():
+        rows = tab["agent"] == i
+        np.testing.assert_allclose(tab["t"][rows], np.arange(k0, k1 + 1) * spec.h_of(i), rtol=0, atol=1e-9)
+    assert "bit-identical" in out and "recording" in out and ": complete" in out
+    assert "agent 5 joined at t = 2" in out and "agent 3 left at t = 4" in out
+
+
 def test_a_forged_flow_message_is_a_conflict_naming_its_sender(tmp_path):
     spec = load_scenario(SMALL, t_final=float(T_FINAL))
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -109,3 +109,57 @@ def test_the_backlog_resends_everything_kept_once_the_route_to_the_monitor_is_ba
     assert b.resend_due(230.0, matching=True) == []  # then pruned as before, and no more resends
     assert [f[1] for _, f in b._kept] == [200, 205, 210, 215, 221, 230]
     assert b.resend_due(300.0, matching=True) == []
+
+
+class _Batches:
+    """A stand-in for TelemetryBuffer: one batch per row, its fields the step, re-encoded with a new number."""
+
+    def __init__(self) -> None:
+        self.seq = 0
+
+    def add(self, k, s, v, final=False):
+        self.last = (k,)
+        return self.encode(self.last)
+
+    def encode(self, fields):
+        self.seq += 1
+        return (self.seq, fields[0])
+
+
+def test_a_stream_resends_the_rows_put_while_the_monitor_had_no_route_and_waits_for_it_at_the_end(caplog):
+    from agent_runtime.agent.telemetry import TelemetryStream
+
+    puts: list[tuple[int, int]] = []
+    route = {"up": True, "looks": 0}
+
+    def matched() -> bool:
+        route["looks"] += 1
+        return route["up"]
+
+    stream = TelemetryStream(_Batches(), puts.append, matched, Backlog(keep=30.0), agent_id=7)
+    stream.row(0, None, None)
+    route["up"] = False  # a router link closed under load: the puts go nowhere, nothing fails
+    stream.row(1, None, None)
+    stream.row(2, None, None)
+    assert [k for _, k in puts] == [0, 1, 2] and stream.lost_puts == 2
+    assert "agent 7: no route to the monitor's telemetry subscriber at step 1" in caplog.text
+    route["up"] = True
+    stream.row(3, None, None)  # the route is back: everything kept goes again, under new numbers
+    assert [k for _, k in puts] == [0, 1, 2, 3, 0, 1, 2, 3]
+    assert [n for n, _ in puts] == list(range(1, 9)) and "route is back at step 3" in caplog.text
+    # at the end, a route gone is waited for (bounded), then what is kept is resent
+    route["up"], route["looks"] = False, 0
+    stream.row(4, None, None)
+    flips = iter([False, False, True])
+    stream.matched = lambda: next(flips, True)
+    del puts[:]
+    stream.settle(timeout=5.0, k=4)
+    assert [k for _, k in puts] == [0, 1, 2, 3, 4]
+    # a route that never comes back costs the timeout and says what may be missing; no monitor: no wait
+    stream.matched = lambda: False
+    stream.settle(timeout=0.2, k=4)
+    assert "no route to the monitor for" in caplog.text and "may be missing from the recording" in caplog.text
+    quiet = TelemetryStream(_Batches(), puts.append, None, Backlog(keep=30.0), agent_id=8)
+    quiet.row(0, None, None)
+    quiet.settle(timeout=60.0, k=0)  # returns at once: nothing is expected to listen
+    assert quiet.lost_puts == 0

@@ -45,9 +45,10 @@ from tests.test_network import agent_blocks, graph_edges, oracle_laplacian, orac
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 BUNDLED = sorted(p for p in SCENARIOS.glob("*.toml")
-                 if p.name not in ("paper-as-printed.toml", "membership.toml", "async.toml"))
+                 if p.name not in ("paper-as-printed.toml", "membership.toml", "async.toml", "async-membership.toml"))
 # membership.toml schedules a join and a leave: the fast mode refuses it (test below); async.toml has
-# timing = "async", each agent with its own h: no lockstep reference (tests/test_async_network.py)
+# timing = "async", each agent with its own h, and async-membership.toml: no lockstep reference
+# (tests/test_async_network.py, tests/test_scenarios_bundled.py)
 FIELDS = ("y", "z", "u", "v")
 REL_TOL = 1e-12
 # t = 12 covers the switches at 5 and 10 (G1 -> G2 -> G1) of the periodic scenarios.

@@ -41,22 +41,24 @@ from viewer.sinks import (DEFAULT_CONNECT_URL, ViewerSinks, add_viewer_arguments
                           sinks_from_args, tcp_problem, viewer_argv, web_viewer_url)
 
 PAPER = SCENARIOS / "paper.toml"
+ASYNC = SCENARIOS / "async.toml"
 SHOTS = os.environ.get("CONSENSUS_LIVE_SHOTS")
 URL_LINE = re.compile(r"^live viewer: open (http://\S+)$", re.M)
 CHROMIUM_ARGS = ["--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                  "--ignore-gpu-blocklist"]
 RUN_ID = "live"
-IDS = (1, 2, 3, 4)
 LATER = 1000  # steps: the kept screenshots (CONSENSUS_LIVE_SHOTS) are taken this much further into the run
 
 
 class Launcher:
     """``consensus run`` in the background (run id RUN_ID); its stderr collected line by line as it comes."""
 
-    def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None) -> None:
+    def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None, scenario: Path = PAPER) -> None:
         self.runs = tmp / "runs"
         self.run_dir = self.runs / RUN_ID
-        self.proc = subprocess.Popen(consensus("run", str(PAPER), "--runs-dir", str(self.runs), "--run-id", RUN_ID,
+        self.scenario = scenario
+        self.ids = load_scenario(scenario).ids
+        self.proc = subprocess.Popen(consensus("run", str(scenario), "--runs-dir", str(self.runs), "--run-id", RUN_ID,
                                                *args),
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
                                      text=True, cwd=tmp, env=env, start_new_session=True)
@@ -95,11 +97,11 @@ class Launcher:
 
     def wait_running(self, timeout: float = 180) -> None:
         """Until every agent has passed the start barrier (its result file says so)."""
-        wait_running(self.run_dir, IDS, timeout, alive={"consensus run": self.proc})
+        wait_running(self.run_dir, self.ids, timeout, alive={"consensus run": self.proc})
 
     def watch(self) -> Watch:
         """The run's telemetry, with the launcher's certificate from the run's own bundle (secure by default)."""
-        return Watch.secure(load_scenario(PAPER), RUN_ID, self.run_dir / "secure")
+        return Watch.secure(load_scenario(self.scenario), RUN_ID, self.run_dir / "secure")
 
     def wait(self, timeout: float) -> int:
         code = self.proc.wait(timeout=timeout)
@@ -122,16 +124,16 @@ def agent_statuses(run_dir: Path) -> list[str]:
 def still_running(launcher: Launcher) -> bool:
     """The launcher runs, every agent says it steps, and the monitor has not summed up."""
     statuses = agent_statuses(launcher.run_dir)
-    return (launcher.proc.poll() is None and len(statuses) == 4 and set(statuses) == {"running"}
+    return (launcher.proc.poll() is None and len(statuses) == len(launcher.ids) and set(statuses) == {"running"}
             and not RunFolder.at(launcher.run_dir).monitor_summary.exists())
 
 
 def a_little_later(run: Launcher) -> None:
     """Until the run has gone LATER steps further than now (or is over): for the kept screenshots."""
     with run.watch() as watch:
-        wait_for(lambda: max(watch.step(i) for i in IDS) >= 0, "a step of the run", 120, alive={"run": run.proc})
-        target = max(watch.step(i) for i in IDS) + LATER
-        poll_until(lambda: min(watch.step(i) for i in IDS) >= target or not still_running(run), 600)
+        wait_for(lambda: max(watch.step(i) for i in run.ids) >= 0, "a step of the run", 120, alive={"run": run.proc})
+        target = max(watch.step(i) for i in run.ids) + LATER
+        poll_until(lambda: min(watch.step(i) for i in run.ids) >= target or not still_running(run), 600)
 
 
 def _kept(src: Path, name: str) -> None:
@@ -313,6 +315,28 @@ def test_two_served_runs_at_once_get_their_own_ports_serve_from_the_start_and_bo
 
 
 @pytest.mark.processes
+@pytest.mark.timeout(400)
+def test_an_async_run_is_served_as_a_lockstep_run_is_from_the_start_and_its_file_is_complete(tmp_path: Path) -> None:
+    run = Launcher(tmp_path, "--t-final", "2", "--viewer", "serve", "--serve-linger", "2", scenario=ASYNC)
+    try:
+        url = run.url()
+        with urllib.request.urlopen(url, timeout=30) as page:  # before the agents exist
+            assert page.status == 200 and b"<html" in page.read(4096).lower()
+        code = run.wait(300)
+    finally:
+        run.kill()
+    text = run.stderr
+    assert code == 0, text + run.stdout
+    assert text.index("live viewer: open") < text.index(" agent processes + monitor")
+    assert "viewer server stopped after 2 s" in text
+    summary = MonitorSummary.read(RunFolder.at(run.run_dir).monitor_summary)
+    assert summary.status is MonitorStatus.COMPLETE and summary.viewer_error is None, summary
+    spec = load_scenario(ASYNC, t_final=2.0)
+    assert summary.rows == {str(i): spec.n_steps_of(i) + 1 for i in spec.ids}  # each agent's own steps, once
+    assert "bit-identical" in run.stdout and ": complete" in run.stdout
+
+
+@pytest.mark.processes
 @pytest.mark.timeout(300)
 def test_a_viewer_that_goes_away_during_the_run_fails_the_run_and_the_file_stays_complete(tmp_path: Path) -> None:
     from viewer.sinks import rerun_executable
@@ -394,7 +418,8 @@ def test_the_native_viewer_shows_the_run_while_it_goes(tmp_path: Path) -> None:
 @pytest.mark.viewer
 @pytest.mark.processes
 @pytest.mark.timeout(600)
-def test_the_web_viewer_in_a_browser_shows_the_served_run_while_it_goes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("scenario", [PAPER, ASYNC], ids=["lockstep", "async"])
+def test_the_web_viewer_in_a_browser_shows_the_served_run_while_it_goes(tmp_path: Path, scenario: Path) -> None:
     exe = shutil.which("chromium") or shutil.which("chromium-browser")
     if exe is None:
         pytest.skip("no chromium executable (Debian: apt-get install -y chromium)")
@@ -403,7 +428,8 @@ def test_the_web_viewer_in_a_browser_shows_the_served_run_while_it_goes(tmp_path
         from playwright.sync_api import sync_playwright
     except ImportError:
         pytest.skip("playwright is not installed (pip install playwright)")
-    run = Launcher(tmp_path, "--realtime-factor", "0.25", "--viewer", "serve", "--serve-linger", "0")
+    run = Launcher(tmp_path, "--realtime-factor", "0.25", "--viewer", "serve", "--serve-linger", "0",
+                   scenario=scenario)
     try:
         url = run.url()
         with sync_playwright() as p:
@@ -432,7 +458,7 @@ def test_the_web_viewer_in_a_browser_shows_the_served_run_while_it_goes(tmp_path
                     a_little_later(run)
                     if still_running(run):
                         page.screenshot(path=str(shot), timeout=120_000)
-                    _kept(shot, "live-web-viewer.png")
+                    _kept(shot, "live-web-viewer.png" if scenario == PAPER else "live-web-viewer-async.png")
             finally:
                 browser.close()
         assert run.interrupt() == 130

@@ -191,9 +191,11 @@ def test_the_ledger_keeps_every_step_exactly_once():
     led = TelemetryLedger(spec)
     for j in spec.ids:
         led.add(batch(spec, j, 0, 3, seq=0))
-    with pytest.raises(WireError) as info:
-        led.add(batch(spec, 1, 0, 3, seq=1))
-    assert info.value.reason is Reject.DUPLICATE
+    with pytest.raises(WireError) as info:  # the same batch again: its sequence number does not increase
+        led.add(batch(spec, 1, 0, 3, seq=0))
+    assert info.value.reason is Reject.SEQUENCE
+    led.add(batch(spec, 1, 0, 3, seq=1))  # the same rows under a new number: the agent's resend, counted, kept once
+    assert led.resent_rows == 3 and led.rows_per_agent()[1] == 3 and not led.conflicts
     with pytest.raises(WireError) as info:
         led.add(batch(spec, 1, 2, 2, seq=2, shift=1.0))  # overlaps step 2 with other values
     assert info.value.reason is Reject.OVERLAP and led.conflicts

@@ -653,6 +653,20 @@ def test_async_refuses_an_unbalanced_digraph_even_when_allowed(tmp_path: Path) -
     assert any(p.startswith('allow_unbalanced: timing = "async" cannot keep the predicted limit') for p in err.problems)
 
 
+def test_async_takes_scheduled_joins_and_leaves_on_each_agents_own_step(tmp_path: Path) -> None:
+    members = ASYNC.replace('timing = "async"', 'timing = "async"\non_departure = "continue"')
+    text = members.replace("h = 0.005", "h = 0.005\nleave_at = 0.6").replace("h = 0.02", "h = 0.02\njoin_at = 0.2")
+    spec = load_scenario(write(tmp_path, text))
+    # each agent's window on its own clock: (first step published, last step published)
+    assert [spec.async_window(i) for i in spec.ids] == [(0, 120), (0, 100), (10, 50)]
+    # a time between an agent's own steps, and a schedule without "continue", are named with the step it needs
+    err = load_error(write(tmp_path, members.replace("h = 0.02", "h = 0.02\njoin_at = 0.25"), "b.toml"))
+    assert err.problems == ("agents (agent 3).join_at: must be a whole number of steps h = 0.02; join_at / h = 12.5",)
+    err = load_error(write(tmp_path, ASYNC.replace("h = 0.02", "h = 0.02\njoin_at = 0.2"), "c.toml"))
+    assert err.problems == ('agents (agent 3).join_at: needs on_departure = "continue" (with "stop" a departure '
+                            "stops the run)",)
+
+
 def test_async_refuses_a_switching_schedule(tmp_path: Path) -> None:
     text = ASYNC.replace('schedule = "fixed"', 'schedule = "periodic"\ndwell = 0.5').replace(
         "[topology.graphs.G]\nundirected = [[1, 2], [2, 3]]",

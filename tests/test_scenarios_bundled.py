@@ -46,8 +46,8 @@ def _args(path: Path) -> argparse.Namespace:
 
 # membership.toml has a scheduled join and leave: each component's own average is checked in
 # tests/test_membership.py (test_survivors_reach_the_average_of_their_own_entry_values_per_component);
-# async.toml (timing = "async") has no lockstep reference: test_the_async_scenario_converges below
-FIXED_MEMBERS = [p for p in BUNDLED if p.name not in ("membership.toml", "async.toml")]
+# async.toml and async-membership.toml (timing = "async") have no lockstep reference: the two async tests below
+FIXED_MEMBERS = [p for p in BUNDLED if p.name not in ("membership.toml", "async.toml", "async-membership.toml")]
 
 
 @pytest.mark.parametrize("path", FIXED_MEMBERS, ids=[p.stem for p in FIXED_MEMBERS])
@@ -173,3 +173,22 @@ def test_the_async_scenario_converges_with_faults_and_keeps_the_sum_exactly(caps
     assert np.abs(res.y_final - target).max() < 1e-6
     assert res.flush_complete and res.drift <= 1e-12
     assert np.ptp(y0) > 1.0
+
+
+def test_the_async_membership_scenario_ends_at_the_finishers_own_average_under_faults() -> None:
+    """scenarios/async-membership.toml: agent 6 joins at its t = 2, agent 3 leaves at its t = 8 (own clocks)."""
+    from agent_runtime.core.async_faults import FaultSpec
+    from agent_runtime.core.async_network import simulate_async
+
+    spec = load_scenario(SCENARIOS / "async-membership.toml")
+    dyn = {i: d for i, (d, _) in design_network(spec).items()}
+    res = simulate_async(spec, dyn, FaultSpec(loss=0.2, delay_ms=(0.0, 20.0), clock_drift=0.01, fault_seed=3))
+    finishers = [1, 2, 4, 5, 6]  # the ring without agent 3: a path, still connected
+    y0 = {a.id: float((np.asarray(a.plant.C) @ np.asarray(a.x0))[0]) for a in spec.agents}
+    value = sum(y0[i] for i in finishers) / len(finishers)  # every weight 1; agent 6 enters with C_6 x_6(0)
+    assert abs(value - sum(y0.values()) / len(y0)) > 1e-2  # the leave changed the average
+    for n, i in enumerate(spec.ids):
+        if i != 3:
+            assert abs(res.y_final[n, 0] - value) < 1e-6, (i, res.y_final[n])
+    assert res.runs[3].departed is not None and res.runs[6].first == 200
+    assert res.flush_complete and res.drift <= 1e-12

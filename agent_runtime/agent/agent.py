@@ -46,7 +46,7 @@ from agent_runtime.agent.link import Link
 from agent_runtime.agent.receive import Receiver, Rejections
 from agent_runtime.agent.slots import StageSlots
 from agent_runtime.agent.state import Phase, Position
-from agent_runtime.agent.telemetry import Events, TelemetryBuffer
+from agent_runtime.agent.telemetry import TELEMETRY_KEEP, Backlog, Events, TelemetryBuffer, TelemetryStream
 from agent_runtime.contract import protocol
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.presence import Presence
@@ -114,6 +114,7 @@ class Agent:
         waiting = dict(agent_id=i, receiver=self.receiver, link=self.link, position=self.position,
                        stage_timeout=opts.stage_timeout, describe_transport=opts.zenoh.describe)
         self.membership: Membership | None = None
+        self.telemetry: TelemetryStream | None = None
         self.waiting: Waiting
         if spec.open_membership:
             self.membership = Membership(agent_id=i, n_steps=spec.n_steps, in_neighbours=self.union_in,
@@ -146,14 +147,17 @@ class Agent:
     def run_steps(self) -> np.ndarray:
         spec, opts, dyn, ms = self.spec, self.opts, self.dyn, self.membership
         first = self.window[0]
-        tel = (TelemetryBuffer(dyn, self.link.tel_writer, spec.telemetry_every, spec.n_steps, spec.h, first)
-               if opts.telemetry else None)
+        self.telemetry = tel = (
+            TelemetryStream(TelemetryBuffer(dyn, self.link.tel_writer, spec.telemetry_every, spec.n_steps, spec.h,
+                                            first),
+                            self.link.put_telemetry, self.link.telemetry_matched if opts.monitor else None,
+                            Backlog(TELEMETRY_KEEP), self.i)
+            if opts.telemetry else None)
         t_start = time.monotonic()
         cpu_start = time.process_time()
         exchange = ZenohExchange(self.i, self.union_in, self.link.z_pub.put, self.link.z_writer,
                                  self.waiting.await_stage, book=ms.book if ms else None, sent=ms.sent if ms else None)
         position, slots = self.position, self.receiver.slots
-        put_telemetry = self.link.put_telemetry
 
         def before_step(k: int, mode: int) -> None:
             position.step = k
@@ -170,9 +174,7 @@ class Agent:
 
         def record(k: int, mem: Member, s: np.ndarray, v: np.ndarray) -> None:
             if tel is not None:
-                payload = tel.add(k, s, v, final=k == self.window[1])
-                if payload is not None:
-                    put_telemetry(payload)
+                tel.row(k, s, v, final=k == self.window[1])
 
         extra = {}
         if ms is not None:
@@ -224,6 +226,8 @@ class Agent:
                 self.result.status = AgentStatus.DONE
                 self._event(EventKind.DONE, f"agent {self.i} done at step {spec.n_steps}")
                 finish_done(self.i, self.union_out, self.link, self.receiver, self.opts.stage_timeout)
+            if self.telemetry is not None:
+                self.telemetry.settle(self.opts.stage_timeout, self.position.step)
             rejected = self.rejections.by_reason()
             if rejected:
                 log.warning("agent %d: rejected messages: %s", self.i, rejected)

@@ -36,7 +36,7 @@ from agent_runtime.agent.link import Link
 from agent_runtime.agent.receive import Rejections
 from agent_runtime.agent.slots import StageSlots
 from agent_runtime.agent.state import Phase, Position
-from agent_runtime.agent.telemetry import Backlog, Events, TelemetryBuffer
+from agent_runtime.agent.telemetry import TELEMETRY_KEEP, Backlog, Events, TelemetryBuffer, TelemetryStream
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.async_log import AsyncLogWriter
 from agent_runtime.contract.async_wire import AckPacket, FlowPacket
@@ -56,9 +56,6 @@ from agent_runtime.transport.inbox import Inbox, InboxKind
 log = logging.getLogger("consensus.agent")
 
 IDLE_SLICE = 0.05  # s: the longest single wait between looks at the rings (tokens and stops wake it at once)
-#: wall s of telemetry kept for a resend after a cut: more than the zenoh lease (about 10 s), in which puts are
-#: lost without the session knowing
-TELEMETRY_KEEP = 30.0
 RING_DEPTH = 256  # per neighbour: the ring drops the oldest when full, and only the newest is ever used
 
 
@@ -81,8 +78,10 @@ class AsyncAgentProcess:
         self.env = protocol.Envelope(opts.run_id, spec.digest)
         origin = protocol.Origin.new(i)
         self.h = spec.h_of(i)
+        self.first, self.last = spec.async_window(i)  # its scheduled join and leave, on its own clock
         self.setup = AsyncSetup(id=i, dynamics=dyn, weight=spec.weight(i), h=self.h, n_steps=spec.n_steps_of(i),
-                                neighbours=tuple(g.in_neighbours(i)), incarnation=origin.incarnation)
+                                neighbours=tuple(g.in_neighbours(i)), incarnation=origin.incarnation,
+                                first=self.first)
         a = spec.agent(i)
         self.agent = AsyncAgent(self.setup, dyn.initial_state(a.x0, a.xi0))
         self.result = AgentResult(agent=i)
@@ -159,7 +158,8 @@ class AsyncAgentProcess:
             if j not in self._handled:
                 self._handled.add(j)
                 watch.forget(j, time.monotonic())
-                self._depart(j, f"it stopped ({abort.fault}"
+                self._depart(j, f"it left at its step {abort.step}" if abort.fault == FaultKind.LEFT else
+                             f"it stopped ({abort.fault}"
                              + (f" because of agent {abort.culprit})" if abort.culprit is not None else ")"),
                              FaultKind.ABORTED)
         for j in [j for j in r.gone_at if j in self._neighbour_set]:  # any agent's token: only neighbours matter
@@ -208,31 +208,26 @@ class AsyncAgentProcess:
             self.steps_log.settle(used, self.agent.z)
 
     # --- the phases ------------------------------------------------------------------------
-    def _steps(self, tel: TelemetryBuffer | None) -> None:
+    def _steps(self, tel: TelemetryStream | None) -> None:
         agent, sender, steps_log, h = self.agent, self.sender, self.steps_log, self.h
         n = self.setup.n_steps
-        put_telemetry = self.link.put_telemetry
-
-        backlog, matched = self.backlog, self.link.telemetry_matched
-
         def row(k: int) -> None:
             if tel is not None:
-                payload = tel.add(k, agent.s, agent.consensus_input(), final=k == n)
-                if payload is not None:
-                    put_telemetry(payload)
-                    now = time.monotonic()
-                    backlog.add(now, tel.last)
-                    for fields in backlog.resend_due(now, matched()):  # the monitor's route is back after a cut
-                        put_telemetry(tel.encode(fields))
+                tel.row(k, agent.s, agent.consensus_input(), final=k == n or k == self.last)
 
+        if self.first:  # a scheduled joiner: nothing of it exists for the others before its own time first h
+            log.info("agent %d: joins at its t = %g (step %d)", self.i, self.first * h, self.first)
+            while time.monotonic() < (due := self._wall(self.first * h)):
+                self._idle_until(min(due, time.monotonic() + 1.0))
+                self._departures()
         if steps_log is not None:
             steps_log.initial(agent.s)
-        sender.flow(agent.message, 0.0)
-        row(0)
+        sender.flow(agent.message, self.first * h)
+        row(self.first)
         started = time.monotonic()
         cpu = time.process_time()
         late = 0.0
-        while not agent.stopped:
+        while not agent.stopped and agent.k < self.last:
             due = self._wall((agent.k + 1) * h)
             self._idle_until(due)
             if time.monotonic() - due > late:  # behind its own clock: the machine cannot keep the pace
@@ -243,11 +238,11 @@ class AsyncAgentProcess:
                 steps_log.step(agent.record.steps[-1], agent.s)  # before the message: anyone's input is logged
             sender.flow(msg, msg.t)
             row(agent.k)
-            if agent.k == 1:
+            if agent.k == self.first + 1:
                 self.result.launch_to_first_step = process_age()
         elapsed = time.monotonic() - started
         self.result.cpu_seconds = time.process_time() - cpu
-        self.result.steps_per_second = n / elapsed if elapsed > 0 else None
+        self.result.steps_per_second = (agent.k - self.first) / elapsed if elapsed > 0 else None
         self.late = late
 
     def _flush(self) -> None:
@@ -277,6 +272,16 @@ class AsyncAgentProcess:
             if self.agent.has_news():
                 self._settle()
 
+    def _leave(self) -> None:
+        """Its scheduled ``leave_at``: say so on ``z/<i>`` (its neighbours drop the edge's terms at once, exact by
+        construction) and to the monitor; what it published up to here stays good."""
+        agent = self.agent
+        text = f"agent {self.i} left at its t = {agent.k * self.h:g} (step {agent.k}), as scheduled"
+        self.link.put_z(self.link.z_writer.abort(agent.k, FaultKind.LEFT, None))
+        self.result.status = AgentStatus.LEFT
+        self.events.send(EventKind.LEFT, agent.k, text)
+        log.info("%s", text)
+
     def run(self) -> None:
         spec, opts, agent = self.spec, self.opts, self.agent
         self.link.open()
@@ -301,12 +306,22 @@ class AsyncAgentProcess:
             self.result.status = AgentStatus.RUNNING
             self.result.links = self.link.links()  # every neighbour's hello came: the links are up
             self.result.write(self.cfg.result)
-            tel = (TelemetryBuffer(self.dyn, self.link.tel_writer, spec.telemetry_every, self.setup.n_steps, self.h)
+            tel = (TelemetryStream(TelemetryBuffer(self.dyn, self.link.tel_writer, spec.telemetry_every,
+                                                   self.setup.n_steps, self.h, self.first),
+                                   self.link.put_telemetry, self.link.telemetry_matched if opts.monitor else None,
+                                   self.backlog, self.i)
                    if opts.telemetry else None)
             self._steps(tel)
             self.position.phase = Phase.FINISHED
+            if agent.k < self.setup.n_steps:  # a scheduled leave: no flush, its neighbours drop its edges
+                self._leave()
+                if tel is not None:
+                    tel.settle(opts.stage_timeout, agent.k)
+                return
             self._flush()
             self._linger()
+            if tel is not None:
+                tel.settle(opts.stage_timeout, agent.k)
             self.result.status = AgentStatus.DONE
             c = self.sender.counts
             self.events.send(EventKind.DONE, agent.k, f"agent {self.i} done at step {agent.k} (t = {agent.k * self.h:g}"

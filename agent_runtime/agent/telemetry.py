@@ -1,6 +1,8 @@
 """What the agent tells the monitor: telemetry rows in batches, and typed events."""
 from __future__ import annotations
 
+import logging
+import time
 from collections import deque
 from collections.abc import Callable
 
@@ -57,8 +59,15 @@ class TelemetryBuffer:
         return self.writer.telemetry(*fields)
 
 
+log = logging.getLogger("consensus.agent")
+
+#: wall s of telemetry kept for a resend after a cut: more than the zenoh lease (about 10 s), in which puts are
+#: lost without the session knowing
+TELEMETRY_KEEP = 30.0
+
+
 class Backlog:
-    """Timing async: the telemetry batches the monitor may have missed, resent when its route is back.
+    """The telemetry batches the monitor may have missed, resent when its route is back (both timings).
 
     Over a cut longer than the zenoh lease, a batch put while the session still believed in its link is
     lost with the link, and one put after it has no route.  So the batches of the last ``keep`` wall
@@ -99,6 +108,65 @@ class Backlog:
             while self._kept and self._kept[0][0] < now - self.keep:
                 self._kept.popleft()
         return []
+
+
+class TelemetryStream:
+    """An agent's rows to the monitor: batched (``TelemetryBuffer``), put, kept and resent (``Backlog``).
+
+    A route to the monitor can go and come back without any error reaching the agent: a cut, or
+    under the load of a 256-agent start a router link that zenoh closes and reopens. A put while the
+    publisher has no matching subscriber goes nowhere. So the publisher's matching status is read after
+    every put: its loss is logged, and when it is back everything kept is resent; at the end,
+    ``settle`` waits a bounded time for a route that is gone, then resends (the monitor takes the rows
+    it lacks and counts the ones it holds as resent, ``TelemetryLedger.add``).
+    """
+
+    def __init__(self, tel: TelemetryBuffer, put: Callable[[bytes], None], matched: Callable[[], bool] | None,
+                 backlog: Backlog, agent_id: int) -> None:
+        """``matched`` None: no monitor runs (``--no-monitor``), so no route is expected and none is waited for."""
+        self.tel = tel
+        self.put = put
+        self.matched = matched or (lambda: True)
+        self.backlog = backlog
+        self.i = agent_id
+        self.lost_at: float | None = None  # when a put last found no route (None: the route is there)
+        self.lost_puts = 0  # batches put while the monitor had no route
+
+    def row(self, k: int, s: np.ndarray, v: np.ndarray, final: bool = False) -> None:
+        payload = self.tel.add(k, s, v, final=final)
+        if payload is None:
+            return
+        self.put(payload)
+        now = time.monotonic()
+        self.backlog.add(now, self.tel.last)
+        self._resend(now, k)
+
+    def _resend(self, now: float, k: int) -> None:
+        matching = self.matched()
+        if not matching:
+            self.lost_puts += 1
+            if self.lost_at is None:
+                self.lost_at = now
+                log.warning("agent %d: no route to the monitor's telemetry subscriber at step %d: keeping the "
+                            "rows to resend when it is back", self.i, k)
+        elif self.lost_at is not None:
+            log.warning("agent %d: the monitor's route is back at step %d after %.1f s: resending the rows of "
+                        "the last %g s", self.i, k, now - self.lost_at, self.backlog.keep)
+            self.lost_at = None
+        for fields in self.backlog.resend_due(now, matching):
+            self.put(self.tel.encode(fields))
+
+    def settle(self, timeout: float, k: int) -> None:
+        """After the last row: a route gone is waited for up to ``timeout`` s, then what is kept is resent."""
+        if self.lost_at is None and self.matched():
+            return
+        end = time.monotonic() + timeout
+        while not self.matched() and time.monotonic() < end:
+            time.sleep(0.05)
+        self._resend(time.monotonic(), k)
+        if self.lost_at is not None:
+            log.warning("agent %d: no route to the monitor for %.1f s at the end: %d batch(es) put meanwhile may "
+                        "be missing from the recording", self.i, time.monotonic() - self.lost_at, self.lost_puts)
 
 
 class Events:

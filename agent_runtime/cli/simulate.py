@@ -85,7 +85,7 @@ def _simulate_async(args, spec) -> int:
     import numpy as np
 
     from agent_runtime.core.agent_designs import dynamics_of
-    from agent_runtime.core.async_network import async_setups, initial_states, simulate_async
+    from agent_runtime.core.async_network import async_setups, components, initial_states, simulate_async
     from agent_runtime.core.async_replay import replay_network, same_bits
     from agent_runtime.core.errors import ConsensusError, raise_if
 
@@ -102,11 +102,21 @@ def _simulate_async(args, spec) -> int:
           f"clocks, own steps h in {{{', '.join(f'{h:g}' for h in steps)}}}, t_final = {spec.t_final:g}")
     print(f"  faults: {faults.describe()}")
     print(f"  target {spec.target_label} = {np.array2string(res.target, precision=6)} (from the initial outputs alone)")
+    finishers = [i for i in spec.ids if res.runs[i].departed is None]
+    comps = components(spec, finishers)
+    if comps != [list(spec.ids)]:  # members came or went: each finisher's target is its final component's average
+        for comp in comps:
+            print(f"  agents {comp} finished together: their target = "
+                  f"{np.array2string(res.component_targets[comp[0]], precision=6)} "
+                  "(the weighted average of their entry values)")
     for n, i in enumerate(spec.ids):
         r = res.runs[i]
-        print(f"  agent {i:>3}: h = {r.h:g}, clock rate {r.rate:.5f}, {r.steps} steps, "
-              f"y(T) = {np.array2string(res.y_final[n], precision=6):<14} "
-              f"|e(T)| = {np.abs(res.y_final[n] - res.target).max():.2e}")
+        target = res.component_targets.get(i, res.target)
+        how = (f"|e(T)| = {np.abs(res.y_final[n] - target).max():.2e}" if r.departed is None else
+               f"left at t = {(r.first + r.steps) * r.h:g}")
+        entered = f" from step {r.first}" if r.first else ""
+        print(f"  agent {i:>3}: h = {r.h:g}, clock rate {r.rate:.5f}, {r.steps} steps{entered}, "
+              f"y(T) = {np.array2string(res.y_final[n], precision=6):<14} {how}")
     c = res.counters
     print(f"  largest |y_i(T) - target| = {res.largest_error:.3e}; relative drift of sum w_i z_i after the "
           f"flush = {res.drift:.3e}")

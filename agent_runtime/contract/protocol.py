@@ -209,7 +209,7 @@ def ids_text(ids: Iterable[int]) -> str:
     return "[" + ", ".join(map(str, ordered[:IDS_SHOWN])) + f", ... {len(ordered) - IDS_SHOWN} more]"
 
 
-def rows_text(rows: dict[str, int]) -> str:
+def rows_text(rows: Mapping[str, object]) -> str:
     """Rows per agent for a terminal line: every agent up to ``ROWS_SHOWN``, then the rest grouped by count.
 
     A 256-agent run printed all 256 pairs on one line, the monitor's log and the verdict each.
@@ -694,6 +694,7 @@ class MonitorSummary:
     clean: bool = False  # complete, and nothing was rejected: the recording holds what the agents sent, only that
     rows: dict[str, int] = field(default_factory=dict)  # agent id -> distinct steps recorded
     expected_rows: int = 0
+    expected: dict[str, int] = field(default_factory=dict)  # agent id -> rows its lives call for (joins, leaves, h_i)
     target: list[float] = field(default_factory=list)
     max_abs_error_final: float | None = None
     sum_drift_max: float | None = None
@@ -713,14 +714,22 @@ class MonitorSummary:
     def verdict(self) -> str:
         """One phrase: complete, or what is wrong (rows missing, conflicts, messages refused)."""
         if not self.complete:
-            short = {i: n for i, n in self.rows.items() if n != self.expected_rows}
-            return (f"INCOMPLETE (rows per agent {rows_text(short or self.rows)} of {self.expected_rows}"
+            return (f"INCOMPLETE (rows per agent {self.short_text()}"
                     + (f"; {len(self.conflicts)} conflicts" if self.conflicts else "") + ")")
         if self.rejected:
             reasons = ", ".join(f"{n} {r}" for r, n in sorted(self.rejected.items()))
             return (f"NOT CLEAN: every step is in, but it rejected {sum(self.rejected.values())} messages "
                     f"({reasons}): a forgery, a second process with an agent's id, or a misconfigured process")
         return "complete"
+
+    def short_text(self) -> str:
+        """The agents whose rows are not what their lives call for, with both numbers (all, if none differs)."""
+        short = {i: n for i, n in self.rows.items() if n != self.expected.get(i, self.expected_rows)}
+        if not short:
+            return f"{rows_text(self.rows)} of {self.expected_rows}"
+        if not self.expected:
+            return f"{rows_text(short)} of {self.expected_rows}"
+        return rows_text({i: f"{n} of {self.expected.get(i, self.expected_rows)}" for i, n in short.items()})
 
     @classmethod
     def read(cls, path: str | Path) -> "MonitorSummary":

@@ -42,7 +42,8 @@ Used = tuple[tuple[int, int, int], ...]  # (sender, incarnation, sequence) of ev
 class FlowMessage:
     """What agent ``sender`` publishes after each of its steps (and retransmits in the flush).
 
-    ``seq`` k is its state after k steps (seq 0: the initial state), ``t`` its local time k h.
+    ``seq`` k is its state after k steps (seq 0: the initial state; a scheduled joiner's first is the
+    step it enters at), ``t`` its local time k h.
     ``flows`` holds (j, incarnation of j's life the edge is with, P_sender,j) for every neighbour
     j it has an edge with; a neighbour it names not, or names with another incarnation, reads 0.
     ``final``: the sender has taken its last step; its flows will not change again.
@@ -120,6 +121,7 @@ class AsyncSetup:
     neighbours: tuple[tuple[int, float], ...]  # (j, a_ij) in increasing j; undirected: a_ij = a_ji
     incarnation: int = 0
     naive: bool = False
+    first: int = 0  # a scheduled joiner: the step of its own clock it enters at (its first message's sequence)
 
     def gain(self, j: int) -> float:
         for k, a in self.neighbours:
@@ -230,7 +232,7 @@ class AsyncAgent:
         self._zs = d.z_slice
         self._gains = dict(setup.neighbours)  # a_ij
         self.s = np.array(s0, dtype=float)
-        self.k = 0
+        self.k = setup.first
         z0 = tuple(float(x) for x in d.abstraction(self.s))
         # the entry mass w_i z_i(0), one product per channel: the sum's starting point, the checks' too
         self.wz0: Value = tuple(setup.weight * x for x in z0)
@@ -446,7 +448,8 @@ class AsyncAgent:
         out = {}
         for j, (inc, p) in self.flows.items():
             seq = self.acked.get(j, -1)
-            seen = self.published[seq].flow_to(j, inc, self.m) if seq >= 0 else (0.0,) * self.m
+            seen = (self.published[seq - self.setup.first].flow_to(j, inc, self.m) if seq >= self.setup.first
+                    else (0.0,) * self.m)
             size = max(abs(a - b) for a, b in zip(p, seen))
             if seq < self.k and size > 0.0:
                 out[j] = size

@@ -71,6 +71,7 @@ class AgentRun:
     flushed: bool
     unflushed: Mapping[int, float]  # neighbour -> size of our flow it did not acknowledge
     departed: float | None = None  # real time it left (no flush), if it did
+    first: int = 0  # a scheduled joiner: the step of its clock it entered at (its first state's)
 
     @property
     def steps(self) -> int:
@@ -79,7 +80,7 @@ class AgentRun:
     @property
     def t_local(self) -> np.ndarray:
         """The local time of each state: k h."""
-        return np.arange(self.steps + 1) * self.h
+        return (self.first + np.arange(self.steps + 1)) * self.h
 
     def step_time(self, k: int) -> float:
         """Real time of step k (which takes state k to k + 1 and publishes it at that instant)."""
@@ -123,8 +124,10 @@ def async_setups(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], *, n
         if abs(horizon / h - n) > 1e-9 * max(1.0, horizon / h):
             raise ScenarioError(f"{spec.source}: agent {i}: t_final = {horizon:g} is not a whole number of its "
                                 f"steps h = {h:g}")
+        join_at = spec.agent(i).join_at
         out[i] = AsyncSetup(id=i, dynamics=dynamics[i], weight=spec.weight(i), h=h, n_steps=n,
-                            neighbours=tuple(g.in_neighbours(i)), naive=naive)
+                            neighbours=tuple(g.in_neighbours(i)), naive=naive,
+                            first=0 if join_at is None else min(n, round(join_at / h)))
     return out
 
 
@@ -137,13 +140,15 @@ class _Sim:
     """The event loop; one instance per run."""
 
     def __init__(self, setups: Mapping[int, AsyncSetup], s0: Mapping[int, np.ndarray], faults: FaultSpec,
-                 starts: Mapping[int, float], departures: Mapping[int, float], detect: float) -> None:
+                 starts: Mapping[int, float], departures: Mapping[int, float], detect: float,
+                 leaves: Mapping[int, int] | None = None) -> None:
         self.setups = setups
         self.faults = faults
         self.agents = {i: AsyncAgent(setups[i], s0[i]) for i in setups}
         self.rate = {i: clock_rate(faults, i) for i in setups}
         self.start = {i: float(starts.get(i, 0.0)) for i in setups}
         self.departures = dict(departures)
+        self.leaves = dict(leaves or {})  # a scheduled leave: the agent's last step (it leaves once it published it)
         self.detect = detect
         self.links = {i: [(j, LinkFaults(faults, i, j)) for j, _ in setups[i].neighbours] for i in setups}
         self.link = {(i, j): link for i, links in self.links.items() for j, link in links}
@@ -201,8 +206,8 @@ class _Sim:
         return [j for j, _ in self.setups[i].neighbours]
 
     def run(self) -> None:
-        for i in self.setups:
-            self.push(self.start[i], _START, i)
+        for i, setup in self.setups.items():  # a scheduled joiner enters at its own time first h
+            self.push(self.local_to_real(i, setup.first * setup.h), _START, i)
         for i, t in self.departures.items():
             self.push(t, _LEAVE, i)
             for j in self.neighbours(i):
@@ -264,7 +269,11 @@ class _Sim:
         msg = agent.step()
         self._record_state(i)
         self.send(msg)
-        if not agent.stopped:
+        if agent.k == self.leaves.get(i):  # it leaves as scheduled: its neighbours hear its word, no flush
+            self.departed[i] = self.t
+            for j in self.neighbours(i):
+                self.push(self.t + self.detect, _DROP, (j, i))
+        elif not agent.stopped:
             self.push(self.local_to_real(i, agent.k * agent.setup.h), _STEP, i)
         elif not agent.setup.naive:
             self.push(self.local_to_real(i, agent.k * agent.setup.h), _TICK, i)
@@ -293,7 +302,9 @@ def simulate_async(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], fa
 
     ``starts`` (agent -> real time of its local time 0, default 0) staggers the starts;
     ``departures`` (agent -> real time) makes agents leave without a flush, their neighbours dropping
-    their edges ``detect`` seconds later (docs/async.md, membership).
+    their edges ``detect`` seconds later (docs/async.md, membership).  The scenario's own ``join_at``
+    and ``leave_at`` are read on each agent's clock: a joiner enters at its step ``join_at / h_i``
+    (z = y there, its plant from x0), a leaver leaves once it has published its step ``leave_at / h_i``.
     """
     check_faults(faults, spec.ids)
     problems = [f"{what} of agent {i}: expected a finite time >= 0 s of an agent of the scenario, found {t!r}"
@@ -304,7 +315,9 @@ def simulate_async(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], fa
     raise_if(problems, ConsensusError, header=f"{len(problems)} problem(s) in the simulation's options")
     setups = async_setups(spec, dynamics, naive=naive, t_final=t_final)
     s0 = initial_states(spec, dynamics)
-    sim = _Sim(setups, s0, faults, starts or {}, departures or {}, detect)
+    leaves = {i: round(spec.agent(i).leave_at / setups[i].h) for i in spec.ids
+              if spec.agent(i).leave_at is not None and round(spec.agent(i).leave_at / setups[i].h) < setups[i].n_steps}
+    sim = _Sim(setups, s0, faults, starts or {}, departures or {}, detect, leaves)
     sim.run()
     runs = {}
     for i in spec.ids:
@@ -314,7 +327,7 @@ def simulate_async(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], fa
                            states=np.array(sim.states[i]), published=tuple(a.published), record=a.record,
                            settle_times=tuple(sim.settle_times[i]), settle_z=tuple(sim.settle_z[i]), final_z=a.z,
                            flushed=a.flushed(), unflushed=a.unflushed() if not naive else {},
-                           departed=sim.departed.get(i))
+                           departed=sim.departed.get(i), first=a.setup.first)
     return _result(spec, naive, faults, runs, sim)
 
 
@@ -394,6 +407,7 @@ def _max_age(runs: Mapping[int, AgentRun], i: int) -> float:
     for k, used in enumerate(run.record.steps):
         t = run.step_time(k)
         for j, _, seq in used:
-            if not runs[j].published[seq].final:
-                worst = max(worst, t - float(runs[j].published_at[seq]))
+            n = seq - runs[j].published[0].seq  # a scheduled joiner's first message is not sequence 0
+            if not runs[j].published[n].final:
+                worst = max(worst, t - float(runs[j].published_at[n]))
     return worst

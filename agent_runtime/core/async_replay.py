@@ -52,9 +52,9 @@ class _Replayer:
     def __init__(self, setup: AsyncSetup, s0: np.ndarray, record: AsyncRecord) -> None:
         if record.agent != setup.id:
             raise ReplayError(f"the record of agent {record.agent} was given for agent {setup.id}")
-        if len(record.steps) > setup.n_steps:
+        if len(record.steps) > setup.n_steps - setup.first:
             raise ReplayError(f"agent {setup.id}: its record has {len(record.steps)} steps, more than its "
-                              f"{setup.n_steps}")
+                              f"{setup.n_steps - setup.first}")
         self.agent = AsyncAgent(setup, s0)
         self.entries = [(True, u) for u in record.steps] + [(False, u) for u in record.settles]
         self.at = 0
@@ -120,9 +120,10 @@ def published_lookup(published: Mapping[int, Sequence[FlowMessage]],
     """``message_of`` over what each agent published (its messages by sequence)."""
     def message_of(j: int, inc: int, seq: int) -> FlowMessage | None:
         msgs = published.get(j, ())
-        if (incarnations or {}).get(j, inc) != inc or not 0 <= seq < len(msgs):
+        first = msgs[0].seq if msgs else 0  # a scheduled joiner's messages begin at the step it entered at
+        if (incarnations or {}).get(j, inc) != inc or not 0 <= seq - first < len(msgs):
             return None
-        msg = msgs[seq]
+        msg = msgs[seq - first]
         return msg if msg.incarnation == inc and msg.seq == seq else None
     return message_of
 

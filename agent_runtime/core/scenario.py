@@ -125,6 +125,18 @@ class ScenarioSpec:
         """The largest number of steps an agent takes (the lockstep: ``n_steps``)."""
         return max([self.n_steps] + [self.n_steps_of(a.id) for a in self.agents if a.h is not None])
 
+    def async_window(self, agent_id: int) -> tuple[int, int]:
+        """Timing async: the steps (first, last) of agent ``agent_id``'s own clock whose states it publishes.
+
+        It enters at its own time ``join_at`` (step first, z = y there, its plant from x0) and publishes
+        its state after steps first + 1 .. last; a ``leave_at`` makes last its own step at that time (it
+        leaves once it has published it), else its last step before t_final (docs/async.md, membership).
+        """
+        a, h, n = self.agent(agent_id), self.h_of(agent_id), self.n_steps_of(agent_id)
+        first = 0 if a.join_at is None else min(n, round(a.join_at / h))
+        last = n if a.leave_at is None else min(n, round(a.leave_at / h))
+        return first, last
+
     def window(self, agent_id: int) -> tuple[int, int]:
         """The steps (first, last) agent ``agent_id`` computes by the scenario: its join and leave."""
         a = self.agent(agent_id)
@@ -827,9 +839,10 @@ def _membership_problems(p: _Problems, agents: Sequence[AgentSpec], schedule: Sc
     if not h or not t_final:
         return
     for a, key, t in timed:
-        ratio = t / h
+        step = a.h or h  # an async agent's own step, if it has one
+        ratio = t / step
         if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
-            p.add(f"agents ({a.name}).{key}", f"must be a whole number of steps h = {h}; {key} / h = {ratio}")
+            p.add(f"agents ({a.name}).{key}", f"must be a whole number of steps h = {step}; {key} / h = {ratio}")
         elif not t > 0:
             p.add(f"agents ({a.name}).{key}", f"must be after the start, found {t}")
     for a in agents:
@@ -850,10 +863,6 @@ def _timing_problems(p: _Problems, agents: Sequence[AgentSpec], schedule: Schedu
            "adds, which needs a_ij = a_ji on every edge (docs/async.md)")
     if allow_unbalanced:
         p.add("allow_unbalanced", f'timing = "async" cannot keep the predicted limit of an unbalanced digraph: {why}')
-    for a in agents:
-        if a.leave_at is not None or a.join_at is not None:
-            p.add(f"agents ({a.name})", 'scheduled leave_at/join_at are not supported with timing = "async" yet '
-                  "(an async agent leaves or joins by its process; docs/async.md)")
     if schedule is not None:
         if len(set(schedule.used_modes)) > 1:
             p.add("topology", 'timing = "async" needs one fixed graph: each agent would switch graphs at its '

@@ -167,7 +167,8 @@ def _in_flight_from_logs(spec: ScenarioSpec, logs: Mapping[int, AsyncLog], repla
             rec = logs[j].record
             last = (rec.settles or rec.steps or [()])[-1]
             held = [u for u in last if u[0] == i and u[1] == logs[i].incarnation]
-            seen = replayed[i].published[held[0][2]].flow_to(j, inc, m) if held else (0.0,) * m
+            mine = replayed[i].published
+            seen = mine[held[0][2] - mine[0].seq].flow_to(j, inc, m) if held else (0.0,) * m
             total.append(max(abs(a - b) for a, b in zip(p, seen)))
     return math.fsum(total)
 

@@ -227,8 +227,7 @@ def _recording_checks(folder: RunFolder, mon: MonitorSummary | str, where: str, 
     if mon.status is MonitorStatus.FAILED:  # what stopped it, in its own words (its summary, never its log)
         failures.append(f"the monitor stopped: {mon.error or 'it gave no reason'} (see {folder.monitor_log})")
     if not mon.complete:
-        short = {i: n for i, n in mon.rows.items() if n != mon.expected_rows}
-        failures.append(f"{name} is incomplete: rows per agent {rows_text(short or mon.rows)} of {mon.expected_rows}"
+        failures.append(f"{name} is incomplete: rows per agent {mon.short_text()}"
                         + (f"; conflicts: {mon.conflicts}" if mon.conflicts else ""))
     if mon.rejected:
         failures.append(f"the monitor rejected {sum(mon.rejected.values())} messages ({_reasons(mon.rejected)})")

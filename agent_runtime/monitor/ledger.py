@@ -42,8 +42,9 @@ class TelemetryLedger:
     """Exactly one row per (agent, step); pure (no I/O).
 
     ``add`` refuses, with a ``WireError`` carrying its ``Reject`` reason, a
-    batch that repeats rows already held (``DUPLICATE`` when identical,
-    ``OVERLAP`` and a named conflict when not), a batch from another
+    batch that repeats rows already held with other values (``OVERLAP`` and
+    a named conflict; identical rows under a new sequence number are an
+    agent's resend, counted in ``resent_rows``), a batch from another
     incarnation or with a sequence number that does not increase, times that
     are not k h, or rows beyond the horizon.  ``complete_rows`` hands out the
     steps that every member has now reported, with max_i |e_i| and the drift
@@ -86,7 +87,7 @@ class TelemetryLedger:
         self.target = spec.target()
         self.z0 = spec.initial_outputs()  # z_i(0) = y_i(0) = C_i x_i(0), also a joiner's entry value
         self.open = spec.open_membership
-        self.lives: dict[int, list[Life]] = {i: [Life(0, self.n_of[i]) if self.is_async else Life(*spec.window(i))]
+        self.lives: dict[int, list[Life]] = {i: [Life(*(spec.async_window(i) if self.is_async else spec.window(i)))]
                                              for i in self.ids}
         self.neighbours = neighbour_map(spec)
         self.done_upto = min(life.first for lives in self.lives.values() for life in lives)
@@ -104,7 +105,7 @@ class TelemetryLedger:
         self.grid_done = 0
         self.rows_done = {i: 0 for i in self.ids}
         self.w = np.array([spec.weight(i) for i in self.ids])
-        self.resent_rows = 0  # timing async: rows that came again, identical, in a resent batch
+        self.resent_rows = 0  # rows that came again, identical, in a resent batch
 
     # --- who is expected when ---------------------------------------------------------------
     @property
@@ -115,7 +116,7 @@ class TelemetryLedger:
     def life_over(self, j: int) -> bool:
         """Has agent j's current life ended (a departure seen, or its announced last step recorded)?"""
         life = self.lives[j][-1]
-        return life.open_end or (life.last < self.spec.n_steps and self.last_row(j) >= life.last)
+        return life.open_end or (life.last < self.n_of[j] and self.last_row(j) >= life.last)
 
     def admit(self, j: int, incarnation: int, what: str = "telemetry", text: str = "") -> None:
         """Is a message of ``incarnation`` agent j's?  The first one pins it; a restart's begins a new life.
@@ -173,12 +174,14 @@ class TelemetryLedger:
         return int(rows[-1]) if rows.size else -1
 
     def left(self, i: int, leave_step: int) -> None:
-        """Agent i announced its departure: its last step is leave_step - 1."""
+        """Agent i announced its departure: its last step is leave_step - 1 (async: the state it published last
+        is that of its step leave_step, on its own clock)."""
+        last = leave_step if self.is_async else leave_step - 1
         life = self.lives[i][-1]
-        if leave_step - 1 <= life.last and not life.open_end:
-            how = "as scheduled" if leave_step - 1 == life.last else "announced"
-            life.last = max(leave_step - 1, life.first - 1)
-            self.membership_log.append(f"agent {i} left at t = {leave_step * self.spec.h:g} (step {leave_step}, "
+        if last <= life.last and not life.open_end:
+            how = "as scheduled" if last == life.last else "announced"
+            life.last = max(last, life.first - 1)
+            self.membership_log.append(f"agent {i} left at t = {leave_step * self.h_of[i]:g} (step {leave_step}, "
                                        f"{how})")
 
     def departed(self, i: int, step: int, why: str) -> None:
@@ -254,12 +257,11 @@ class TelemetryLedger:
             same = (np.array_equal(self.y[k0:k0 + rows, a][held], y[held])
                     and np.array_equal(self.z[k0:k0 + rows, a][held], z[held])
                     and np.array_equal(self.u[k0:k0 + rows, a][held], u[held]))
-            if same and self.is_async:
-                # timing async: the agent resends what the monitor may have missed in a cut, under a new sequence
-                # number (agent/telemetry.Backlog): the rows held are the same, the others are taken
+            if same:
+                # the agent resends what the monitor may have missed while its route was gone, under a new
+                # sequence number (agent/telemetry.TelemetryStream): the rows held are the same, the others are
+                # taken; the same sequence again was refused above
                 self.resent_rows += int(held.sum())
-            elif same and held.all():
-                raise self._refuse(Reject.DUPLICATE, f"agent {j} steps {k0}..{k0 + rows - 1} again")
             else:
                 raise self._refuse(Reject.OVERLAP, f"conflicting telemetry for agent {j} at steps {k0}.."
                                    f"{k0 + rows - 1}: two processes claim its id, or an injector", conflict=not same)
@@ -358,6 +360,15 @@ class TelemetryLedger:
                     for i, n in self.index.items() if self.have[self.rows_done[i]:, n].any()}
         return {i: np.flatnonzero(self.have[self.done_upto:, n]) + self.done_upto for i, n in self.index.items()
                 if self.have[self.done_upto:, n].any()}
+
+    def expected_rows(self) -> dict[int, int]:
+        """Per agent, the rows its lives call for (a departure unannounced: up to what arrived)."""
+        out = {}
+        for i, lives in self.lives.items():
+            last_row = self.last_row(i)
+            out[i] = sum(max(0, (min(life.last, last_row) if life.open_end else life.last) - life.first + 1)
+                         for life in lives)
+        return out
 
     def rows_per_agent(self) -> dict[int, int]:
         return {i: int(self.have[:, n].sum()) for i, n in self.index.items()}

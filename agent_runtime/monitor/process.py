@@ -235,7 +235,10 @@ class Monitor:
     # --- barrier ----------------------------------------------------------------------
     def _barrier(self) -> None:
         deadline = time.monotonic() + self.cfg.barrier_timeout
-        need = {i for i in self.spec.ids if not self.ledger.open or self.spec.window(i)[0] == 0}
+        # the lockstep starts without its scheduled joiners; in async every agent is at the barrier (a joiner waits
+        # there for its own time), so every hello is needed
+        need = {i for i in self.spec.ids
+                if not self.ledger.open or self.ledger.is_async or self.spec.window(i)[0] == 0}
         while not need <= self._heard:
             if time.monotonic() > deadline:
                 raise AgentFault(f"monitor: start barrier timed out after {self.cfg.barrier_timeout:g} s in run "
@@ -375,6 +378,7 @@ class Monitor:
         rows = self.ledger.rows_per_agent()
         s = self.summary
         s.rows = {str(i): n for i, n in rows.items()}
+        s.expected = {str(i): n for i, n in self.ledger.expected_rows().items()}
         s.conflicts = list(self.ledger.conflicts)
         rejected = dict(self.inbox.rejected_by_reason())
         for reason, n in self.counted.items():
@@ -383,6 +387,9 @@ class Monitor:
         s.complete = self.ledger.complete and not s.conflicts
         s.clean = s.complete and not s.rejected  # anything refused: someone else spoke on the run's keys
         s.membership = list(self.ledger.membership_log)
+        if self.ledger.resent_rows:  # identical rows again: an agent resent after its route to us came back
+            log.info("monitor: %d row(s) came again, identical, in resent batches (taken once)",
+                     self.ledger.resent_rows)
         if self.ledger.open and not self.ledger.is_async:
             last = min(self.spec.n_steps, max(self.ledger.done_upto - 1, 0))
             targets = self.ledger.targets_at(last)

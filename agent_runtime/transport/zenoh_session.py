@@ -25,6 +25,7 @@ session for the direct links is opened here too, from its own entries only.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Sequence
 
 from agent_runtime.contract.zenoh_options import DEFAULT_ROUTER, LOOPBACK_ANY_PORT, ZenohOptions
@@ -93,6 +94,8 @@ def open_session(opts: ZenohOptions, role_entries: Sequence[tuple[str, str]] = (
     """Open a session, turning zenoh's terse failures into a message naming the endpoints."""
     import zenoh
 
+    if os.environ.get("RUST_LOG"):  # zenoh logs nothing unless asked; RUST_LOG=warn shows link drops and reconnections
+        zenoh.try_init_log_from_env()
     conf = make_config(opts, role_entries)
     try:
         return zenoh.open(conf)
