@@ -193,3 +193,17 @@ def test_a_liveliness_query_answered_by_more_tokens_than_zenohs_reply_fifo_ends_
     finally:
         for s in (asker, owner, router):
             s.close()
+
+
+def test_a_large_run_gets_a_longer_lease_unless_one_was_given_and_zenoh_takes_it():
+    from agent_runtime.launch.launcher import LARGE_LEASE, LARGE_RUN, LEASE_KEY, large_run_zenoh
+
+    small = parse()
+    assert large_run_zenoh(small, LARGE_RUN - 1) is small
+    large = large_run_zenoh(small, LARGE_RUN)
+    assert as_dict(resolved_layers(large))[LEASE_KEY] == LARGE_LEASE == 30000
+    given = parse("--zenoh-cfg", f"{LEASE_KEY}=12000")
+    assert large_run_zenoh(given, 256) is given  # the user's lease is kept
+    from agent_runtime.transport.zenoh_session import make_config
+
+    assert json.loads(make_config(large).get_json(LEASE_KEY)) == LARGE_LEASE  # a key zenoh knows

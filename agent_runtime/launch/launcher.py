@@ -41,6 +41,7 @@ from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import AgentProcesses, RunFolder, ViewerReady
 from agent_runtime.contract.run_options import (DEFAULT_AGENT_MODE, DEFAULT_START, DIRECT, ROUTED, RunOptions,
                                                 agent_argv, consensus_argv, monitor_argv)
+from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.scenario import ScenarioSpec
 from agent_runtime.launch.forks import ForkServer
@@ -61,6 +62,12 @@ FAULT_SETTLE = 3.0
 #: agents started together on two cores the router's TLS handshakes fell behind the clients' connect timeout
 #: (each got a sliver of CPU); a bounded number starting at once are each quick.
 START_AT_ONCE = max(16, 8 * (os.cpu_count() or 1))
+#: a run of this many agents or more gets LARGE_LEASE (ms) as the zenoh lease of every link to a router, unless
+#: ``--zenoh-cfg transport/link/tx/lease=...`` says otherwise: at 256 agents on two cores (load 50-180) a router
+#: starved of CPU missed the default 10 s lease of some agents' links, closed them, and their tokens and last
+#: telemetry batches were lost (20-70 of 256 agents incomplete in every run); with 30 s, complete
+LARGE_RUN, LARGE_LEASE = 64, 30000
+LEASE_KEY = "transport/link/tx/lease"
 
 
 @dataclass(frozen=True)
@@ -87,6 +94,14 @@ class Launched:
 
     exit_code: ExitCode
     verdict: Verdict | None
+
+
+def large_run_zenoh(zenoh: ZenohOptions, n_agents: int) -> ZenohOptions:
+    """The sessions' options for a run of ``n_agents`` on one machine: LARGE_LEASE from LARGE_RUN agents on,
+    unless the lease was given (then, and below LARGE_RUN, ``zenoh`` itself)."""
+    if n_agents < LARGE_RUN or any(key == LEASE_KEY for key, _ in zenoh.settings):
+        return zenoh
+    return zenoh.override(settings=((LEASE_KEY, str(LARGE_LEASE)), *zenoh.settings))
 
 
 def new_run_id(name: str) -> str:
@@ -217,6 +232,10 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     folder = opts.folder
     folder.path.mkdir(parents=True, exist_ok=True)
     run = opts.run
+    if (zenoh := large_run_zenoh(run.zenoh, len(spec.agents))) is not run.zenoh:
+        run = run.with_(zenoh=zenoh)
+        log.info("%d agents: a zenoh lease of %g s on the links to the router (--zenoh-cfg %s=MS to change it)",
+                 len(spec.agents), LARGE_LEASE / 1000, LEASE_KEY)
     # first, before any certificate, key or session of the run exists: nothing of those can reach a forked agent
     forks = (ForkServer(folder.path / "fork-server.log", scenario=run.scenario, controller=run.controller,
                         t_final=run.t_final) if opts.start == "fork" else None)

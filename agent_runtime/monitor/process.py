@@ -10,8 +10,8 @@ telemetry hello arrived from every agent, and agents do not step before they
 see that token, so the recording can hold every step of every agent.
 
 What it believes (see :class:`TelemetryLedger`): exactly one row per
-(agent, step).  A batch that overlaps rows already recorded is a duplicate
-when identical and a conflict when not; a batch from a second incarnation of
+(agent, step).  A batch that overlaps rows already recorded is an agent's
+resend when identical and a conflict when not; a batch from a second incarnation of
 an agent id, or with a sequence number that does not increase, is refused.
 "Complete" means every step of every agent, exactly once, and no conflict;
 "clean" that nothing was rejected as well (a refused message means someone
