@@ -320,7 +320,7 @@ def test_tokens_of_strangers_and_forged_departures_change_nothing(tmp_run):
 
 
 @MONITOR_PATH
-def test_a_fake_monitor_token_leaves_an_incomplete_recording_that_says_so(tmp_run):
+def test_a_fake_monitor_token_starts_the_run_unwatched_and_a_late_monitor_still_gets_every_row(tmp_run):
     # 20 s at the wall clock's pace: the real monitor, started late (seconds to start on a loaded machine), must
     # still find the run going, or it hears no agent at all and gives up at its barrier
     run = tmp_run("fakemon", t_final="20.0", realtime=1.0, monitor=True)
@@ -330,17 +330,24 @@ def test_a_fake_monitor_token_leaves_an_incomplete_recording_that_says_so(tmp_ru
         for i in IDS:
             run.agent(i)
         with run.watch() as watch:
-            run.wait_under_way(watch)  # the telemetry of steps 0 to UNDER_WAY is gone by
-        run.start_monitor()  # the real monitor, late: it records what is left
+            run.wait_under_way(watch)  # the rows of steps 0 to UNDER_WAY went out while nobody read them
+        run.start_monitor()  # the real monitor, late
         codes = run.wait_agents()
         mcode = run.procs.wait("monitor", 60)
         tok.undeclare()
     finally:
         session.close()
-    assert codes == {i: 0 for i in IDS}
+    logs = {i: run.procs.log(f"agent-{i}") for i in IDS}
+    assert codes == {i: 0 for i in IDS}, {i: text[-800:] for i, text in logs.items()}
+    run.assert_identical_to_reference()
+    # the token let every agent start, and every agent said that its rows had no reader ...
+    for i, text in logs.items():
+        assert f"agent {i}: no route to the monitor's telemetry subscriber at step" in text, text[-1500:]
+        assert f"agent {i}: the monitor's route is back" in text, text[-1500:]
+    # ... and kept them: the late monitor's recording holds every row from step 0 on (TelemetryStream)
     summary = MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary)
-    assert mcode == 1 and not summary.complete
-    assert min(summary.rows.values()) < summary.expected_rows
+    assert mcode == 0 and summary.complete, summary
+    assert summary.rows == {str(i): summary.expected_rows for i in IDS}, summary.rows
 
 
 # --------------------------------------------------------------------------- the monitor's inputs

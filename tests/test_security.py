@@ -549,8 +549,14 @@ def test_foreign_liveliness_tokens_are_not_seen(router, open_bare):
     # the router answers agent 1's declarations in order: once it has told agent 1's publisher (declared after the
     # watcher) of agent 2's subscription, the whole history is in
     wait_matching(a1.declare_publisher(f"{P}/z/1"), "agent 2's subscription, at agent 1")
-    got = {str(r.ok.key_expr) for r in a1.liveliness().get(f"{P}/**", timeout=5) if r.ok is not None}
-    assert live.keyset() == late.keyset() == got == legit, (live.items, late.items, got)
+    answers: list[set[str]] = []  # a get under load came back empty once (CI): asked again, every answer kept
+
+    def asked() -> bool:
+        answers.append({str(r.ok.key_expr) for r in a1.liveliness().get(f"{P}/**", timeout=5) if r.ok is not None})
+        return legit <= answers[-1]
+    wait_for(asked, lambda: f"the router's liveliness answers at agent 1: {answers}", 3 * ARRIVE)
+    got = set().union(*answers)  # a forged token in any answer fails
+    assert live.keyset() == late.keyset() == got == legit, (live.items, late.items, answers)
 
 
 @pytest.mark.timeout(60)
