@@ -472,52 +472,54 @@ CATEGORIES = (
     ("publisher put (z and telemetry)", "put"),
     ("msgpack pack/unpack (C)", "msgpack"),
     ("protocol.py: message building and checks (Python)", "wire"),
-    ("zenoh other (payload to_bytes, sample access)", "zenoh"),
-    ("numpy + control law + RK4 (compute)", "compute"),
-    ("telemetry buffer (rows, tolist)", "telemetry"),
-    ("agent loop itself (run_steps/_await bodies, dict/list ops)", "loop"),
+    ("zenoh other (try_recv, payload to_bytes, sample access)", "zenoh"),
+    ("numpy + control law + RK4 + lockstep kernel (compute)", "compute"),
+    ("telemetry buffer and stream (rows, tolist, resend)", "telemetry"),
+    ("agent loop itself (exchange, waiting, receive, slots)", "loop"),
 )
+
+#: which of the agent's Python files are which category (by file name; builtins go by their caller's file)
+_FILE_CATEGORY = {
+    "protocol.py": "wire", "inbox.py": "wire", "async_wire.py": "wire",
+    "control_law.py": "compute", "rk4.py": "compute", "lockstep.py": "compute",
+    "telemetry.py": "telemetry",
+    "agent.py": "loop", "exchange.py": "loop", "departure.py": "loop", "receive.py": "loop", "slots.py": "loop",
+    "link.py": "loop",
+}
+_BLOCKING_CALLERS = {"block_on"}  # the ring's blocking recv: the stepping thread waits for its in-neighbours
+_PUT_CALLERS = {"exchange", "put_telemetry", "put_z", "put_event", "row", "_resend", "send"}
+
+
+def _file_category(filename: str) -> str | None:
+    if "/numpy/" in filename:
+        return "compute"
+    if "msgpack" in filename:
+        return "msgpack"
+    if "/agent_runtime/" not in filename:
+        return None
+    return _FILE_CATEGORY.get(os.path.basename(filename))
 
 
 def _category(func: tuple, stat) -> str | None:
+    """The category of one profiled function, for the code as it is laid out now (agent/, core/, contract/)."""
     filename, _line, name = func
-    base = os.path.basename(filename)
+    if filename != "~":
+        return _file_category(filename)
     callers = stat[4]
     caller_names = {c[2] for c in callers}
-    if filename == "~":
-        if "recv" in name and "try_recv" not in name and "_await" in caller_names:
-            return "recv"
-        if "put" in name and ("run_steps" in caller_names):
-            return "put"
-        if "packb" in name or "unpackb" in name or "msgpack" in name:
-            return "msgpack"
-        if "to_bytes" in name or "payload" in name:
-            return "zenoh"
-        if "numpy" in name or "ndarray" in name or "dot" in name or name.startswith("<built-in method builtins.isinstance"):
-            return "compute"
-        if caller_names & {"run_steps", "_await", "consensus_input", "rhs", "stage_point", "combine",
-                           "unpack_stage", "pack_stage", "_floats", "_int", "add", "pack", "abstraction",
-                           "output", "control", "simulation_value", "gain_of"}:
-            # builtins (len, all, dict.get, list.extend, ...) called from the per-step code
-            if caller_names & {"unpack_stage", "pack_stage", "_floats", "_int"}:
-                return "wire"
-            if caller_names & {"add", "pack"}:
-                return "telemetry"
-            if caller_names & {"run_steps", "_await"}:
-                return "loop"
-            return "compute"
-        return None
-    if base in ("protocol.py", "inbox.py"):
-        return "wire"
-    if base in ("control_law.py", "rk4.py") or "/numpy/" in filename:
-        return "compute"
-    if base == "agent.py":
-        if name in ("add", "pack", "clear", "__len__"):
-            return "telemetry"
-        if name in ("run_steps", "_await"):
-            return "loop"
-    if "msgpack" in filename:
+    if name.startswith("<method 'recv'") and caller_names & _BLOCKING_CALLERS:
+        return "recv"
+    if name.startswith("<method 'put'") and caller_names & _PUT_CALLERS:
+        return "put"
+    if "packb" in name or "unpackb" in name or "msgpack" in name:
         return "msgpack"
+    if "try_recv" in name or "to_bytes" in name or "payload" in name:
+        return "zenoh"
+    # other builtins (len, dict.get, list.extend, struct.unpack_from, ...) count where their callers are
+    cats = {c for c in (_file_category(f) for f, _, _ in callers) if c is not None}
+    for cat in ("wire", "telemetry", "compute", "loop"):
+        if cat in cats:
+            return cat
     return None
 
 

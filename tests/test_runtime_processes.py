@@ -9,6 +9,7 @@ for convergence.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -136,6 +137,8 @@ def test_clients_of_one_router_started_in_any_order(tmp_path):
         with client(endpoint) as session:
             for n, i in enumerate(order):  # each one once those before it wait at the barrier
                 wait_present(session, "clients", order[:n], alive=procs.procs)
+                if n == 1:  # agent 4 waits at the barrier, its session open: zenoh runs on one thread of its
+                    threads = thread_names(procs.procs["agent-4"].pid)
                 procs.start(f"agent-{i}", agent_cmd(scen, i, "clients", endpoint, mode="client"))
         for i in (1, 2, 3, 4):
             assert procs.wait(f"agent-{i}", 120) == 0, procs.log(f"agent-{i}")
@@ -148,6 +151,12 @@ def test_clients_of_one_router_started_in_any_order(tmp_path):
     summary = json.loads(RunFolder.at(tmp_path).monitor_summary.read_text())
     assert summary["complete"] and all(n == spec.n_steps + 1 for n in summary["rows"].values())
     check_recording_against_reference(tmp_path / "clients.rrd", spec, ref)
+    # zenoh's pools handed to one app thread (transport.zenoh_session.AGENT_ZENOH_RUNTIME): none of its own
+    assert "app-0" in threads and not [t for t in threads if t.split("-")[0] in ("tx", "rx", "net", "acc")], threads
+
+
+def thread_names(pid: int) -> list[str]:
+    return sorted(Path(f"/proc/{pid}/task/{t}/comm").read_text().strip() for t in os.listdir(f"/proc/{pid}/task"))
 
 
 @pytest.mark.parametrize("name", ["mimo.toml", "weighted.toml"])

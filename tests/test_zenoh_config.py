@@ -207,3 +207,14 @@ def test_a_large_run_gets_a_longer_lease_unless_one_was_given_and_zenoh_takes_it
     from agent_runtime.transport.zenoh_session import make_config
 
     assert json.loads(make_config(large).get_json(LEASE_KEY)) == LARGE_LEASE  # a key zenoh knows
+
+
+def test_an_agent_hands_zenohs_pools_to_one_thread_unless_zenoh_runtime_is_set():
+    from agent_runtime.transport.zenoh_session import AGENT_ZENOH_RUNTIME, use_agent_threads
+
+    env: dict[str, str] = {}
+    assert use_agent_threads(env) == AGENT_ZENOH_RUNTIME and env == {"ZENOH_RUNTIME": AGENT_ZENOH_RUNTIME}
+    for pool in ("acc", "tx", "rx", "net"):  # every pool zenoh runs, handed over
+        assert f"{pool}: (handover: app)" in AGENT_ZENOH_RUNTIME
+    mine = {"ZENOH_RUNTIME": "(rx: (worker_threads: 4))"}
+    assert use_agent_threads(mine) == "(rx: (worker_threads: 4))" and mine == {"ZENOH_RUNTIME": "(rx: (worker_threads: 4))"}

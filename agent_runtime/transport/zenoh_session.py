@@ -35,6 +35,20 @@ from agent_runtime.contract.zenoh_options import DEFAULT_ROUTER, LOOPBACK_ANY_PO
 #: first try times out and the agent died with "Unable to connect"; a retry a moment later succeeds.
 CLIENT_CONNECT = {"timeout_ms": {"router": -1, "peer": -1, "client": 30000},
                   "retry": {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}}
+#: zenoh's thread pools in an agent process: every pool handed over to one thread (zenoh's ``ZENOH_RUNTIME``,
+#: read once, at the process's first session).  A lockstep round's put wakes zenoh's tx thread and the message
+#: wakes the neighbour's rx thread; on two cores those threads take the core from the stepping threads.  One
+#: zenoh thread per agent measured 1.03-1.28x the steps/s at 13 % less CPU per step (BENCHMARKS.md,
+#: "One zenoh thread per agent").  The router and the monitor keep zenoh's pools: they serve every link.
+AGENT_ZENOH_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
+                       "rx: (handover: app), net: (handover: app))")
+
+
+def use_agent_threads(environ=os.environ) -> str:
+    """Before an agent's first session: zenoh's pools on one thread, unless ``ZENOH_RUNTIME`` is set (it wins)."""
+    return environ.setdefault("ZENOH_RUNTIME", AGENT_ZENOH_RUNTIME)
+
+
 #: Handshakes a router lets wait at once (zenoh's ``transport/unicast/accept_pending``, 100 by default;
 #: beyond it a connecting client is dropped): a run's router is sized for every process that will dial it.
 ACCEPT_SLACK = 16
