@@ -13,6 +13,7 @@ from agent_runtime.contract.protocol import AgentResult, AgentStatus, FaultKind
 from agent_runtime.contract.run_options import faults_of
 from agent_runtime.core.errors import AgentFault, ConsensusError
 from agent_runtime.core.scenario import load_scenario
+from agent_runtime.transport.zenoh_session import use_agent_threads
 
 log = logging.getLogger("consensus.agent")
 
@@ -63,6 +64,7 @@ def run_agent(cfg: AgentConfig) -> ExitCode:
 
         agent = AsyncAgentProcess(cfg, spec, dyn, report)
     else:
+        use_agent_threads()  # before its first session (zenoh reads it once); async agents keep zenoh's pools
         agent = Agent(cfg, spec, dyn, report)
     stop_on_signals(agent)
     try:

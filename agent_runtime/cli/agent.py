@@ -20,9 +20,6 @@ def cmd_agent(args) -> int:
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM, signal.SIGINT})
     from agent_runtime.agent.agent import AgentConfig
     from agent_runtime.agent.main import run_agent
-    from agent_runtime.transport.zenoh_session import use_agent_threads
-
-    use_agent_threads()  # before any session: zenoh reads it once
 
     run_id = run_id_of(args, default_run_id(args))
     check_writable([Output(args.result, "--result"), Output(args.steps_log, "--steps-log"),

@@ -35,11 +35,13 @@ from agent_runtime.contract.zenoh_options import DEFAULT_ROUTER, LOOPBACK_ANY_PO
 #: first try times out and the agent died with "Unable to connect"; a retry a moment later succeeds.
 CLIENT_CONNECT = {"timeout_ms": {"router": -1, "peer": -1, "client": 30000},
                   "retry": {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}}
-#: zenoh's thread pools in an agent process: every pool handed over to one thread (zenoh's ``ZENOH_RUNTIME``,
+#: zenoh's thread pools in a lockstep agent: every pool handed over to one thread (zenoh's ``ZENOH_RUNTIME``,
 #: read once, at the process's first session).  A lockstep round's put wakes zenoh's tx thread and the message
 #: wakes the neighbour's rx thread; on two cores those threads take the core from the stepping threads.  One
 #: zenoh thread per agent measured 1.03-1.28x the steps/s at 13 % less CPU per step (BENCHMARKS.md,
-#: "One zenoh thread per agent").  The router and the monitor keep zenoh's pools: they serve every link.
+#: "One zenoh thread per agent").  The router and the monitor keep zenoh's pools (they serve every link), and
+#: so do async agents: paced by the wall clock, they gain little, and their recovery after a long cut with one
+#: thread is unproven (in the one CI run with it, the netns cut test ended 6e-4 from the target; cause unknown).
 AGENT_ZENOH_RUNTIME = ("(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app), "
                        "rx: (handover: app), net: (handover: app))")
 
