@@ -35,6 +35,23 @@ SLOW_FIRST = ("test_attacks_processes.py", "test_membership_processes.py", "test
               "test_runtime_processes.py", "test_readback_salvage.py")
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Each xdist worker picks listener ports from its own slice (``CONSENSUS_LISTEN_PORTS``, inherited by every
+    process a test starts): two workers' runs picked the same direct port in the seconds before an agent bound it
+    (CI: "Address already in use")."""
+    import os
+
+    from agent_runtime.system.processes import LISTEN_PORTS_ENV, listen_port_range
+
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    if not worker.startswith("gw") or LISTEN_PORTS_ENV in os.environ:
+        return
+    k, count = int(worker[2:]), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    lo, hi = listen_port_range()
+    width = (hi - lo) // count
+    os.environ[LISTEN_PORTS_ENV] = f"{lo + k * width}-{lo + (k + 1) * width}"
+
+
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
     rank = {name: k for k, name in enumerate(SLOW_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))  # stable: a file's tests as written

@@ -443,10 +443,11 @@ def free_port_block(n: int, attempts: int = 200) -> int:
     import random
     import socket
 
-    from agent_runtime.system.processes import ephemeral_range
+    from agent_runtime.system.processes import listen_port_range
 
-    for _ in range(attempts):  # below the ephemeral range: no outgoing connection takes one before it is bound
-        base = random.randrange(10000, ephemeral_range()[0] - n)
+    lo, hi = listen_port_range()  # this pytest worker's own range (conftest), below the ephemeral range
+    for _ in range(attempts):  # no outgoing connection takes one before it is bound, nor another worker's run
+        base = random.randrange(lo, hi - n)
         held = []
         try:
             for p in range(base, base + n):

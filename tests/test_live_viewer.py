@@ -428,7 +428,10 @@ def test_the_web_viewer_in_a_browser_shows_the_served_run_while_it_goes(tmp_path
         from playwright.sync_api import sync_playwright
     except ImportError:
         pytest.skip("playwright is not installed (pip install playwright)")
-    run = Launcher(tmp_path, "--realtime-factor", "0.25", "--viewer", "serve", "--serve-linger", "0",
+    # async: 20 s of 16 agents at 0.25 ended (CI, loaded) before the browser's GPU process let a capture
+    # through; the test interrupts the run once the page shows it, so a slower pace costs only when needed
+    pace = "0.25" if scenario == PAPER else "0.1"
+    run = Launcher(tmp_path, "--realtime-factor", pace, "--viewer", "serve", "--serve-linger", "0",
                    scenario=scenario)
     try:
         url = run.url()

@@ -103,3 +103,17 @@ def test_without_term_the_group_gets_sigkill_at_once_and_an_exited_child_is_left
         assert p.returncode == -9 and done.returncode == 0 and _gone(grand)
     finally:
         p.stdout.close()
+
+
+def test_listen_ports_come_from_the_range_given_and_a_malformed_range_is_named(monkeypatch) -> None:
+    from agent_runtime.system.processes import LISTEN_PORTS_ENV, ephemeral_range, free_listen_ports, listen_port_range
+
+    assert listen_port_range({}) == (10000, ephemeral_range()[0])
+    assert listen_port_range({LISTEN_PORTS_ENV: "20000-20100"}) == (20000, 20100)
+    monkeypatch.setenv(LISTEN_PORTS_ENV, "20000-20100")
+    ports = free_listen_ports(8)
+    assert len(set(ports)) == 8 and all(20000 <= p < 20100 for p in ports), ports
+    for bad in ("20000", "a-b", "30000-20000", "80-1000", "20000-70000"):
+        with pytest.raises(ValueError) as err:
+            listen_port_range({LISTEN_PORTS_ENV: bad})
+        assert f"{LISTEN_PORTS_ENV}={bad!r}" in str(err.value) and "expected LO-HI" in str(err.value)

@@ -17,6 +17,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from topology.errors import ConsensusError
+
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago (the OS picks it: bind to port 0).
@@ -38,8 +40,30 @@ def ephemeral_range() -> tuple[int, int]:
         return 32768, 60999
 
 
+#: ``LO-HI``: the ports ``free_listen_ports`` picks from (default: 10000 to the kernel's ephemeral range).  Two
+#: runs started at once on one machine pick at random from the same range and may both take a port in the
+#: seconds before their agents bind it; give each its own range and they cannot.
+LISTEN_PORTS_ENV = "CONSENSUS_LISTEN_PORTS"
+
+
+def listen_port_range(environ=os.environ) -> tuple[int, int]:
+    """The ports ``[lo, hi)`` listeners are picked from: ``CONSENSUS_LISTEN_PORTS=LO-HI``, else 10000 up to the
+    kernel's ephemeral range (where outgoing connections take ports).  A malformed value is an error naming it."""
+    text = environ.get(LISTEN_PORTS_ENV)
+    if not text:
+        return 10000, ephemeral_range()[0]
+    try:
+        lo, hi = (int(x) for x in text.split("-"))
+    except ValueError:
+        lo = hi = -1
+    if not 1024 <= lo < hi <= 65536:
+        raise ConsensusError(f"{LISTEN_PORTS_ENV}={text!r}: expected LO-HI with 1024 <= LO < HI <= 65536, "
+                         "for example 20000-24000")
+    return lo, hi
+
+
 def free_listen_ports(n: int, *, host: str = "127.0.0.1", attempts: int = 20) -> list[int]:
-    """n distinct TCP ports that were free a moment ago, below the kernel's ephemeral range.
+    """n distinct TCP ports that were free a moment ago, from ``listen_port_range`` (below the ephemeral range).
 
     For listeners that bind later (an agent's direct session, after its
     design): a port from ``free_port`` lies in the ephemeral range, where any
@@ -49,8 +73,7 @@ def free_listen_ports(n: int, *, host: str = "127.0.0.1", attempts: int = 20) ->
     """
     import random
 
-    lo, _ = ephemeral_range()
-    first = 10000
+    first, lo = listen_port_range()
     if lo - first < 4 * n:
         return [free_port() for _ in range(n)]
     picked: list[int] = []
