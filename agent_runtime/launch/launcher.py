@@ -206,7 +206,10 @@ def _secure_bundle(opts: LaunchOptions, spec: ScenarioSpec, router_endpoint: str
 
 def _direct_endpoints(spec: ScenarioSpec, scheme: str, folder: RunFolder, insecure: bool) -> dict[int, str]:
     """A free loopback port per agent for its direct session; without TLS also the table file the agents read."""
-    ports = free_listen_ports(len(spec.ids))  # below the ephemeral range: no neighbour's dial takes one first
+    try:
+        ports = free_listen_ports(len(spec.ids))  # below the ephemeral range: no neighbour's dial takes one first
+    except ValueError as exc:  # a malformed CONSENSUS_LISTEN_PORTS: the user's input, said as such (exit 2)
+        raise ConsensusError(str(exc)) from None
     table = {i: f"{scheme}/127.0.0.1:{port}" for i, port in zip(spec.ids, ports)}
     if insecure:
         write_json_atomic(folder.direct_table, {str(i): e for i, e in table.items()})

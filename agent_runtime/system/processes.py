@@ -17,8 +17,6 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from topology.errors import ConsensusError
-
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago (the OS picks it: bind to port 0).
@@ -48,7 +46,7 @@ LISTEN_PORTS_ENV = "CONSENSUS_LISTEN_PORTS"
 
 def listen_port_range(environ=os.environ) -> tuple[int, int]:
     """The ports ``[lo, hi)`` listeners are picked from: ``CONSENSUS_LISTEN_PORTS=LO-HI``, else 10000 up to the
-    kernel's ephemeral range (where outgoing connections take ports).  A malformed value is an error naming it."""
+    kernel's ephemeral range (where outgoing connections take ports).  A malformed value: ValueError naming it."""
     text = environ.get(LISTEN_PORTS_ENV)
     if not text:
         return 10000, ephemeral_range()[0]
@@ -57,7 +55,7 @@ def listen_port_range(environ=os.environ) -> tuple[int, int]:
     except ValueError:
         lo = hi = -1
     if not 1024 <= lo < hi <= 65536:
-        raise ConsensusError(f"{LISTEN_PORTS_ENV}={text!r}: expected LO-HI with 1024 <= LO < HI <= 65536, "
+        raise ValueError(f"{LISTEN_PORTS_ENV}={text!r}: expected LO-HI with 1024 <= LO < HI <= 65536, "
                          "for example 20000-24000")
     return lo, hi
 
