@@ -46,7 +46,7 @@ from agent_runtime.agent.link import Link
 from agent_runtime.agent.receive import Receiver, Rejections
 from agent_runtime.agent.slots import StageSlots
 from agent_runtime.agent.state import Phase, Position
-from agent_runtime.agent.telemetry import TELEMETRY_KEEP, Backlog, Events, TelemetryBuffer, TelemetryStream
+from agent_runtime.agent.telemetry import TELEMETRY_KEEP, Backlog, Events, TelemetryStream
 from agent_runtime.contract import protocol
 from agent_runtime.contract.exit_codes import ExitCode
 from agent_runtime.contract.presence import Presence
@@ -148,10 +148,8 @@ class Agent:
         spec, opts, dyn, ms = self.spec, self.opts, self.dyn, self.membership
         first = self.window[0]
         self.telemetry = tel = (
-            TelemetryStream(TelemetryBuffer(dyn, self.link.tel_writer, spec.telemetry_every, spec.n_steps, spec.h,
-                                            first),
-                            self.link.put_telemetry, self.link.telemetry_matched if opts.monitor else None,
-                            Backlog(TELEMETRY_KEEP), self.i)
+            TelemetryStream.on_link(self.link, dyn, spec.telemetry_every, spec.n_steps, spec.h, first,
+                                    monitor=opts.monitor, backlog=Backlog(TELEMETRY_KEEP), agent_id=self.i)
             if opts.telemetry else None)
         t_start = time.monotonic()
         cpu_start = time.process_time()

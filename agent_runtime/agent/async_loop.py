@@ -36,7 +36,7 @@ from agent_runtime.agent.link import Link
 from agent_runtime.agent.receive import Rejections
 from agent_runtime.agent.slots import StageSlots
 from agent_runtime.agent.state import Phase, Position
-from agent_runtime.agent.telemetry import TELEMETRY_KEEP, Backlog, Events, TelemetryBuffer, TelemetryStream
+from agent_runtime.agent.telemetry import TELEMETRY_KEEP, Backlog, Events, TelemetryStream
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.async_log import AsyncLogWriter
 from agent_runtime.contract.async_wire import AckPacket, FlowPacket
@@ -306,10 +306,8 @@ class AsyncAgentProcess:
             self.result.status = AgentStatus.RUNNING
             self.result.links = self.link.links()  # every neighbour's hello came: the links are up
             self.result.write(self.cfg.result)
-            tel = (TelemetryStream(TelemetryBuffer(self.dyn, self.link.tel_writer, spec.telemetry_every,
-                                                   self.setup.n_steps, self.h, self.first),
-                                   self.link.put_telemetry, self.link.telemetry_matched if opts.monitor else None,
-                                   self.backlog, self.i)
+            tel = (TelemetryStream.on_link(self.link, self.dyn, spec.telemetry_every, self.setup.n_steps, self.h,
+                                           self.first, monitor=opts.monitor, backlog=self.backlog, agent_id=self.i)
                    if opts.telemetry else None)
             self._steps(tel)
             self.position.phase = Phase.FINISHED

@@ -132,6 +132,13 @@ class TelemetryStream:
         self.lost_at: float | None = None  # when a put last found no route (None: the route is there)
         self.lost_puts = 0  # batches put while the monitor had no route
 
+    @classmethod
+    def on_link(cls, link, dyn: LocalDynamics, every: int, n_steps: int, h: float, first: int, *, monitor: bool,
+                backlog: Backlog, agent_id: int) -> "TelemetryStream":
+        """The stream over an agent's link (``agent.link.Link``: its telemetry writer, put and matching status)."""
+        return cls(TelemetryBuffer(dyn, link.tel_writer, every, n_steps, h, first), link.put_telemetry,
+                   link.telemetry_matched if monitor else None, backlog, agent_id)
+
     def row(self, k: int, s: np.ndarray, v: np.ndarray, final: bool = False) -> None:
         payload = self.tel.add(k, s, v, final=final)
         if payload is None:
@@ -150,8 +157,8 @@ class TelemetryStream:
                 log.warning("agent %d: no route to the monitor's telemetry subscriber at step %d: keeping the "
                             "rows to resend when it is back", self.i, k)
         elif self.lost_at is not None:
-            log.warning("agent %d: the monitor's route is back at step %d after %.1f s: resending the rows of "
-                        "the last %g s", self.i, k, now - self.lost_at, self.backlog.keep)
+            log.warning("agent %d: the monitor's route is back at step %d after %.1f s: resending the rows kept "
+                        "since %g s before it went", self.i, k, now - self.lost_at, self.backlog.keep)
             self.lost_at = None
         for fields in self.backlog.resend_due(now, matching):
             self.put(self.tel.encode(fields))
