@@ -315,8 +315,8 @@ def simulate_async(spec: ScenarioSpec, dynamics: Mapping[int, LocalDynamics], fa
     raise_if(problems, ConsensusError, header=f"{len(problems)} problem(s) in the simulation's options")
     setups = async_setups(spec, dynamics, naive=naive, t_final=t_final)
     s0 = initial_states(spec, dynamics)
-    leaves = {i: round(spec.agent(i).leave_at / setups[i].h) for i in spec.ids
-              if spec.agent(i).leave_at is not None and round(spec.agent(i).leave_at / setups[i].h) < setups[i].n_steps}
+    leave_steps = {i: round(at / setups[i].h) for i in spec.ids if (at := spec.agent(i).leave_at) is not None}
+    leaves = {i: k for i, k in leave_steps.items() if k < setups[i].n_steps}  # a leave at the end is no leave
     sim = _Sim(setups, s0, faults, starts or {}, departures or {}, detect, leaves)
     sim.run()
     runs = {}
