@@ -222,29 +222,86 @@ def test_a_barrier_asks_for_the_few_ready_tokens_it_lacks_and_for_every_token_on
     assert refresh_keys("r", many, True, "dg", progressed=False) == [keys.tokens_all("r")]
 
 
-def test_a_barrier_stops_its_hellos_once_its_out_neighbours_are_ready_and_the_monitor_is_there():
-    """Each wait of the loop is one tick of a script: out-neighbour 2 is ready after tick 2, the monitor
-    after tick 3, the whole run after tick 6.  A hello is sent only while someone still needs it."""
+class _FakeClock:
+    """``time.monotonic`` of the barrier, moved only by the fake waits."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+
+def _barrier_fakes(p, sent: list, wait_any):
     from types import SimpleNamespace
 
-    from agent_runtime.agent.barrier import start_barrier
+    link = SimpleNamespace(env=SimpleNamespace(run="r", digest="dg"), z_writer=SimpleNamespace(hello=lambda: "z"),
+                           tel_writer=SimpleNamespace(telemetry_hello=lambda: "tel"), put_z=sent.append,
+                           put_telemetry=sent.append, declare_token=lambda key: sent.append(f"token {key}"),
+                           refresh_tokens=lambda keys: None, watch=None)
+    receiver = SimpleNamespace(presence=p, slots=SimpleNamespace(hello={4}), aborted={}, wait_any=wait_any)
+    return link, receiver
 
+
+def test_a_barrier_stops_its_hellos_once_its_out_neighbours_are_ready_and_the_monitor_is_there(monkeypatch):
+    """Each wait of the loop lasts its whole timeout and is one tick of a script: out-neighbour 2 is ready
+    after tick 2, the monitor after tick 3, the whole run after tick 6.  A hello is sent only while someone
+    still needs it."""
+    from types import SimpleNamespace
+
+    from agent_runtime.agent import barrier
+
+    clock = _FakeClock()
+    monkeypatch.setattr(barrier, "time", clock)
     sent = []
     p = SimpleNamespace(ready=set(), alive=set(), monitor=False)
     script = {2: lambda: p.ready.add(2), 3: lambda: setattr(p, "monitor", True), 6: lambda: p.ready.update({1, 3, 4})}
     ticks = iter(range(1, 100))
 
     def wait_any(timeout):
+        clock.now += timeout
         script.get(next(ticks), lambda: None)()
 
-    link = SimpleNamespace(env=SimpleNamespace(run="r", digest="dg"), z_writer=SimpleNamespace(hello=lambda: "z"),
-                           tel_writer=SimpleNamespace(telemetry_hello=lambda: "tel"), put_z=sent.append,
-                           put_telemetry=sent.append, declare_token=lambda key: sent.append(f"token {key}"),
-                           refresh_tokens=lambda keys: None)
-    receiver = SimpleNamespace(presence=p, slots=SimpleNamespace(hello={4}), aborted={}, wait_any=wait_any)
-    start_barrier(agent_id=1, ids=[1, 2, 3, 4], need={1, 2, 3, 4}, in_neighbours=[4], out_neighbours=[2], link=link,
-                  receiver=receiver, timeout=60.0, want_monitor=True)
+    link, receiver = _barrier_fakes(p, sent, wait_any)
+    barrier.start_barrier(agent_id=1, ids=[1, 2, 3, 4], need={1, 2, 3, 4}, in_neighbours=[4], out_neighbours=[2],
+                          link=link, receiver=receiver, timeout=60.0, want_monitor=True)
     hellos = [s for s in sent if not s.startswith("token")]
     # loop 1: both; loop 2 (2 not yet ready): both; loop 3 (2 ready, no monitor): telemetry only; then none
     assert hellos == ["z", "tel", "z", "tel", "tel"], sent
     assert sum(s.startswith("token") for s in sent) == 1  # its own ready token, once
+
+
+def test_a_barrier_sends_its_hellos_by_the_clock_however_many_tokens_wake_it(monkeypatch):
+    """A large start: a token of another agent wakes the barrier every millisecond for 2 s (2000 wake-ups).
+    The hellos still go out on their own schedule (every 0.02 s, growing by half up to HELLO_MAX), not once
+    per wake-up: 2000 telemetry hellos per agent were what loaded the router at 256 agents."""
+    from types import SimpleNamespace
+
+    from agent_runtime.agent import barrier
+
+    clock = _FakeClock()
+    monkeypatch.setattr(barrier, "time", clock)
+    sent = []
+    p = SimpleNamespace(ready=set(), alive=set(), monitor=False)
+    wakes = []
+
+    def wait_any(timeout):
+        wakes.append(timeout)
+        clock.now += min(timeout, 0.001)  # a token arrived before the timeout
+        if len(wakes) == 2000:
+            p.ready.update({1, 2, 3, 4})
+            p.monitor = True
+
+    link, receiver = _barrier_fakes(p, sent, wait_any)
+    barrier.start_barrier(agent_id=1, ids=[1, 2, 3, 4], need={1, 2, 3, 4}, in_neighbours=[4], out_neighbours=[2],
+                          link=link, receiver=receiver, timeout=60.0, want_monitor=True)
+    assert len(wakes) == 2000
+    due, period, t = [], barrier.HELLO_PERIOD, 0.0  # the schedule, computed here: 0, 0.02, 0.05, 0.095, ...
+    while t < 2.0:
+        due.append(t)
+        t += period
+        period = min(1.5 * period, barrier.HELLO_MAX)
+    telemetry = [s for s in sent if s == "tel"]
+    assert abs(len(telemetry) - len(due)) <= 1, (len(telemetry), len(due))
+    assert len(due) < 20  # against 2000 wake-ups
+    assert all(0.0 <= w <= barrier.HELLO_MAX for w in wakes)  # never a wait past the next hello

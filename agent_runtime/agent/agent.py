@@ -100,9 +100,12 @@ class Agent:
         self.position = Position(spec.h)
         self.inbox = Inbox()  # token changes, stop requests: what is not a stage message
         window = len(spec.agents) + 2
+        # lockstep: an agent needs only its neighbours' tokens (and the monitor's); open membership follows all
+        self.neighbourhood = frozenset({i, *self.union_in, *self.union_out})
         self.link = Link(opts, self.env, protocol.Origin.new(i), i, self.union_in,
                          ring_depth=4 * window + 64,  # every stage a neighbour can be ahead, and hellos
-                         inbox=self.inbox, union={j: tuple(k for k, _ in union.in_neighbours(j)) for j in spec.ids})
+                         inbox=self.inbox, union={j: tuple(k for k, _ in union.in_neighbours(j)) for j in spec.ids},
+                         watch=None if spec.open_membership else self.neighbourhood)
         self.events = Events(self.link.event_writer, self.link.put_event, spec.h)
         self.rejections = Rejections(i, opts.run_id, self.position, self.events)
         self.receiver = Receiver(agent_id=i, env=self.env, m=dyn.m, secure=bool(opts.secure), scenario=opts.scenario,
@@ -136,8 +139,12 @@ class Agent:
     # --- the phases ----------------------------------------------------------------
     def barrier(self) -> None:
         spec, ms = self.spec, self.membership
-        # with open membership the run starts without its scheduled joiners: they enter at their step
-        need = {i for i in spec.ids if ms is None or spec.window(i)[0] == 0}
+        if ms is None:
+            # its neighbours: once its out-neighbours are ready (subscribed to it) and its in-neighbours' hellos
+            # came, none of its messages of step 0 is lost, and the lockstep holds it to its neighbours' pace
+            need = set(self.neighbourhood)
+        else:  # open membership: the run starts without its scheduled joiners, who enter at their step
+            need = {i for i in spec.ids if spec.window(i)[0] == 0}
         start_barrier(agent_id=self.i, ids=spec.ids, need=need, in_neighbours=self.union_in,
                       out_neighbours=self.union_out, link=self.link,
                       receiver=self.receiver, timeout=self.opts.barrier_timeout,

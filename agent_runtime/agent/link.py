@@ -24,11 +24,12 @@ The only module of the agent that imports zenoh.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import secrets
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 
 from agent_runtime.contract import keys, protocol
@@ -47,6 +48,16 @@ REPLY_SLACK = 64  # replies past the run's own tokens a liveliness query keeps (
 CLOSE_WAIT = 2.0  # s to let the session close; over a dead link zenoh's own close times out after 10 s
 
 
+@functools.lru_cache(maxsize=1)
+def own_bundle(secure: str, agent_id: int):
+    """This agent's files of the security bundle, loaded and checked once per process (both ``check_direct`` and
+    ``Link.open`` need them; each check of the certificate's signature and key costs about 20 ms of CPU).  Only
+    this agent's files: checking every role's certificate in each of N agents was O(N^2) CPU."""
+    from agent_runtime.transport.security import agent_role, load_bundle
+
+    return load_bundle(Path(secure), roles=[agent_role(agent_id)])
+
+
 def check_direct(opts: RunOptions, agent_id: int, ids: Sequence[int]) -> None:
     """Before anything starts: ``--links direct`` has every agent's direct endpoint (a ConsensusError if not)."""
     if opts.links != DIRECT:
@@ -54,9 +65,7 @@ def check_direct(opts: RunOptions, agent_id: int, ids: Sequence[int]) -> None:
     from agent_runtime.core.errors import ConsensusError
 
     if opts.secure:
-        from agent_runtime.transport.security import agent_role, load_bundle
-
-        bundle = load_bundle(Path(opts.secure), roles=[agent_role(agent_id)])
+        bundle = own_bundle(opts.secure, agent_id)
         for j in ids:
             bundle.direct_endpoint(j)
     elif opts.direct_table:
@@ -73,8 +82,11 @@ class Link:
 
     def __init__(self, opts: RunOptions, env: protocol.Envelope, origin: protocol.Origin, agent_id: int,
                  in_neighbours: Sequence[int], ring_depth: int, inbox: Inbox,
-                 union: Mapping[int, Sequence[int]], block_z: bool = True) -> None:
+                 union: Mapping[int, Sequence[int]], block_z: bool = True,
+                 watch: Collection[int] | None = None) -> None:
         self.opts = opts
+        #: whose tokens this agent follows: these agents' (and the monitor's), or every token of the run (None)
+        self.watch = None if watch is None else tuple(sorted(watch))
         #: the stage values' congestion control: BLOCK in the lockstep (every value is needed); timing async
         #: passes False (DROP): its values are cumulative, a dropped one is loss, and a put must never hold
         #: the stepping thread (over a dead link zenoh 1.10 blocked a put for 5 s before closing the link)
@@ -105,10 +117,9 @@ class Link:
         role_entries = ()
         bundle = None
         if self.opts.secure:
-            from agent_runtime.transport.security import agent_role, load_bundle
+            from agent_runtime.transport.security import agent_role
 
-            # only this agent's files: checking every role's certificate in each of N agents was O(N^2) CPU
-            bundle = load_bundle(Path(self.opts.secure), roles=[agent_role(self.i)])
+            bundle = own_bundle(self.opts.secure, self.i)
             role_entries = bundle.config_entries(agent_role(self.i))
         direct_entries = self._direct_entries(bundle) if self.opts.links == DIRECT else None
         self.session = s = open_session(self.opts.zenoh, role_entries)
@@ -124,7 +135,11 @@ class Link:
                            for j in self.in_neighbours})
         self._local = zenoh.Locality.SESSION_LOCAL
         self._put_kind = zenoh.SampleKind.PUT
-        self._tok_sub = s.liveliness().declare_subscriber(keys.tokens_all(run), self._on_token, history=True)
+        # one subscriber per watched agent, not every token of the run: with N agents each watching all 3N
+        # tokens, the router forwarded O(N^2) of them and each agent handled 3N (a quarter of a 256-agent start)
+        watched = ([keys.tokens_all(run)] if self.watch is None else
+                   [keys.agent_tokens(run, j) for j in self.watch] + [keys.monitor_tokens(run)])
+        self._tok_subs = [s.liveliness().declare_subscriber(key, self._on_token, history=True) for key in watched]
         self.declare_token(keys.alive_key(run, self.i, self.env.digest))
         threading.Thread(target=self._watchdog, name="watchdog", daemon=True).start()
 

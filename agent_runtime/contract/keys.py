@@ -87,8 +87,18 @@ def monitor_key(run: str, digest: str) -> str:
 
 
 def tokens_all(run: str) -> str:
-    """Every liveliness token of a run (what agents, monitor and launcher watch)."""
+    """Every liveliness token of a run (what the monitor and the launcher watch, and agents with open membership)."""
     return f"{PREFIX}/{run}/**"
+
+
+def agent_tokens(run: str, agent: int) -> str:
+    """Every token of one agent (alive, ready, done): what a lockstep agent watches of each neighbour."""
+    return f"{PREFIX}/{run}/*/{agent}/**"
+
+
+def monitor_tokens(run: str) -> str:
+    """The monitor's token, whatever digest it announces."""
+    return f"{PREFIX}/{run}/monitor/*"
 
 
 class TokenKind(enum.StrEnum):

@@ -13,10 +13,11 @@ What a child must not inherit, and how it does not (tests/test_forks.py checks e
   starts no thread; numpy's BLAS thread is not carried over a fork and the
   server pins BLAS to one thread before numpy is imported);
 * a certificate, key or random state: the server is started before the
-  launcher makes the run's security bundle and never reads it; each child
-  reseeds numpy's global generator from the OS (``random`` reseeds itself
-  after a fork), and the incarnation (``protocol.Origin.new``) reads
-  ``os.urandom`` in the child, after the fork;
+  launcher makes the run's security bundle and never reads it (it imports
+  cryptography's modules, ``security.preload_crypto``, and makes no key);
+  each child reseeds numpy's global generator from the OS (``random``
+  reseeds itself after a fork, OpenSSL's generator too), and the incarnation
+  (``protocol.Origin.new``) reads ``os.urandom`` in the child, after the fork;
 * signal state: the server's SIGCHLD handler and wake-up fd are reset, every
   signal goes back to the disposition a fresh interpreter gives it (default;
   SIGPIPE and SIGXFSZ ignored, SIGINT raising KeyboardInterrupt) and the signal
@@ -66,10 +67,11 @@ def preload(scenario: str | None = None, controller: str | None = None, t_final:
     import zenoh  # noqa: F401
 
     import agent_runtime.agent.main  # noqa: F401
-    import agent_runtime.transport.security  # noqa: F401
     from agent_runtime.core.errors import ConsensusError
     from agent_runtime.core.scenario import preload_scenario
+    from agent_runtime.transport.security import preload_crypto
 
+    preload_crypto()  # the modules only: the run's bundle does not exist yet
     if scenario is not None:
         try:
             preload_scenario(scenario, controller=controller, t_final=t_final)

@@ -522,6 +522,15 @@ def _key_matches(cert, key_pem: bytes) -> bool:
     return key.public_key().public_bytes(enc, pub) == cert.public_key().public_bytes(enc, pub)
 
 
+def preload_crypto() -> None:
+    """Import what checking a bundle needs (``load_bundle``, ``_key_matches``), reading no file and drawing no
+    random number: a fork server does it once, before the bundle exists, instead of every forked agent
+    (about 0.1 s of CPU each, measured: 25 s for 256 agents on two cores)."""
+    from cryptography import exceptions, x509  # noqa: F401
+    from cryptography.hazmat.backends.openssl import backend  # noqa: F401  (a signature check imports it)
+    from cryptography.hazmat.primitives import serialization  # noqa: F401
+
+
 def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> SecureBundle:
     """Open a bundle, checking everything first and reporting every problem at once.
 
