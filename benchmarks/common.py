@@ -100,6 +100,43 @@ def make_parser(description: str) -> argparse.ArgumentParser:
     return p
 
 
+def add_peer_options(p: argparse.ArgumentParser) -> None:
+    """The options every peer lockstep script shares (lockstep_helics, lockstep_mosaik, lockstep_dora)."""
+    p.add_argument("--ns", default=None, help="comma-separated N (default 4,16 quick; 4,16,32 full)")
+    p.add_argument("--topologies", default="ring")
+    p.add_argument("--rounds", type=int, default=None)
+    p.add_argument("--degree", type=int, default=2)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--repeat", type=int, default=None, help="trials per case (default 1 quick, 3 full)")
+    p.add_argument("--timeout", type=float, default=None, help="per-trial timeout in seconds")
+
+
+def peer_ns(args: argparse.Namespace) -> tuple[list[int], int]:
+    """(N values, trials per case) of a peer script's command line."""
+    ns = [int(x) for x in (args.ns or ("4,16" if args.quick else "4,16,32")).split(",")]
+    return ns, args.repeat or (1 if args.quick else 3)
+
+
+def median_trial(trials: list[dict], load: float | None = None) -> dict:
+    """The trial with the median rounds/s, annotated with every trial's rate (and the load before them)."""
+    ordered = sorted(trials, key=lambda t: t["rounds_per_s"])
+    best = dict(ordered[(len(ordered) - 1) // 2])
+    best["rounds_per_s_repeats"] = [t["rounds_per_s"] for t in trials]
+    best["trials"] = len(trials)
+    if load is not None:
+        best["loadavg_before"] = load
+    return best
+
+
+def print_peer_case(n: int, topology: str, rounds: int, case: dict) -> None:
+    """One line per measured case of a peer script."""
+    load = case.get("loadavg_before")
+    print(f"  N={n:3d} {topology}: {case['rounds_per_s']:8.1f} rounds/s ({rounds} rounds; trials "
+          + " ".join(f"{x:.0f}" for x in case["rounds_per_s_repeats"])
+          + f"; startup {case['startup_s_max']:.1f}s" + (f"; load {load:.2f})" if load is not None else ")"),
+          flush=True)
+
+
 def env_info() -> dict[str, Any]:
     """Machine / software facts stored next to every result."""
     info: dict[str, Any] = {
@@ -109,10 +146,10 @@ def env_info() -> dict[str, Any]:
         "cpu_count": os.cpu_count(),
         "loadavg_at_write": os.getloadavg(),
     }
-    for mod in ("zenoh", "msgpack", "numpy", "helics"):
+    for mod in ("zenoh", "msgpack", "numpy", "helics", "mosaik", "dora"):
         try:
             from importlib.metadata import version
-            dist = {"zenoh": "eclipse-zenoh"}.get(mod, mod)
+            dist = {"zenoh": "eclipse-zenoh", "dora": "dora-rs"}.get(mod, mod)
             info[f"{mod}_version"] = version(dist)
         except Exception:
             pass

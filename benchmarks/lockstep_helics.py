@@ -160,13 +160,7 @@ def run_case(n: int, topology: str, rounds: int, degree: int, seed: int,
 
 def main() -> None:
     p = common.make_parser(__doc__.split("\n\n")[0])
-    p.add_argument("--ns", default=None, help="comma-separated N (default 4,16 quick; 4,16,32 full)")
-    p.add_argument("--topologies", default="ring")
-    p.add_argument("--rounds", type=int, default=None)
-    p.add_argument("--degree", type=int, default=2)
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--repeat", type=int, default=None, help="trials per case (default 1 quick, 3 full)")
-    p.add_argument("--timeout", type=float, default=None, help="per-trial timeout in seconds")
+    common.add_peer_options(p)
     args = p.parse_args()
     if args.worker:
         federate_worker(json.loads(args.worker))
@@ -176,21 +170,16 @@ def main() -> None:
     except ImportError:
         raise SystemExit("helics is not installed (pip install helics); this benchmark is optional")
 
-    ns = [int(x) for x in (args.ns or ("4,16" if args.quick else "4,16,32")).split(",")]
-    repeat = args.repeat or (1 if args.quick else 3)
+    ns, repeat = common.peer_ns(args)
     cases, rows = [], []
     for n in ns:
         for topo in args.topologies.split(","):
             rounds = args.rounds or default_rounds(n, args.quick)
-            trials = [run_case(n, topo, rounds, args.degree, args.seed, args.timeout)
-                      for _ in range(repeat)]
-            trials.sort(key=lambda t: t["rounds_per_s"])
-            c = dict(trials[(len(trials) - 1) // 2])
-            c["rounds_per_s_repeats"] = [t["rounds_per_s"] for t in trials]
+            load = os.getloadavg()[0]
+            c = common.median_trial([run_case(n, topo, rounds, args.degree, args.seed, args.timeout)
+                                     for _ in range(repeat)], load)
             cases.append(c)
-            print(f"  N={n:3d} {topo}: {c['rounds_per_s']:8.1f} rounds/s ({rounds} rounds; trials "
-                  + " ".join(f"{x:.0f}" for x in c["rounds_per_s_repeats"])
-                  + f"; startup {c['startup_s_max']:.1f}s)", flush=True)
+            common.print_peer_case(n, topo, rounds, c)
             rows.append({
                 "N": n, "topology": topo, "rounds": rounds, "rounds/s": c["rounds_per_s"],
                 "rk4_steps/s": c["rounds_per_s"] / 4,

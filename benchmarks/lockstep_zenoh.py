@@ -388,15 +388,6 @@ def run_case(n: int, topology: str, connectivity: str, rounds: int, express: boo
     return out
 
 
-def pick_median_trial(trials: list[dict]) -> dict:
-    """The trial with the median rounds/s, annotated with every trial's rate."""
-    ordered = sorted(trials, key=lambda t: t["rounds_per_s"])
-    best = dict(ordered[(len(ordered) - 1) // 2])
-    best["rounds_per_s_repeats"] = [t["rounds_per_s"] for t in trials]
-    best["trials"] = len(trials)
-    return best
-
-
 def main() -> None:
     p = common.make_parser(__doc__.split("\n\n")[0])
     p.add_argument("--ns", default=None, help="comma-separated N (default 2,4,16 quick; 2..64 full)")
@@ -446,7 +437,7 @@ def main() -> None:
                         trials = [run_case(n, topo, conn, rounds, ex, args.degree, args.seed,
                                            args.timeout, args.barrier, args.secure, args.payload)
                                   for _ in range(repeat)]
-                        c = pick_median_trial(trials)
+                        c = common.median_trial(trials)
                     except common.WorkerError as e:
                         if not args.keep_going:
                             raise

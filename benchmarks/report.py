@@ -155,6 +155,11 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 # the tables
 # --------------------------------------------------------------------------
 
+#: the peers besides HELICS that run_all.py may measure: (name, label, what runs)
+PEERS = (("mosaik", "mosaik", "mosaik 3, one time-based simulator process per agent, time-shifted connections"),
+         ("dora", "dora", "dora-rs `dora run`, one Python node per agent, backpressure input queues"))
+
+
 def render(doc: dict, old: dict | None = None) -> str:
     old = old or {}
     f = doc["figures"]
@@ -169,6 +174,7 @@ def render(doc: dict, old: dict | None = None) -> str:
         f"trial(s) per case, {len(doc['trials'])} trials in {doc.get('elapsed_s', 0) / 60:.1f} min "
         f"({doc.get('waited_total_s', 0) / 60:.1f} min held for the load); {env.get('cpu_count', '?')} CPUs, "
         f"zenoh {env.get('zenoh_version', '?')}, helics {env.get('helics_version', '-')}, "
+        f"mosaik {env.get('mosaik_version', '-')}, dora-rs {env.get('dora_version', '-')}, "
         f"Python {env.get('python', '?')}. 1-minute load at the trials' start: "
         + (f"{min(loads):.2f}-{max(loads):.2f} (median {common.median(loads):.2f}); " if loads else "")
         + f"held until <= {p['load_max']}: {gates.count('ok')} at once, {gates.count('dropped')} after a wait, "
@@ -196,6 +202,11 @@ def render(doc: dict, old: dict | None = None) -> str:
                      "ring, telemetry off; HELICS zmq core, same rounds",
                      f"{fr(v['ratio'])}; runtime {fs(v['runtime'])}, HELICS {fs(v['helics'])}",
                      _old(old, f"vs_helics_{v['n']}") + (" (plain)" if old.get(f"vs_helics_{v['n']}") else "")])
+    for peer, label, how in PEERS:
+        for v in f.get(f"runtime_vs_{peer}", []):
+            rows.append([f"runtime / {label}, rounds/s, ring-{v['n']}, runtime {v['security']}",
+                         f"ring, telemetry off; {how}, same rounds",
+                         f"{fr(v['ratio'])}; runtime {fs(v['runtime'])}, {label} {fs(v[peer])}", "-"])
     for v in f["launch_to_first_step"]:
         okey = "launch_paper" if v["case"] == "paper" else f"launch_{v['n']}"
         rows.append([f"launch to first step, {v['case']}",

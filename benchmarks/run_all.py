@@ -26,9 +26,13 @@ Cases (every trial of every case is a fresh set of processes on 127.0.0.1):
                      the runtime's secure mode: mutual TLS + the same default-deny policy)
   bare-N-plain       ... plain TCP, no policy
   helics-N           lockstep_helics.run_case, ring, N in --helics-ns (4, 16)
+  mosaik-N           lockstep_mosaik.run_case: mosaik 3, one simulator process per agent, time-shifted
+                     connections, ring, same N (--peers chooses the peers: helics,mosaik,dora)
+  dora-N             lockstep_dora.run_case: dora-rs `dora run`, one Python node per agent, ring, same N
 
 The ring scenarios are runtime_steps.scenario_toml("ring", N) with fewer steps as N grows
-(1000 at N = 4, 400 at 16, 200 at 64); bare and HELICS do the same number of rounds (4 per step).
+(1000 at N = 4, 400 at 16, 200 at 64); bare and the peers (HELICS, mosaik, dora) do the same number
+of rounds (4 per step); a peer that is not importable is left out with a note.
 Trials are interleaved: trial 1 of every case, then trial 2 of every case, and so on. Before each
 trial the 1-minute load average is read; above --load-max (1.5) the trial is held until it drops
 (the rerun the figures need, without running it at the high load first), for at most --load-wait
@@ -75,6 +79,16 @@ PAPER_CASES = [
 ]
 
 
+#: the peers' lockstep cases (kind = key prefix = the --peers name): what each runs
+PEER_WHAT = {
+    "helics": "HELICS lockstep, ring-{n} (zmq core, helics_broker)",
+    "mosaik": "mosaik lockstep, ring-{n} (time-based simulators, time-shifted connections)",
+    "dora": "dora lockstep, ring-{n} (dora run, Python nodes, backpressure input queues)",
+}
+PEER_AVAILABLE = {"helics": runtime_steps.helics_available, "mosaik": runtime_steps.mosaik_available,
+                  "dora": runtime_steps.dora_available}
+
+
 def ring_steps(n: int, quick: bool) -> int:
     """RK4 steps of ring-N: fewer as N grows (start-up, not stepping, dominates a big run's wall time)."""
     if quick:
@@ -111,8 +125,9 @@ def build_plan(args) -> list[dict]:
         plan.append({"key": f"bare-{n}-plain", "kind": "bare", "n": n, "secure": False, "rounds": 8 * steps,
                      "what": f"bare Zenoh lockstep, ring-{n}, clients of a router, plain TCP"})
         if n in args.helics_ns:
-            plan.append({"key": f"helics-{n}", "kind": "helics", "n": n, "rounds": 4 * steps,
-                         "what": f"HELICS lockstep, ring-{n} (zmq core, helics_broker)"})
+            for peer in args.peers:
+                plan.append({"key": f"{peer}-{n}", "kind": peer, "n": n, "rounds": 4 * steps,
+                             "what": PEER_WHAT[peer].format(n=n)})
     if args.only:
         keep = args.only
         plan = [c for c in plan if any(c["key"] == k or c["key"].startswith(k.rstrip("*")) and k.endswith("*")
@@ -131,6 +146,10 @@ def estimate_trial_s(case: dict) -> float:
         return 2.0 + (0.3 if case["secure"] else 0.1) * n + case["rounds"] / rate
     if case["kind"] == "helics":
         return 3.0 + 0.3 * n + case["rounds"] / (1600.0 / n)
+    if case["kind"] == "mosaik":  # N = 4 and 16 --quick runs of 2026-12-22 on an idle machine
+        return 2.0 + 0.1 * n + case["rounds"] / (2400.0 / n)
+    if case["kind"] == "dora":
+        return 2.0 + 0.1 * n + case["rounds"] / (5800.0 / n)
     return 8.0  # reference: imports + designs + the simulations
 
 
@@ -196,12 +215,15 @@ def run_trial(case: dict, trial: int, ctx: dict) -> dict:
                  "cpu_proc_us_per_round_router": (1e6 * row["cpu_proc"]["router_s_per_round"]
                                                   if (row.get("cpu_proc") or {}).get("router_s_per_round")
                                                   else None)}
-        elif kind == "helics":
-            import lockstep_helics
-            row = lockstep_helics.run_case(case["n"], "ring", case["rounds"], 2, 1, None)
+        elif kind in PEER_WHAT:  # helics, mosaik, dora: the same run_case signature and keys
+            import importlib
+            row = importlib.import_module(f"lockstep_{kind}").run_case(case["n"], "ring", case["rounds"], 2, 1, None)
             m = {"rounds_per_s": row["rounds_per_s_per_agent"]["min"], "rounds_per_s_window": row["rounds_per_s"],
                  "steps_per_s": row["rounds_per_s_per_agent"]["min"] / 4.0, "startup_s": row["startup_s_max"],
                  "cpu_us_per_round_agent_mean": 1e6 * row["cpu_s_per_round_federates"] / case["n"]}
+            for key in ("scheduler", "daemon"):  # mosaik's scheduler process, dora's `dora run` process
+                if row.get(f"cpu_s_per_round_{key}") is not None:
+                    m[f"cpu_proc_us_per_round_{key}"] = 1e6 * row[f"cpu_s_per_round_{key}"]
         else:  # reference
             refs = runtime_steps.run_references({k: ctx["ref_files"][k] for k in ctx["ref_keys"]}, ctx["tag"], 1,
                                                 timeout=60 + 4.0 * sum(ctx["files_n"][k] for k in ctx["ref_keys"]))
@@ -295,7 +317,9 @@ def figures(cases: dict, args_doc: dict) -> dict:
     f: dict = {}
     f["paper"] = {"tel_on": stat(cases, "paper", "steps_per_s"), "tel_off": stat(cases, "paper-tel-off", "steps_per_s"),
                   "on_over_off": ratio(cases, "paper", "paper-tel-off", "steps_per_s")}
-    vs_bare, vs_helics, cpu = [], [], []
+    peers = args_doc.get("peers", ["helics"])
+    vs_bare, cpu = [], []
+    vs_peer: dict[str, list] = {peer: [] for peer in PEER_WHAT}
     for n in ns:
         for sec, rkey, bkey in (("tls", f"ring-{n}", f"bare-{n}-tls"), ("plain", f"ring-{n}-insecure", f"bare-{n}-plain")):
             if sec == "plain" and n not in insecure_ns:
@@ -315,10 +339,14 @@ def figures(cases: dict, args_doc: dict) -> dict:
             row["bare_router_proc"] = stat(cases, bkey, "cpu_proc_us_per_round_router")
             cpu.append(row)
             if n in helics_ns:
-                vs_helics.append({"n": n, "security": sec, "runtime": stat(cases, rkey, "rounds_per_s"),
-                                  "helics": stat(cases, f"helics-{n}", "rounds_per_s"),
-                                  "ratio": ratio(cases, rkey, f"helics-{n}", "rounds_per_s")})
-    f["runtime_vs_bare"], f["runtime_vs_helics"], f["cpu_per_round"] = vs_bare, vs_helics, cpu
+                for peer in peers:
+                    vs_peer[peer].append({"n": n, "security": sec, "runtime": stat(cases, rkey, "rounds_per_s"),
+                                          peer: stat(cases, f"{peer}-{n}", "rounds_per_s"),
+                                          "ratio": ratio(cases, rkey, f"{peer}-{n}", "rounds_per_s")})
+    f["runtime_vs_bare"], f["cpu_per_round"] = vs_bare, cpu
+    for peer in PEER_WHAT:  # runtime_vs_helics always (report.py reads it), the others when asked for
+        if peer == "helics" or peer in peers:
+            f[f"runtime_vs_{peer}"] = vs_peer[peer]
     f["launch_to_first_step"] = [
         {"n": n, "case": f"ring-{n}", "agents_max_s": stat(cases, f"ring-{n}", "launch_to_first_step_max_s"),
          "launcher_wall_s": stat(cases, f"ring-{n}", "launch_wall_to_stepping_s")} for n in ns]
@@ -376,7 +404,10 @@ def parse_args():
     p.add_argument("--ns", type=_ints, default=None, help="ring sizes (default 4,16,64; quick 4)")
     p.add_argument("--insecure-ns", type=_ints, default=None,
                    help="ring sizes also run with --insecure (default 4,16; quick 4)")
-    p.add_argument("--helics-ns", type=_ints, default=None, help="ring sizes run with HELICS (default 4,16; quick 4)")
+    p.add_argument("--helics-ns", "--peer-ns", dest="helics_ns", type=_ints, default=None,
+                   help="ring sizes run with the peers (HELICS, mosaik, dora; default 4,16; quick 4)")
+    p.add_argument("--peers", default=",".join(PEER_WHAT),
+                   help=f"comma-separated peers, of {','.join(PEER_WHAT)} (default all; '' for none)")
     p.add_argument("--ref-n", type=int, default=None,
                    help="the ring of the in-process reference besides the paper (default 16; quick 4; must be in --ns)")
     p.add_argument("--paper-t-final", type=float, default=None,
@@ -404,6 +435,9 @@ def parse_args():
     args.ns = args.ns or ([4] if q else [4, 16, 64])
     args.insecure_ns = args.insecure_ns if args.insecure_ns is not None else ([4] if q else [4, 16])
     args.helics_ns = args.helics_ns if args.helics_ns is not None else ([4] if q else [4, 16])
+    args.peers = [x for x in args.peers.split(",") if x]
+    if any(x not in PEER_WHAT for x in args.peers):
+        p.error(f"--peers: choose from {','.join(PEER_WHAT)}")
     args.ref_n = args.ref_n or (16 if 16 in args.ns else min(args.ns, key=lambda n: abs(n - 16)))
     if args.ref_n not in args.ns:
         p.error(f"--ref-n {args.ref_n} must be one of --ns {args.ns}")
@@ -425,9 +459,9 @@ def main() -> None:
     args = parse_args()
     runtime_steps.MODES.update(runtime_steps.runtime_modes())
     plan = build_plan(args)
-    helics_note = runtime_steps.helics_available()
-    if helics_note:
-        plan = [c for c in plan if c["kind"] != "helics"]
+    peer_notes = {peer: PEER_AVAILABLE[peer]() for peer in args.peers}  # a note = not importable: left out
+    plan = [c for c in plan if not peer_notes.get(c["kind"])]
+    helics_note = "; ".join(note for note in peer_notes.values() if note)
     est_run = args.trials * sum(estimate_trial_s(c) for c in plan)
     n_trials = args.trials * len(plan)
     print(f"run_all ({'quick' if args.quick else 'full'}): {len(plan)} cases x {args.trials} interleaved trials = "
@@ -463,14 +497,14 @@ def main() -> None:
     ctx = {"tag": tag, "files": files, "ref_files": ref_files, "files_n": files_n, "runs_dir": runs_dir,
            "check": args.check, "message_bytes": 95, "ref_keys": ["paper", f"ring-{args.ref_n}"]}
     params = {"trials": args.trials, "ns": args.ns, "insecure_ns": args.insecure_ns, "helics_ns": args.helics_ns,
+              "peers": args.peers,
               "ref_n": args.ref_n, "paper_steps": args.paper_steps, "paper_t_final": args.paper_t_final,
               "ring_steps": {str(n): ring_steps(n, args.quick) for n in args.ns}, "load_max": args.load_max,
               "load_wait_s": args.load_wait, "wait_budget_s": args.wait_budget, "budget_s": args.budget,
               "check": args.check, "h": runtime_steps.H, "scenario_generator": "runtime_steps.scenario_toml('ring', N)"}
     doc: dict = {"env": common.env_info(), "quick": args.quick, "params": params, "plan": plan, "notes": [],
                  "skipped": [], "trials": [], "finished": False, "estimate_s": est_run}
-    if helics_note:
-        doc["notes"].append(helics_note)
+    doc["notes"] += [note for note in peer_notes.values() if note]
     waited_total = 0.0
     bank = 0.0  # seconds of holding this trial may use: an equal share per trial, unused shares carried over
 

@@ -32,8 +32,10 @@ machine:
   * the pure Zenoh lockstep (``lockstep_zenoh.run_case``, ring, with the
     connectivity matching the runtime's default agent mode: ``router``
     (clients of one router) for client agents, ``gossip`` for peers);
-  * the HELICS lockstep (``lockstep_helics.run_case``, ring) at N = 4 and 16,
-    skipped with a note if helics is not importable.
+  * the peers' ring lockstep at N = 4 and 16 (``--peer-ns``; ``--peers``, default all three):
+    HELICS (``lockstep_helics.run_case``), mosaik 3 (``lockstep_mosaik.run_case``: one
+    simulator process per agent, time-shifted connections) and dora-rs (``lockstep_dora.run_case``:
+    one Python node per agent under ``dora run``); each skipped with a note if it is not importable.
 
     python benchmarks/runtime_steps.py --quick     # N = 2, 4, 16 + paper, < 3 min
     python benchmarks/runtime_steps.py             # N = 2..64, < 25 min
@@ -432,17 +434,7 @@ def measure_lockstep(n: int, connectivity: str, quick: bool) -> dict:
 
 def measure_helics(n: int, quick: bool) -> dict:
     """HELICS ring lockstep; full: 3 trials, the median kept (with every trial's rate)."""
-    import lockstep_helics
-    rounds = lockstep_helics.default_rounds(n, True)
-    if not quick:
-        rounds *= 2
-    load = os.getloadavg()[0]
-    trials = [lockstep_helics.run_case(n, "ring", rounds, 2, 1, None) for _ in range(1 if quick else 3)]
-    trials.sort(key=lambda t: t["rounds_per_s"])
-    c = dict(trials[(len(trials) - 1) // 2])
-    c["rounds_per_s_repeats"] = [t["rounds_per_s"] for t in trials]
-    c["loadavg_before"] = load
-    return c
+    return _measure_peer("lockstep_helics", n, quick)
 
 
 def helics_available() -> str | None:
@@ -451,6 +443,56 @@ def helics_available() -> str | None:
     except Exception as e:  # ImportError, or a broken native library
         return f"helics not importable ({type(e).__name__}: {e}); HELICS comparison skipped"
     return None
+
+
+def _measure_peer(module: str, n: int, quick: bool) -> dict:
+    """A peer's ring lockstep (``<module>.run_case``) with the HELICS rounds; full: 3 trials, the median kept."""
+    import importlib
+    mod = importlib.import_module(module)
+    rounds = mod.default_rounds(n, True)
+    if not quick:
+        rounds *= 2
+    load = os.getloadavg()[0]
+    return common.median_trial([mod.run_case(n, "ring", rounds, 2, 1, None) for _ in range(1 if quick else 3)],
+                               load)
+
+
+def measure_mosaik(n: int, quick: bool) -> dict:
+    """mosaik 3 ring lockstep (one simulator process per agent, time-shifted connections)."""
+    return _measure_peer("lockstep_mosaik", n, quick)
+
+
+def measure_dora(n: int, quick: bool) -> dict:
+    """dora-rs ring lockstep (``dora run``, one Python node per agent, lossless input queues)."""
+    return _measure_peer("lockstep_dora", n, quick)
+
+
+def mosaik_available() -> str | None:
+    try:
+        import mosaik  # noqa: F401
+        import mosaik_api_v3  # noqa: F401
+    except Exception as e:
+        return f"mosaik not importable ({type(e).__name__}: {e}); mosaik comparison skipped"
+    return None
+
+
+def dora_available() -> str | None:
+    try:
+        import dora  # noqa: F401
+    except Exception as e:
+        return f"dora-rs not importable ({type(e).__name__}: {e}); dora comparison skipped"
+    import lockstep_dora
+    if lockstep_dora.dora_command() is None:
+        return "the dora command (dora-rs-cli) was not found; dora comparison skipped"
+    return None
+
+
+#: the peers runtime_steps compares with: name -> (label, measure, available, result key)
+PEERS = {
+    "helics": ("HELICS", measure_helics, helics_available, "lockstep_helics"),
+    "mosaik": ("mosaik", measure_mosaik, mosaik_available, "lockstep_mosaik"),
+    "dora": ("dora", measure_dora, dora_available, "lockstep_dora"),
+}
 
 
 def loglog_slope(xs: list[float], ys: list[float]) -> float | None:
@@ -797,10 +839,13 @@ def build_plan(quick: bool, ns: list[int]) -> list[dict]:
 def main() -> None:
     p = common.make_parser(__doc__.split("\n\n")[0])
     p.add_argument("--ns", default=None, help="comma-separated N (default 2,4,16 quick; 2,4,8,16,32,64 full)")
-    p.add_argument("--helics-ns", default="4,16", help="N of the HELICS comparison (default 4,16)")
+    p.add_argument("--peer-ns", "--helics-ns", dest="peer_ns", default="4,16",
+                   help="N of the comparison with the peers (HELICS, mosaik, dora; default 4,16)")
+    p.add_argument("--peers", default=",".join(PEERS),
+                   help=f"comma-separated peers to compare with, of {','.join(PEERS)} (default all; '' for none)")
     p.add_argument("--budget", type=float, default=None,
                    help="seconds; once passed, remaining cases are skipped (default 150 quick, 1380 full)")
-    p.add_argument("--no-baselines", action="store_true", help="runtime cases only (no latency/lockstep/HELICS)")
+    p.add_argument("--no-baselines", action="store_true", help="runtime cases only (no latency/lockstep/peers)")
     p.add_argument("--only", default=None, metavar="CASES",
                    help="comma-separated scenario names to keep, e.g. paper,ring-64 (development)")
     p.add_argument("--profile", type=int, metavar="AGENT", default=None,
@@ -825,7 +870,11 @@ def main() -> None:
     MODES.update(runtime_modes())
     budget = args.budget or (150.0 if args.quick else 1380.0)
     ns = [int(x) for x in (args.ns or ("2,4,16" if args.quick else "2,4,8,16,32,64")).split(",")]
-    helics_ns = [int(x) for x in args.helics_ns.split(",") if x]
+    peer_ns = [int(x) for x in args.peer_ns.split(",") if x]
+    peers = [x for x in args.peers.split(",") if x]
+    unknown = [x for x in peers if x not in PEERS]
+    if unknown:
+        p.error(f"unknown peers {unknown}; choose from {','.join(PEERS)}")
     tag = f"rtb{os.getpid()}x{int(time.time()) % 100000}"
     tmp = Path(tempfile.mkdtemp(prefix="runtime-steps-"))
     scen_dir, runs_dir = tmp / "scenarios", tmp / "runs"
@@ -873,11 +922,13 @@ def main() -> None:
         # ---- baselines --------------------------------------------------------
         latency: list[dict] = []
         lockstep: dict[int, dict] = {}
-        helics: dict[int, dict] = {}
-        helics_note = helics_available()
-        if helics_note:
-            notes.append(helics_note)
-            print("  " + helics_note, flush=True)
+        measured: dict[str, dict[int, dict]] = {name: {} for name in PEERS}
+        peer_notes: dict[str, str | None] = {}
+        for name in peers:
+            peer_notes[name] = PEERS[name][2]()
+            if peer_notes[name]:
+                notes.append(peer_notes[name])
+                print("  " + peer_notes[name], flush=True)
         if not args.no_baselines:
             try:
                 v = measure_latency(msg_bytes, args.quick)
@@ -904,13 +955,17 @@ def main() -> None:
                     except common.WorkerError as e:
                         notes.append(f"lockstep_zenoh N={n} {conn} failed: {str(e)[:300]}")
                         print(f"  lockstep_zenoh N={n}: FAILED {str(e).splitlines()[0]}", flush=True)
-                if n in helics_ns and not helics_note and not over_budget(f"helics N={n}"):
+                for name in peers:
+                    key = PEERS[name][3]
+                    if n not in peer_ns or peer_notes[name] or over_budget(f"{name} N={n}"):
+                        continue
                     try:
-                        helics[n] = measure_helics(n, args.quick)
-                        print(f"  lockstep_helics N={n:3d} ring: {helics[n]['rounds_per_s']:8.1f} rounds/s", flush=True)
+                        measured[name][n] = PEERS[name][1](n, args.quick)
+                        print(f"  {key} N={n:3d} ring: {measured[name][n]['rounds_per_s']:8.1f} rounds/s",
+                              flush=True)
                     except common.WorkerError as e:
-                        notes.append(f"lockstep_helics N={n} failed: {str(e)[:300]}")
-                        print(f"  lockstep_helics N={n}: FAILED {str(e).splitlines()[0]}", flush=True)
+                        notes.append(f"{key} N={n} failed: {str(e)[:300]}")
+                        print(f"  {key} N={n}: FAILED {str(e).splitlines()[0]}", flush=True)
             if not args.no_baselines and case["scenario"] != "paper" and n not in seen_lat:
                 seen_lat.add(n)
                 if not over_budget(f"zenoh latency before N={n}"):
@@ -959,14 +1014,17 @@ def main() -> None:
 
     trials = rows
     rows = aggregate(trials)
-    doc = analyse(rows, latency, lockstep, helics, args.quick)
+    helics = measured["helics"]
+    doc = analyse(rows, latency, lockstep, helics, args.quick,
+                  peers={name: measured[name] for name in PEERS if name != "helics"})
     doc.update({"quick": args.quick, "ns": ns, "agent_modes": dict(MODES), "notes": notes, "skipped": skipped,
                 "elapsed_s": time.monotonic() - t_begin, "budget_s": budget,
                 "scenario_params": {"h": H, "t_final": T_FINAL, "graph_seed": GRAPH_SEED, "x0_seed": X0_SEED,
                                     "plants": "paper agents 1..4 cycled (agent 3: C = [0, 0, 1])"},
                 "cases": rows, "trials": trials, "references": refs, "zenoh_latency": latency,
                 "lockstep_zenoh": {str(k): v for k, v in lockstep.items()},
-                "lockstep_helics": {str(k): v for k, v in helics.items()}})
+                "peers": peers, "peer_ns": peer_ns,
+                **{PEERS[name][3]: {str(k): v for k, v in measured[name].items()} for name in PEERS}})
     print_report(doc)
     path = common.write_results(NAME, doc, args.out)
     print(f"\nwrote {path}  ({doc['elapsed_s']:.0f} s)")
@@ -1005,7 +1063,21 @@ def _find(rows, case, telemetry=True, mode="default"):
     return None
 
 
-def analyse(rows, latency, lockstep, helics, quick) -> dict:
+def _vs_peer(rows: list[dict], peer: dict[int, dict], key: str) -> list[dict]:
+    """runtime rounds/s (4 x steps/s) / the peer's rounds/s on ring-N, telemetry on and off."""
+    out = []
+    for n, pc in sorted(peer.items()):
+        for tel in (True, False):
+            r = _find(rows, f"ring-{n}", tel)
+            if r:
+                out.append({"n": n, "telemetry": tel, "runtime_rounds_per_s": r["rounds_per_s"],
+                            f"{key}_rounds_per_s": pc["rounds_per_s"],
+                            "ratio": r["rounds_per_s"] / pc["rounds_per_s"]})
+    return out
+
+
+def analyse(rows, latency, lockstep, helics, quick, peers: dict[str, dict[int, dict]] | None = None) -> dict:
+    """The ratios and targets; ``peers`` = {"mosaik": {n: case}, "dora": {...}} adds ``vs_<peer>`` lists."""
     one_way = [v["one_way_us_median"] for v in latency]
     ow = common.median(one_way) if one_way else None
     for r in rows:
@@ -1020,15 +1092,10 @@ def analyse(rows, latency, lockstep, helics, quick) -> dict:
             r["runtime_over_lockstep"] = r["rounds_per_s"] / ls["rounds_per_s"]
     ratios = {"one_way_us": ow, "one_way_us_samples": one_way,
               "rk4_steps_per_s_latency_ceiling": (1e6 / ow / 4) if ow else None}
-    vs_helics = []
-    for n, hc in sorted(helics.items()):
-        for tel in (True, False):
-            r = _find(rows, f"ring-{n}", tel)
-            if r:
-                vs_helics.append({"n": n, "telemetry": tel, "runtime_rounds_per_s": r["rounds_per_s"],
-                                  "helics_rounds_per_s": hc["rounds_per_s"],
-                                  "ratio": r["rounds_per_s"] / hc["rounds_per_s"]})
+    vs_helics = _vs_peer(rows, helics, "helics")
     ratios["vs_helics"] = vs_helics
+    for name, measured in (peers or {}).items():
+        ratios[f"vs_{name}"] = _vs_peer(rows, measured, name)
     scaling = {}
     for topo in ("ring", "random"):
         for tel in (True, False):
@@ -1104,6 +1171,14 @@ def print_report(doc: dict) -> None:
                              "runtime rounds/s": v["runtime_rounds_per_s"],
                              "HELICS rounds/s": v["helics_rounds_per_s"], "ratio": v["ratio"]}
                             for v in rat["vs_helics"]], title="runtime exchange rounds/s (4 x steps/s) vs HELICS (ring)")
+    for name, label in (("mosaik", "mosaik"), ("dora", "dora")):
+        if rat.get(f"vs_{name}"):
+            print()
+            common.print_table([{"N": v["n"], "tel": "on" if v["telemetry"] else "off",
+                                 "runtime rounds/s": v["runtime_rounds_per_s"],
+                                 f"{label} rounds/s": v[f"{name}_rounds_per_s"], "ratio": v["ratio"]}
+                                for v in rat[f"vs_{name}"]],
+                               title=f"runtime exchange rounds/s (4 x steps/s) vs {label} (ring)")
     for k, v in rat["scaling"].items():
         s = v["slope_steps_per_s_vs_edges"]
         print(f"scaling {k}: log-log slope of steps/s vs edges = {s:.2f}" if s is not None else f"scaling {k}: n/a")
