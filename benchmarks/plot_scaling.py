@@ -14,6 +14,11 @@ one-way), and a reference line of slope -1 in N x degree (cost per step growing 
 number of messages), anchored at the runtime's ring with telemetry on at its smallest N >= 4.
 Output: ``results/scaling_runtime_steps.png``.
 
+From ``benchmarks/results/scale.json`` (``plot_scale``: the large runs of ``scale.py``): two panels
+against N, one line per topology and way (agent mode / start): the slowest agent's RK4 steps/s, and
+launch to first step (the last agent's) with the goals; a run that did not end exact and complete is
+crossed. Output: ``results/scale.png``.
+
     python benchmarks/plot_scaling.py [--input JSON] [--output PNG]
 """
 
@@ -40,6 +45,17 @@ def _median_bar(stat: dict | None, scale: float = 1.0):
     if not stat or stat.get("median") is None:
         return None
     return stat["median"] * scale, stat["worst"] * scale, stat["best"] * scale
+
+
+def _log_axes(ax, ns: list[int], pad: float, xlabel: str, ylabel: str) -> None:
+    """Log-log axes over agent counts ``ns`` (base 2, one tick per N), with their labels."""
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xticks(ns)
+    ax.set_xticklabels([str(n) for n in ns])
+    ax.set_xlim(min(ns) / pad, max(ns) * pad)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
 
 
 def plot_run_all(doc: dict, output: Path) -> Path:
@@ -101,13 +117,7 @@ def plot_run_all(doc: dict, output: Path) -> Path:
             ax.errorbar([4 * 0.9], [bar[0]], yerr=[[bar[0] - bar[1]], [bar[2] - bar[0]]], marker="*", ms=13,
                         ls="none", color=col, label=lab)
     ax.axhline(1000, color="C5", ls=(0, (1, 3)), lw=1.2, label="target: paper >= 1000 steps/s")
-    ax.set_xscale("log", base=2)
-    ax.set_yscale("log")
-    ax.set_xticks(ns)
-    ax.set_xticklabels([str(n) for n in ns])
-    ax.set_xlim(min(ns) / 1.5, max(ns) * 1.5)
-    ax.set_xlabel("agents N (one OS process each), ring")
-    ax.set_ylabel("RK4 steps per second (4 exchange rounds each)")
+    _log_axes(ax, ns, 1.5, "agents N (one OS process each), ring", "RK4 steps per second (4 exchange rounds each)")
     loads = [t["load_start"] for t in doc["trials"] if t.get("load_start") is not None]
     env = doc.get("env", {})
     ax.set_title("run_all%s: steps/s vs N, median of %d interleaved trials (bar: worst to best); %s CPUs, "
@@ -126,12 +136,66 @@ def plot_run_all(doc: dict, output: Path) -> Path:
     return output
 
 
+#: launch-to-first-step goals of issue 19, by N (s)
+LAUNCH_GOALS = {4: 1.5, 64: 8.0, 256: 30.0}
+
+
+def plot_scale(doc: dict, output: Path) -> Path:
+    """steps/s and launch to first step against N, per topology and way (scale.json)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = doc["cases"]
+    ways = sorted({(c["topology"], c.get("agent_mode", "peer"), c.get("start", "fork")) for c in cases})
+    fig, (ax_rate, ax_launch) = plt.subplots(1, 2, figsize=(13.0, 5.6), dpi=120)
+    for k, (topo, mode, start) in enumerate(ways):
+        mine = sorted((c for c in cases if (c["topology"], c.get("agent_mode", "peer"), c.get("start", "fork"))
+                       == (topo, mode, start)), key=lambda c: c["n"])
+        style = dict(color=f"C{k}", marker="os^Dv<>"[k % 7], ms=6, lw=1.8,
+                     ls="-" if mode == "peer" else "--")
+        label = f"{topo}, {mode}s, {start} start"
+        for ax, value in ((ax_rate, lambda c: c.get("steps_per_s_min")),
+                          (ax_launch, lambda c: c.get("launch_to_first_step_max_s"))):
+            pts = [(c["n"], value(c), c["exit_code"] == 0) for c in mine if value(c)]
+            if not pts:
+                continue
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], label=label, **style)
+            bad = [p for p in pts if not p[2]]
+            if bad:
+                ax.plot([p[0] for p in bad], [p[1] for p in bad], ls="none", marker="x", ms=11, mew=2.2, color="C3")
+    ns = sorted({c["n"] for c in cases})
+    goals = sorted((n, g) for n, g in LAUNCH_GOALS.items() if min(ns) <= n <= max(ns))
+    if goals:
+        ax_launch.plot([g[0] for g in goals], [g[1] for g in goals], ls="none", marker="_", ms=22, mew=2.5,
+                       color="k", label="goal (issue 19)")
+    for ax, ylabel in ((ax_rate, "RK4 steps/s of the slowest agent (4 exchange rounds each)"),
+                       (ax_launch, "launch to first step, s (the last agent)")):
+        _log_axes(ax, ns, 1.3, "agents N (one OS process each)", ylabel)
+        ax.grid(True, which="major", alpha=0.4)
+        ax.grid(True, which="minor", alpha=0.12)
+        ax.legend(fontsize=8.5)
+    loads = [c["load_before"][0] for c in cases if c.get("load_before")]
+    env = doc.get("env", {})
+    fig.suptitle("scale.py: consensus run, secure default, %d RK4 steps; %s CPUs, 1-min load before the cases %s "
+                 "(x: not exact and complete)" % (cases[0]["steps"], env.get("cpu_count", "?"),
+                                                   f"{min(loads):.1f}-{max(loads):.1f}" if loads else "?"),
+                 fontsize=10)
+    fig.tight_layout()
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output)
+    plt.close(fig)
+    return output
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--input", type=Path, default=None,
-                    help="run_all.json (default, if present) or runtime_steps.json")
+                    help="run_all.json (default, if present), runtime_steps.json or scale.json")
     ap.add_argument("--output", type=Path, default=None,
-                    help="default: results/scaling.png (run_all) or results/scaling_runtime_steps.png")
+                    help="default: results/scaling.png (run_all), results/scale.png (scale) or "
+                         "results/scaling_runtime_steps.png")
     args = ap.parse_args()
     if args.input is None:
         args.input = next((p for p in (common.RESULTS_DIR / "run_all.json", common.RESULTS_DIR / "runtime_steps.json")
@@ -139,6 +203,9 @@ def main() -> None:
     doc = json.loads(args.input.read_text())
     if doc.get("benchmark") == "run_all":
         print(f"wrote {plot_run_all(doc, args.output or common.RESULTS_DIR / 'scaling.png')}")
+        return
+    if doc.get("benchmark") in ("scale", "scale_quick"):
+        print(f"wrote {plot_scale(doc, args.output or common.RESULTS_DIR / 'scale.png')}")
         return
     args.output = args.output or common.RESULTS_DIR / "scaling_runtime_steps.png"
 
@@ -215,14 +282,8 @@ def main() -> None:
         ax.text(0.99, 0.98, "agents: %s (launcher default)" % "/".join(sorted({m for _, m in modes})),
                 transform=ax.transAxes, ha="right", va="top", fontsize=8.5, color="0.35")
 
-    ax.set_xscale("log", base=2)
-    ax.set_yscale("log")
-    ns = sorted(all_n) or [2, 4, 16]
-    ax.set_xticks(ns)
-    ax.set_xticklabels([str(n) for n in ns])
-    ax.set_xlim(min(ns) / 1.25, max(ns) * 1.25)
-    ax.set_xlabel("agents N (one OS process each)")
-    ax.set_ylabel("RK4 steps per second (4 exchange rounds each)")
+    _log_axes(ax, sorted(all_n) or [2, 4, 16], 1.25, "agents N (one OS process each)",
+              "RK4 steps per second (4 exchange rounds each)")
     env = doc.get("env", {})
     loads = [c["loadavg_before"] for c in cases if c.get("loadavg_before") is not None]
     ax.set_title("consensus run: RK4 steps/s vs N  (%s, %s CPUs, shared; 1-min load before the cases %s)" % (

@@ -17,6 +17,9 @@ in turn, x0 in the file), ``--steps`` RK4 steps.  Per case:
     python benchmarks/scale.py --ns 256 --topologies ring
     python benchmarks/scale.py --quick                  # N = 16, ring: checks the command works
     python benchmarks/scale.py --start exec --agent-mode client   # the other ways, for comparison
+    python benchmarks/scale.py --ns 64,128,256 --topologies ring --variants peer:fork,client:fork,peer:exec
+                                        # the ways side by side, interleaved per N (like with like)
+    python benchmarks/plot_scaling.py --input benchmarks/results/scale.json   # steps/s and launch against N
 
 Run it alone on the machine: a 256-agent start takes both cores.
 """
@@ -83,13 +86,26 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     return {"median": statistics.median(vals) if vals else None, "max": max(vals) if vals else None}
 
 
-def run_case(topology: str, n: int, steps: int, args, workdir: Path) -> dict:
+def parse_variants(text: str) -> list[tuple[str, str]]:
+    """``peer:fork,client:fork`` -> [("peer", "fork"), ("client", "fork")]: agent mode and start of each variant."""
+    out = []
+    for item in (x.strip() for x in text.split(",") if x.strip()):
+        mode, _, start = item.partition(":")
+        if mode not in ("peer", "client") or start not in ("fork", "exec"):
+            raise SystemExit(f"--variants: {item!r} is not MODE:START with MODE peer or client and START fork or exec")
+        out.append((mode, start))
+    if not out:
+        raise SystemExit("--variants: no variant given")
+    return out
+
+
+def run_case(topology: str, n: int, steps: int, args, workdir: Path, agent_mode: str, start: str) -> dict:
     scenario = workdir / f"{topology}-{n}.toml"
     scenario.write_text(scenario_toml(topology, n, t_final=steps * H))
-    run_id = f"scale-{topology}-{n}-{os.getpid()}"
+    run_id = f"scale-{topology}-{n}-{agent_mode}-{start}-{os.getpid()}"
     cmd = consensus_argv() + ["run", str(scenario), "--runs-dir", str(workdir), "--run-id", run_id,
                               "--allow-large", "--barrier-timeout", str(args.barrier_timeout),
-                              "--agent-mode", args.agent_mode, "--start", args.start]
+                              "--agent-mode", agent_mode, "--start", start]
     load_before = os.getloadavg()
     t0 = time.monotonic()
     out_path = workdir / f"{run_id}.out"
@@ -119,9 +135,12 @@ def run_case(topology: str, n: int, steps: int, args, workdir: Path) -> dict:
     text = out_path.read_text(errors="replace")
     verdict = [ln.strip() for ln in text.splitlines() if "in-process reference" in ln or "recording" in ln][:2]
     return {
-        "case": f"{topology}-{n}", "topology": topology, "n": n, "steps": steps, "exit_code": code,
-        "exact_and_complete": code == 0, "wall_s": wall,
+        "case": f"{topology}-{n}", "topology": topology, "n": n, "agent_mode": agent_mode, "start": start,
+        "steps": steps, "exit_code": code, "exact_and_complete": code == 0, "wall_s": wall,
         "agents_done": sum(1 for r in results if r.get("status") == "done"),
+        # each agent's own steps over its own stepping time; the slowest bounds the run's pace
+        "steps_per_s": _stats([r.get("steps_per_second") for r in results]),
+        "steps_per_s_min": min((r["steps_per_second"] for r in results if r.get("steps_per_second")), default=None),
         "launch_to_first_step_max_s": _stats([r.get("launch_to_first_step") for r in results])["max"],
         "agent_rss_mb": _stats([r.get("rss_mb") for r in results]),
         "agent_pss_mb": _stats([r.get("pss_mb") for r in results]),
@@ -139,6 +158,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=50, help="RK4 steps per run (default 50)")
     p.add_argument("--agent-mode", default="peer", choices=("peer", "client"))
     p.add_argument("--start", default="fork", choices=("fork", "exec"))
+    p.add_argument("--variants", default=None, metavar="MODE:START,...",
+                   help="several ways in one command, e.g. peer:fork,client:fork,peer:exec (one case of each per N "
+                        "and topology, in turn); default: --agent-mode:--start")
     p.add_argument("--barrier-timeout", type=float, default=300.0, help="s (default 300: a 256-agent start)")
     p.add_argument("--timeout", type=float, default=900.0, help="s per case before it is stopped")
     p.add_argument("--keep", type=Path, default=None,
@@ -147,6 +169,7 @@ def main() -> None:
     ns = [16] if args.quick else [int(x) for x in args.ns.split(",")]
     topologies = ["ring"] if args.quick else args.topologies.split(",")
     steps = 10 if args.quick else args.steps
+    variants = parse_variants(args.variants) if args.variants else [(args.agent_mode, args.start)]
     cases = []
     with tempfile.TemporaryDirectory(prefix="scale-") as tmp:
         if args.keep is not None:
@@ -154,14 +177,17 @@ def main() -> None:
             tmp = str(args.keep)
         for n in ns:
             for topology in topologies:
-                print(f"{topology}-{n}: running (load {os.getloadavg()[0]:.1f})", file=sys.stderr, flush=True)
-                case = run_case(topology, n, steps, args, Path(tmp))
-                case.pop("output")
-                cases.append(case)
-                print(f"{topology}-{n}: exit {case['exit_code']}, {case['wall_s']:.1f} s, "
-                      f"{case['agents_done']}/{n} done", file=sys.stderr, flush=True)
-    rows = [{"case": c["case"], "exit": c["exit_code"], "done": f"{c['agents_done']}/{c['n']}",
-             "wall s": round(c["wall_s"], 1), "launch s": c["launch_to_first_step_max_s"],
+                for mode, start in variants:
+                    name = f"{topology}-{n} {mode}/{start}"
+                    print(f"{name}: running (load {os.getloadavg()[0]:.1f})", file=sys.stderr, flush=True)
+                    case = run_case(topology, n, steps, args, Path(tmp), mode, start)
+                    case.pop("output")
+                    cases.append(case)
+                    print(f"{name}: exit {case['exit_code']}, {case['wall_s']:.1f} s, "
+                          f"{case['agents_done']}/{n} done", file=sys.stderr, flush=True)
+    rows = [{"case": c["case"], "way": f"{c['agent_mode']}/{c['start']}", "exit": c["exit_code"],
+             "done": f"{c['agents_done']}/{c['n']}", "wall s": round(c["wall_s"], 1),
+             "launch s": c["launch_to_first_step_max_s"], "steps/s (min)": c["steps_per_s_min"],
              "RSS MB (med)": c["agent_rss_mb"]["median"], "PSS MB (med)": c["agent_pss_mb"]["median"],
              "router PSS MB": c["peak_mb"].get("router", {}).get("pss_mb"),
              "monitor rows": f"{c['monitor_rows_min']}/{c['monitor_rows_expected']}",
