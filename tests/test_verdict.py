@@ -305,3 +305,28 @@ def test_a_barrier_sends_its_hellos_by_the_clock_however_many_tokens_wake_it(mon
     assert abs(len(telemetry) - len(due)) <= 1, (len(telemetry), len(due))
     assert len(due) < 20  # against 2000 wake-ups
     assert all(0.0 <= w <= barrier.HELLO_MAX for w in wakes)  # never a wait past the next hello
+
+
+def test_a_barrier_that_watched_its_neighbours_names_the_missing_agents_of_the_whole_run():
+    """Agent 1 watched agents 1, 2 and 4 only; the one query at its timeout found 3 alive but not ready, 5
+    absent, 6 on another scenario digest and a token of agent 99, no agent of the scenario (ignored)."""
+    from types import SimpleNamespace
+
+    from agent_runtime.agent.barrier import missing
+    from agent_runtime.contract import keys
+    from agent_runtime.contract.presence import Presence
+
+    p = Presence([1, 2, 3, 4, 5, 6], "dg")
+    for j in (1, 2, 4):
+        p.update(keys.Token(keys.TokenKind.ALIVE, j, "dg"), True)
+        p.update(keys.Token(keys.TokenKind.READY, j, None), True)
+    receiver = SimpleNamespace(presence=p, env=SimpleNamespace(digest="dg"), slots=SimpleNamespace(hello={2, 4}))
+    everyone = [keys.Token(keys.TokenKind.ALIVE, 3, "dg"), keys.Token(keys.TokenKind.ALIVE, 6, "other"),
+                keys.Token(keys.TokenKind.ALIVE, 99, "other"), keys.Token(keys.TokenKind.READY, 99, None)]
+    text = missing(1, [1, 2, 3, 4, 5, 6], [2, 4], receiver, True, everyone)
+    assert "agents [5, 6] are not present" in text
+    assert "agents [3] are not ready" in text
+    assert "agent 6 runs scenario digest other, this agent has dg" in text
+    assert "99" not in text and "the monitor is not present" in text
+    # without the query, what its own tokens show: everyone beyond its neighbours looks absent
+    assert "agents [3, 5, 6] are not present" in missing(1, [1, 2, 3, 4, 5, 6], [2, 4], receiver, True)

@@ -141,6 +141,8 @@ def missing(agent_id: int, ids: Sequence[int], in_neighbours: Sequence[int], rec
     digest = receiver.env.digest
     alive, ready, foreign = set(p.alive), set(p.ready), dict(p.foreign)
     for t in everyone or ():
+        if t.agent not in p.ids:  # a token of no agent of the scenario counts for nothing (as in Presence)
+            continue
         if t.kind is keys.TokenKind.ALIVE and t.digest == digest:
             alive.add(t.agent)
         elif t.kind is keys.TokenKind.ALIVE:
