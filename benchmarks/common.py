@@ -128,6 +128,37 @@ def median_trial(trials: list[dict], load: float | None = None) -> dict:
     return best
 
 
+def run_peer_cases(args: argparse.Namespace, trial: Callable[[int, str, int], dict],
+                   default_rounds: Callable[[int, bool], int], row_of: Callable[[dict], dict[str, Any]],
+                   keep_going: bool = False, failures: list | None = None) -> tuple[list[dict], list[dict]]:
+    """The cases of a peer script: for each N and topology, ``trial(n, topology, rounds)`` repeated, the median
+    kept; returns (cases, table rows: the common columns, then ``row_of(case)``).  With ``keep_going`` a failed
+    trial is recorded in ``failures`` and the next one runs."""
+    ns, repeat = peer_ns(args)
+    cases, rows = [], []
+    for n in ns:
+        for topo in args.topologies.split(","):
+            rounds = args.rounds or default_rounds(n, args.quick)
+            load = os.getloadavg()[0]
+            trials = []
+            for _ in range(repeat):
+                try:
+                    trials.append(trial(n, topo, rounds))
+                except WorkerError as e:
+                    if not keep_going:
+                        raise
+                    failures.append({"n": n, "topology": topo, "error": str(e)[-3000:]})
+                    print(f"  N={n:3d} {topo}: trial FAILED: {str(e).splitlines()[0][:200]}", flush=True)
+            if not trials:
+                continue
+            c = median_trial(trials, load)
+            cases.append(c)
+            print_peer_case(n, topo, rounds, c)
+            rows.append({"N": n, "topology": topo, "rounds": rounds, "rounds/s": c["rounds_per_s"],
+                         "rk4_steps/s": c["rounds_per_s"] / 4, **row_of(c)})
+    return cases, rows
+
+
 def print_peer_case(n: int, topology: str, rounds: int, case: dict) -> None:
     """One line per measured case of a peer script."""
     load = case.get("loadavg_before")

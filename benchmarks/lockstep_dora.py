@@ -285,36 +285,18 @@ def main() -> None:
     if dora_command() is None:
         raise SystemExit("the dora command was not found (pip install dora-rs-cli)")
 
-    ns, repeat = common.peer_ns(args)
-    cases, rows, failures = [], [], []
-    for n in ns:
-        for topo in args.topologies.split(","):
-            rounds = args.rounds or default_rounds(n, args.quick)
-            load = os.getloadavg()[0]
-            trials = []
-            for _ in range(repeat):
-                try:
-                    trials.append(run_case(n, topo, rounds, args.degree, args.seed, args.timeout, args.queue_policy))
-                except common.WorkerError as e:
-                    if not args.keep_going:
-                        raise
-                    failures.append({"n": n, "topology": topo, "error": str(e)[-3000:]})
-                    print(f"  N={n:3d} {topo}: trial FAILED: {str(e).splitlines()[0][:200]}", flush=True)
-            if not trials:
-                continue
-            c = common.median_trial(trials, load)
-            cases.append(c)
-            common.print_peer_case(n, topo, rounds, c)
-            rows.append({
-                "N": n, "topology": topo, "rounds": rounds, "rounds/s": c["rounds_per_s"],
-                "rk4_steps/s": c["rounds_per_s"] / 4,
-                "node_cpu_ms/round": 1000 * c["cpu_s_per_round_federates"],
-                "daemon_cpu_ms/round": (1000 * c["cpu_s_per_round_daemon"]
-                                        if c["cpu_s_per_round_daemon"] is not None else None),
-                "node_rss_MB_med": c["rss_kb_per_federate"]["median"] / 1024,
-                "daemon_rss_MB": (c["daemon_peak_rss_kb"] or 0) / 1024,
-                "startup_s": c["startup_s_max"],
-            })
+    failures: list[dict] = []
+    cases, rows = common.run_peer_cases(
+        args, lambda n, topo, rounds: run_case(n, topo, rounds, args.degree, args.seed, args.timeout,
+                                               args.queue_policy),
+        default_rounds, lambda c: {
+            "node_cpu_ms/round": 1000 * c["cpu_s_per_round_federates"],
+            "daemon_cpu_ms/round": (1000 * c["cpu_s_per_round_daemon"]
+                                    if c["cpu_s_per_round_daemon"] is not None else None),
+            "node_rss_MB_med": c["rss_kb_per_federate"]["median"] / 1024,
+            "daemon_rss_MB": (c["daemon_peak_rss_kb"] or 0) / 1024,
+            "startup_s": c["startup_s_max"]},
+        keep_going=args.keep_going, failures=failures)
     print()
     common.print_table(rows, title=f"dora lockstep rounds (dora run, Python nodes, one process per node, "
                                    f"queue_policy {args.queue_policy})")

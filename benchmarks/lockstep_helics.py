@@ -170,24 +170,12 @@ def main() -> None:
     except ImportError:
         raise SystemExit("helics is not installed (pip install helics); this benchmark is optional")
 
-    ns, repeat = common.peer_ns(args)
-    cases, rows = [], []
-    for n in ns:
-        for topo in args.topologies.split(","):
-            rounds = args.rounds or default_rounds(n, args.quick)
-            load = os.getloadavg()[0]
-            c = common.median_trial([run_case(n, topo, rounds, args.degree, args.seed, args.timeout)
-                                     for _ in range(repeat)], load)
-            cases.append(c)
-            common.print_peer_case(n, topo, rounds, c)
-            rows.append({
-                "N": n, "topology": topo, "rounds": rounds, "rounds/s": c["rounds_per_s"],
-                "rk4_steps/s": c["rounds_per_s"] / 4,
-                "cpu_ms/round": 1000 * c["cpu_s_per_round_federates"],
-                "fed_rss_MB_med": c["rss_kb_per_federate"]["median"] / 1024,
-                "broker_rss_MB": (c["broker_peak_rss_kb"] or 0) / 1024,
-                "startup_s": c["startup_s_max"],
-            })
+    cases, rows = common.run_peer_cases(
+        args, lambda n, topo, rounds: run_case(n, topo, rounds, args.degree, args.seed, args.timeout),
+        default_rounds, lambda c: {"cpu_ms/round": 1000 * c["cpu_s_per_round_federates"],
+                                   "fed_rss_MB_med": c["rss_kb_per_federate"]["median"] / 1024,
+                                   "broker_rss_MB": (c["broker_peak_rss_kb"] or 0) / 1024,
+                                   "startup_s": c["startup_s_max"]})
     print()
     common.print_table(rows, title="HELICS lockstep rounds (zmq core, helics_broker, one process per federate)")
     path = common.write_results(NAME, {"quick": args.quick, "cases": cases}, args.out)

@@ -293,26 +293,15 @@ def main() -> None:
     except ImportError:
         raise SystemExit("mosaik is not installed (pip install mosaik); this benchmark is optional")
 
-    ns, repeat = common.peer_ns(args)
-    cases, rows = [], []
-    for n in ns:
-        for topo in args.topologies.split(","):
-            rounds = args.rounds or default_rounds(n, args.quick)
-            load = os.getloadavg()[0]
-            c = common.median_trial([run_case(n, topo, rounds, args.degree, args.seed, args.timeout)
-                                     for _ in range(repeat)], load)
-            cases.append(c)
-            common.print_peer_case(n, topo, rounds, c)
-            rows.append({
-                "N": n, "topology": topo, "rounds": rounds, "rounds/s": c["rounds_per_s"],
-                "rk4_steps/s": c["rounds_per_s"] / 4,
-                "sim_cpu_ms/round": 1000 * c["cpu_s_per_round_federates"],
-                "sched_cpu_ms/round": (1000 * c["cpu_s_per_round_scheduler"]
-                                       if c["cpu_s_per_round_scheduler"] is not None else None),
-                "sim_rss_MB_med": c["rss_kb_per_federate"]["median"] / 1024,
-                "sched_rss_MB": (c["scheduler_peak_rss_kb"] or 0) / 1024,
-                "startup_s": c["startup_s_max"],
-            })
+    cases, rows = common.run_peer_cases(
+        args, lambda n, topo, rounds: run_case(n, topo, rounds, args.degree, args.seed, args.timeout),
+        default_rounds, lambda c: {
+            "sim_cpu_ms/round": 1000 * c["cpu_s_per_round_federates"],
+            "sched_cpu_ms/round": (1000 * c["cpu_s_per_round_scheduler"]
+                                   if c["cpu_s_per_round_scheduler"] is not None else None),
+            "sim_rss_MB_med": c["rss_kb_per_federate"]["median"] / 1024,
+            "sched_rss_MB": (c["scheduler_peak_rss_kb"] or 0) / 1024,
+            "startup_s": c["startup_s_max"]})
     print()
     common.print_table(rows, title="mosaik lockstep rounds (time-based, time-shifted ring, one process per simulator)")
     path = common.write_results(NAME, {"quick": args.quick, "cases": cases}, args.out)

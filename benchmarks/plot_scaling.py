@@ -47,6 +47,17 @@ def _median_bar(stat: dict | None, scale: float = 1.0):
     return stat["median"] * scale, stat["worst"] * scale, stat["best"] * scale
 
 
+def _save(fig, output: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(output)
+    plt.close(fig)
+    return output
+
+
 def _log_axes(ax, ns: list[int], pad: float, xlabel: str, ylabel: str) -> None:
     """Log-log axes over agent counts ``ns`` (base 2, one tick per N), with their labels."""
     ax.set_xscale("log", base=2)
@@ -128,12 +139,7 @@ def plot_run_all(doc: dict, output: Path) -> Path:
     ax.grid(True, which="minor", alpha=0.12)
     if drawn:
         ax.legend(fontsize=8.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
-    fig.tight_layout()
-    output = Path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output)
-    plt.close(fig)
-    return output
+    return _save(fig, output)
 
 
 #: launch-to-first-step goals of issue 19, by N (s)
@@ -181,12 +187,7 @@ def plot_scale(doc: dict, output: Path) -> Path:
                  "(x: not exact and complete)" % (cases[0]["steps"], env.get("cpu_count", "?"),
                                                    f"{min(loads):.1f}-{max(loads):.1f}" if loads else "?"),
                  fontsize=10)
-    fig.tight_layout()
-    output = Path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(output)
-    plt.close(fig)
-    return output
+    return _save(fig, output)
 
 
 def main() -> None:
