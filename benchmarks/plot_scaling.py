@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from pathlib import Path
 
@@ -153,17 +154,25 @@ def plot_scale(doc: dict, output: Path) -> Path:
     import matplotlib.pyplot as plt
 
     cases = doc["cases"]
-    ways = sorted({(c["topology"], c.get("agent_mode", "peer"), c.get("start", "fork")) for c in cases})
+
+    def way_of(c: dict) -> tuple[str, str, str, int]:
+        return c["topology"], c.get("agent_mode", "peer"), c.get("start", "fork"), c.get("sites", 1)
+    ways = sorted({way_of(c) for c in cases})
     fig, (ax_rate, ax_launch) = plt.subplots(1, 2, figsize=(13.0, 5.6), dpi=120)
-    for k, (topo, mode, start) in enumerate(ways):
-        mine = sorted((c for c in cases if (c["topology"], c.get("agent_mode", "peer"), c.get("start", "fork"))
-                       == (topo, mode, start)), key=lambda c: c["n"])
+    for k, w in enumerate(ways):
+        topo, mode, start, sites = w
+        mine = [c for c in cases if way_of(c) == w]
         style = dict(color=f"C{k}", marker="os^Dv<>"[k % 7], ms=6, lw=1.8,
                      ls="-" if mode == "peer" else "--")
-        label = f"{topo}, {mode}s, {start} start"
+        label = f"{topo}, {mode}s, {start} start" + (f", {sites} routers" if sites > 1 else "")
         for ax, value in ((ax_rate, lambda c: c.get("steps_per_s_min")),
                           (ax_launch, lambda c: c.get("launch_to_first_step_max_s"))):
-            pts = [(c["n"], value(c), c["exit_code"] == 0) for c in mine if value(c)]
+            # one point per N: the median over its trials; an x where a trial was not exact and complete
+            pts = []
+            for n in sorted({c["n"] for c in mine}):
+                vals = [value(c) for c in mine if c["n"] == n and value(c)]
+                if vals:
+                    pts.append((n, statistics.median(vals), all(c["exit_code"] == 0 for c in mine if c["n"] == n)))
             if not pts:
                 continue
             ax.plot([p[0] for p in pts], [p[1] for p in pts], label=label, **style)

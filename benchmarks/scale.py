@@ -86,26 +86,34 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     return {"median": statistics.median(vals) if vals else None, "max": max(vals) if vals else None}
 
 
-def parse_variants(text: str) -> list[tuple[str, str]]:
-    """``peer:fork,client:fork`` -> [("peer", "fork"), ("client", "fork")]: agent mode and start of each variant."""
+def parse_variants(text: str) -> list[tuple[str, str, int]]:
+    """``peer:fork,client:fork:3`` -> [("peer", "fork", 1), ("client", "fork", 3)]: agent mode, start and sites
+    (routers, ``consensus run --sites``) of each variant."""
     out = []
     for item in (x.strip() for x in text.split(",") if x.strip()):
-        mode, _, start = item.partition(":")
-        if mode not in ("peer", "client") or start not in ("fork", "exec"):
-            raise SystemExit(f"--variants: {item!r} is not MODE:START with MODE peer or client and START fork or exec")
-        out.append((mode, start))
+        mode, _, rest = item.partition(":")
+        start, _, sites = rest.partition(":")
+        if mode not in ("peer", "client") or start not in ("fork", "exec") or not (sites or "1").isdigit():
+            raise SystemExit(f"--variants: {item!r} is not MODE:START[:SITES] with MODE peer or client, START fork "
+                             "or exec and SITES a number of routers")
+        out.append((mode, start, int(sites or 1)))
     if not out:
         raise SystemExit("--variants: no variant given")
     return out
 
 
-def run_case(topology: str, n: int, steps: int, args, workdir: Path, agent_mode: str, start: str) -> dict:
+def way(mode: str, start: str, sites: int) -> str:
+    return f"{mode}/{start}" + (f"/{sites} sites" if sites > 1 else "")
+
+
+def run_case(topology: str, n: int, steps: int, args, workdir: Path, agent_mode: str, start: str,
+             sites: int = 1, trial: int = 0) -> dict:
     scenario = workdir / f"{topology}-{n}.toml"
     scenario.write_text(scenario_toml(topology, n, t_final=steps * H))
-    run_id = f"scale-{topology}-{n}-{agent_mode}-{start}-{os.getpid()}"
+    run_id = f"scale-{topology}-{n}-{agent_mode}-{start}-{sites}-{trial}-{os.getpid()}"
     cmd = consensus_argv() + ["run", str(scenario), "--runs-dir", str(workdir), "--run-id", run_id,
                               "--allow-large", "--barrier-timeout", str(args.barrier_timeout),
-                              "--agent-mode", agent_mode, "--start", start]
+                              "--agent-mode", agent_mode, "--start", start, "--sites", str(sites)]
     load_before = os.getloadavg()
     t0 = time.monotonic()
     out_path = workdir / f"{run_id}.out"
@@ -136,6 +144,7 @@ def run_case(topology: str, n: int, steps: int, args, workdir: Path, agent_mode:
     verdict = [ln.strip() for ln in text.splitlines() if "in-process reference" in ln or "recording" in ln][:2]
     return {
         "case": f"{topology}-{n}", "topology": topology, "n": n, "agent_mode": agent_mode, "start": start,
+        "sites": sites, "way": way(agent_mode, start, sites), "trial": trial,
         "steps": steps, "exit_code": code, "exact_and_complete": code == 0, "wall_s": wall,
         "agents_done": sum(1 for r in results if r.get("status") == "done"),
         # each agent's own steps over its own stepping time; the slowest bounds the run's pace
@@ -151,6 +160,28 @@ def run_case(topology: str, n: int, steps: int, args, workdir: Path, agent_mode:
     }
 
 
+def per_way(cases: list[dict], variants: list[tuple[str, str, int]]) -> list[dict]:
+    """Per case and way: the median and worst trial of the slowest agent's steps/s and of the launch, and the
+    steps/s as a ratio to the first way's in the same trial (like with like: same N, same graph, same round)."""
+    first = way(*variants[0])
+    base = {(c["case"], c["trial"]): c["steps_per_s_min"] for c in cases if c["way"] == first}
+    rows = []
+    for case in dict.fromkeys(c["case"] for c in cases):
+        for v in variants:
+            mine = [c for c in cases if c["case"] == case and c["way"] == way(*v)]
+            rates = [c["steps_per_s_min"] for c in mine if c["steps_per_s_min"]]
+            ratios = [c["steps_per_s_min"] / base[(case, c["trial"])] for c in mine
+                      if c["steps_per_s_min"] and base.get((case, c["trial"]))]
+            launch = [c["launch_to_first_step_max_s"] for c in mine if c["launch_to_first_step_max_s"] is not None]
+            rows.append({"case": case, "way": way(*v), "ok": f"{sum(c['exit_code'] == 0 for c in mine)}/{len(mine)}",
+                         "steps/s median": statistics.median(rates) if rates else None,
+                         "steps/s worst": min(rates) if rates else None,
+                         f"/ {first} median": statistics.median(ratios) if ratios else None,
+                         f"/ {first} worst": min(ratios) if ratios else None,
+                         "launch s median": statistics.median(launch) if launch else None})
+    return rows
+
+
 def main() -> None:
     p = make_parser(__doc__.split("\n\n")[0])
     p.add_argument("--ns", default="64,128,256", help="agent counts (default 64,128,256)")
@@ -158,9 +189,11 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=50, help="RK4 steps per run (default 50)")
     p.add_argument("--agent-mode", default="peer", choices=("peer", "client"))
     p.add_argument("--start", default="fork", choices=("fork", "exec"))
-    p.add_argument("--variants", default=None, metavar="MODE:START,...",
-                   help="several ways in one command, e.g. peer:fork,client:fork,peer:exec (one case of each per N "
-                        "and topology, in turn); default: --agent-mode:--start")
+    p.add_argument("--variants", default=None, metavar="MODE:START[:SITES],...",
+                   help="several ways in one command, e.g. peer:fork,client:fork,peer:exec or client:fork,"
+                        "client:fork:3 (one router against three: `consensus run --sites 3`), one case of each per "
+                        "N and topology, in turn; default: --agent-mode:--start")
+    p.add_argument("--trials", type=int, default=1, help="rounds of every case, interleaved (default 1)")
     p.add_argument("--barrier-timeout", type=float, default=300.0, help="s (default 300: a 256-agent start)")
     p.add_argument("--timeout", type=float, default=900.0, help="s per case before it is stopped")
     p.add_argument("--keep", type=Path, default=None,
@@ -169,7 +202,7 @@ def main() -> None:
     ns = [16] if args.quick else [int(x) for x in args.ns.split(",")]
     topologies = ["ring"] if args.quick else args.topologies.split(",")
     steps = 10 if args.quick else args.steps
-    variants = parse_variants(args.variants) if args.variants else [(args.agent_mode, args.start)]
+    variants = parse_variants(args.variants) if args.variants else [(args.agent_mode, args.start, 1)]
     cases = []
     with tempfile.TemporaryDirectory(prefix="scale-") as tmp:
         if args.keep is not None:
@@ -177,15 +210,17 @@ def main() -> None:
             tmp = str(args.keep)
         for n in ns:
             for topology in topologies:
-                for mode, start in variants:
-                    name = f"{topology}-{n} {mode}/{start}"
-                    print(f"{name}: running (load {os.getloadavg()[0]:.1f})", file=sys.stderr, flush=True)
-                    case = run_case(topology, n, steps, args, Path(tmp), mode, start)
-                    case.pop("output")
-                    cases.append(case)
-                    print(f"{name}: exit {case['exit_code']}, {case['wall_s']:.1f} s, "
-                          f"{case['agents_done']}/{n} done", file=sys.stderr, flush=True)
-    rows = [{"case": c["case"], "way": f"{c['agent_mode']}/{c['start']}", "exit": c["exit_code"],
+                for trial in range(args.trials):  # the ways of one N interleaved, trial by trial
+                    for mode, start, sites in variants:
+                        name = f"{topology}-{n} {way(mode, start, sites)}" + (f" #{trial + 1}" if args.trials > 1 else "")
+                        print(f"{name}: running (load {os.getloadavg()[0]:.1f})", file=sys.stderr, flush=True)
+                        case = run_case(topology, n, steps, args, Path(tmp), mode, start, sites, trial)
+                        case.pop("output")
+                        cases.append(case)
+                        print(f"{name}: exit {case['exit_code']}, {case['wall_s']:.1f} s, "
+                              f"{case['agents_done']}/{n} done", file=sys.stderr, flush=True)
+    rows = [{"case": c["case"], "way": c["way"], "trial": c["trial"] + 1,
+             "exit": c["exit_code"],
              "done": f"{c['agents_done']}/{c['n']}", "wall s": round(c["wall_s"], 1),
              "launch s": c["launch_to_first_step_max_s"], "steps/s (min)": c["steps_per_s_min"],
              "RSS MB (med)": c["agent_rss_mb"]["median"], "PSS MB (med)": c["agent_pss_mb"]["median"],
@@ -193,8 +228,12 @@ def main() -> None:
              "monitor rows": f"{c['monitor_rows_min']}/{c['monitor_rows_expected']}",
              "load": round(c["load_before"][0], 1)} for c in cases]
     print_table(rows)
+    ways = per_way(cases, variants) if len(variants) > 1 else []
+    if ways:
+        print_table(ways, title="per way: the slowest agent's steps/s over the trials, and against the first way")
     path = write_results("scale_quick" if args.quick else "scale",
-                         {"args": {k: v for k, v in vars(args).items() if k != "out"}, "cases": cases}, args.out)
+                         {"args": {k: v for k, v in vars(args).items() if k != "out"}, "cases": cases,
+                          "per_way": ways}, args.out)
     print(f"wrote {path}", file=sys.stderr)
     if not all(c["exit_code"] == 0 for c in cases):
         raise SystemExit(1)

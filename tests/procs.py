@@ -422,6 +422,27 @@ def paper_variant(path: Path, **replace: str) -> Path:
     return write_scenario(path, "\n".join(out) + "\n")
 
 
+PAPER_PLANTS = (  # the paper's four plants, in turn (agent 3 corrected: scenarios/paper.toml)
+    ("[[1.0]]", "[[1.0]]", "[[1.0]]"),
+    ("[[0.0, 1.0], [-1.0, 0.0]]", "[[0.0], [1.0]]", "[[1.0, 0.0]]"),
+    ("[[0.0, 1.0, 0.0], [-1.0, 0.0, 1.0], [2.0, 0.0, 1.0]]", "[[0.0], [1.0], [1.0]]", "[[0.0, 0.0, 1.0]]"),
+    ("[[0.0, 1.0], [0.0, 0.0]]", "[[0.0], [1.0]]", "[[1.0, 0.0]]"),
+)
+
+
+def paper_ring(path: Path, n: int, t_final: float) -> Path:
+    """n agents on a ring, the paper's plants in turn; x0 drawn from the scenario's seed."""
+    rows = ['name = "sites-ring"', "h = 0.01", f"t_final = {t_final!r}", "seed = 3", 'controller = "state"',
+            "telemetry_every = 50", "", "[defaults.k]", 'method = "lqr"', "q = 1.0", "r = 1.0",
+            "", "[defaults.l]", 'method = "lqr"', "q = 10.0", "r = 1.0"]
+    for i in range(1, n + 1):
+        a, b, c = PAPER_PLANTS[(i - 1) % len(PAPER_PLANTS)]
+        rows += ["", "[[agents]]", f"id = {i}", f"A = {a}", f"B = {b}", f"C = {c}"]
+    rows += ["", "[topology]", 'schedule = "fixed"', "", "[topology.graphs.G]", 'preset = "ring"']
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
 def pids_with(*words: str) -> list[int]:
     """PIDs whose command line contains every word (reads /proc; no pgrep needed)."""
     found = []

@@ -101,3 +101,15 @@ def test_a_run_too_large_is_refused_with_its_figures_before_allocating(tmp_path)
     for command in ("simulate", "run", "monitor"):
         err = refused(command, str(scen), cwd=tmp_path)
         assert "--allow-large" in err and "GiB" in err and "steps" in err, err
+
+
+def test_sites_that_cannot_be_laid_out_are_refused_naming_each_problem_before_anything_starts(tmp_path):
+    err = refused("run", str(PAPER), "--sites", "5", "--insecure", "--connect", "tcp/127.0.0.1:9", "--runs-dir",
+                  str(tmp_path / "runs"), cwd=tmp_path)
+    assert "cannot lay out the sites" in err, err
+    assert "--sites needs the secure mode" in err and "drop --insecure" in err, err
+    assert "cannot be combined with --connect" in err, err
+    assert "--sites 5: expected 1 to 4 (the scenario's agents)" in err, err
+    assert not (tmp_path / "runs").exists()  # no run folder, no bundle, no process
+    err = refused("run", str(PAPER), "--sites", "two", cwd=tmp_path)
+    assert "argument --sites: expected a whole number of sites, 1 or more; got 'two'" in err, err

@@ -216,6 +216,44 @@ def test_a_refused_design_is_kept_and_named_for_the_next_agent_with_the_same_pla
     assert "agent 1: no good" in str(err.value)
 
 
+def test_the_designs_ahead_make_each_distinct_design_once_and_every_agent_gets_exactly_its_own(tmp_path, ring):
+    from agent_runtime.agent.design_process import designs_ahead
+
+    def never():
+        raise AssertionError("the agent computed a design the designs ahead had made")
+    for scen, distinct in ((ROOT / "scenarios" / "paper.toml", 4), (ring, 1)):
+        spec = load_scenario(scen)
+        folder = tmp_path / spec.name
+        assert designs_ahead(spec, str(folder)) == {"computed": distinct, "there": len(spec.agents) - distinct,
+                                                    "refused": 0}
+        assert len(list(folder.glob("*.design"))) == distinct
+        for a in spec.agents:
+            got = dc.cached_design(folder, a.id, a.plant, a.options, never, timeout=10)
+            own_dyn, own_report = design_one(a)  # independently, in this process
+            assert not got.computed and got.dynamics == own_dyn.to_dict() and got.report == own_report
+        assert designs_ahead(spec, str(folder)) == {"computed": 0, "there": len(spec.agents), "refused": 0}
+
+
+def test_a_design_the_designs_ahead_refused_is_said_to_its_agent_as_its_own_design_process_would(tmp_path,
+                                                                                                monkeypatch):
+    from agent_runtime.agent.design_process import designs_ahead
+    from agent_runtime.core import agent_designs
+
+    spec = load_scenario(ROOT / "scenarios" / "paper.toml")
+    real = agent_designs.design_one_body
+
+    def failing(agent):
+        if agent.id == 2:
+            raise ConsensusError("agent 2: the plant is not what the design needs")
+        return real(agent)
+    monkeypatch.setattr(agent_designs, "design_one_body", failing)
+    assert designs_ahead(spec, str(tmp_path)) == {"computed": 3, "there": 0, "refused": 1}
+    a2 = spec.agent(2)
+    with pytest.raises(dc.DesignRefused) as err:
+        dc.cached_design(tmp_path, 2, a2.plant, a2.options, lambda: pytest.fail("recomputed"), timeout=10)
+    assert str(err.value) == "agent 2: design failed:\nagent 2: the plant is not what the design needs"
+
+
 def test_an_unusable_cache_directory_is_one_error_naming_it(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
@@ -385,7 +423,12 @@ def test_a_run_of_16_identical_agents_designs_once_and_is_identical_to_the_refer
     assert "(identical)" in proc.stdout
     run = RunFolder(tmp_path, "same16")
     logs = [run.agent_log(i).read_text() for i in range(1, 17)]
-    assert sum("design computed" in t for t in logs) == 1
+    ahead = (run.path / "designs-ahead.log").read_text()
+    # computed once in all: by the launcher's designs ahead (agent 1's, made for it), or by an agent that came first
+    by_ahead = "designs: 1 computed, 15 already there, 0 refused" in ahead
+    assert by_ahead or "designs: 0 computed, 16 already there, 0 refused" in ahead, ahead
+    assert sum("design computed" in t for t in logs) == (0 if by_ahead else 1)
+    assert sum("design made ahead for it" in t for t in logs) == (1 if by_ahead else 0)
     assert sum("design shared by agent" in t for t in logs) == 15
     assert len(list(run.designs.glob("*.design"))) == 1
     own = design_network(load_scenario(scen))

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from agent_runtime.transport.layout import (DEFAULT_DIRECT_PORT, Layout, Site, dial, make_layout, parse_ids, parse_site,
-                                            plain_direct_entries, read_direct_table)
+from agent_runtime.transport.layout import (DEFAULT_DIRECT_PORT, Layout, Site, dial, local_sites, make_layout,
+                                            parse_ids, parse_site, plain_direct_entries, read_direct_table)
 from agent_runtime.transport.policy import SecurityError, neighbours
 
 RING5 = {i: [(i - 2) % 5 + 1, i % 5 + 1] for i in range(1, 6)}  # agent i hears i-1 and i+1
@@ -22,6 +22,24 @@ def test_a_site_reads_name_hosts_port_and_ids():
                      ("west=h:5-2", "empty"), ("=h:", "expected")):
         with pytest.raises(ValueError, match=why):
             parse_site(bad)
+
+
+@pytest.mark.parametrize("n, k", [(9, 3), (10, 3), (11, 3), (256, 3), (5, 5), (4, 1)])
+def test_local_sites_split_the_agents_in_id_order_into_blocks_that_differ_by_at_most_one(n, k):
+    ids = list(range(n, 0, -1))  # any order in, id order out
+    sites = local_sites(ids, [7000 + m for m in range(k)])
+    assert [s.name for s in sites] == [f"site{m}" for m in range(1, k + 1)]
+    assert [i for s in sites for i in s.agents] == list(range(1, n + 1))  # every agent once, in order
+    sizes = [len(s.agents) for s in sites]
+    assert max(sizes) - min(sizes) <= 1 and min(sizes) >= 1, sizes
+    assert [s.port for s in sites] == [7000 + m for m in range(k)]
+    assert {s.hosts for s in sites} == {("127.0.0.1", "localhost")}
+    make_layout(ids, sites=sites)  # a layout the bundle accepts
+
+
+def test_more_sites_than_agents_is_refused_with_the_figures():
+    with pytest.raises(SecurityError, match=r"cannot split 3 agents into 4 sites: expected 1 to 3 sites"):
+        local_sites([1, 2, 3], [1, 2, 3, 4])
 
 
 def test_a_layout_lists_every_problem_at_once():

@@ -66,8 +66,8 @@ from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core.agent_designs import dynamics_of
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from tests.procs import (ROOT, Procs, agent_cmd, consensus, endpoint_port, monitor_cmd, paper_variant, poll_until,
-                         result, router_cmd, wait_for, wait_listening, wait_running)
+from tests.procs import (ROOT, Procs, agent_cmd, consensus, endpoint_port, monitor_cmd, paper_ring, paper_variant,
+                         poll_until, result, router_cmd, wait_for, wait_listening, wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(150)]
 
@@ -466,27 +466,6 @@ def test_an_async_run_survives_a_20_s_cut_and_reaches_the_exact_average(fabric, 
 # --------------------------------------------------------------------------- three sites, a router each
 
 SITES = {"A": range(1, 7), "B": range(7, 13), "C": range(13, 19)}  # eighteen agents on a ring, six per site
-PAPER_PLANTS = (  # the paper's four plants, in turn (agent 3 corrected: scenarios/paper.toml)
-    ("[[1.0]]", "[[1.0]]", "[[1.0]]"),
-    ("[[0.0, 1.0], [-1.0, 0.0]]", "[[0.0], [1.0]]", "[[1.0, 0.0]]"),
-    ("[[0.0, 1.0, 0.0], [-1.0, 0.0, 1.0], [2.0, 0.0, 1.0]]", "[[0.0], [1.0], [1.0]]", "[[0.0, 0.0, 1.0]]"),
-    ("[[0.0, 1.0], [0.0, 0.0]]", "[[0.0], [1.0]]", "[[1.0, 0.0]]"),
-)
-
-
-def paper_ring(path: Path, n: int, t_final: float) -> Path:
-    """n agents on a ring, the paper's plants in turn; x0 drawn from the scenario's seed."""
-    rows = ['name = "sites-ring"', "h = 0.01", f"t_final = {t_final!r}", "seed = 3", 'controller = "state"',
-            "telemetry_every = 50", "", "[defaults.k]", 'method = "lqr"', "q = 1.0", "r = 1.0",
-            "", "[defaults.l]", 'method = "lqr"', "q = 10.0", "r = 1.0"]
-    for i in range(1, n + 1):
-        a, b, c = PAPER_PLANTS[(i - 1) % len(PAPER_PLANTS)]
-        rows += ["", "[[agents]]", f"id = {i}", f"A = {a}", f"B = {b}", f"C = {c}"]
-    rows += ["", "[topology]", 'schedule = "fixed"', "", "[topology.graphs.G]", 'preset = "ring"']
-    path.write_text("\n".join(rows) + "\n")
-    return path
-
-
 def start_sites(fabric: Fabric, procs: Procs, folder: Path, scenario: Path, run_id: str, *agent_extra: str) -> Path:
     """A bundle with one router per site (A, B, C), each router in its namespace, the agents on their sites."""
     bundle = folder / "bundle"

@@ -20,8 +20,8 @@ from agent_runtime.contract.run_folder import RunFolder
 from agent_runtime.core.agent_designs import design_network
 from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
-from tests.procs import (SCENARIOS, Procs, agent_cmd, client, consensus, free_port, monitor_cmd, paper_variant, result,
-                         wait_present)
+from tests.procs import (SCENARIOS, Procs, agent_cmd, client, consensus, free_port, monitor_cmd, paper_ring,
+                         paper_variant, result, wait_present)
 from viewer.readback import entity_row_counts, has_blueprint, read_events, read_graph_log, read_trajectories
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
@@ -153,6 +153,35 @@ def test_clients_of_one_router_started_in_any_order(tmp_path):
     check_recording_against_reference(tmp_path / "clients.rrd", spec, ref)
     # zenoh's pools handed to one app thread (transport.zenoh_session.AGENT_ZENOH_RUNTIME): none of its own
     assert "app-0" in threads and not [t for t in threads if t.split("-")[0] in ("tx", "rx", "net", "acc")], threads
+
+
+@pytest.mark.parametrize("mode", ["client", "peer"])
+def test_a_run_on_three_sites_of_one_machine_is_exact_each_agent_on_its_own_sites_router(tmp_path, mode):
+    """``consensus run --sites 3``: three routers linked into one network, each with its own site's policy; the
+    ring's edges 3-4, 6-7 and 9-1 cross sites (as clients their values go through two routers)."""
+    scen = paper_ring(tmp_path / "ring.toml", 9, t_final=1.0)
+    rrd = tmp_path / "sites.rrd"
+    proc = subprocess.run(consensus("run", str(scen), "--sites", "3", "--agent-mode", mode, "--runs-dir", str(tmp_path),
+                                    "--run-id", "sites", "--out", str(rrd)),
+                          capture_output=True, text=True, timeout=200, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "3 sites, a router each: site1 agents 1-3, site2 agents 4-6, site3 agents 7-9" in proc.stderr
+    spec, ref = reference(scen)
+    check_recording_against_reference(rrd, spec, ref)
+    folder = tmp_path / "sites"
+    for i in spec.ids:
+        r = result(folder, i)
+        np.testing.assert_array_equal(np.array(r["final_state"]), ref.states[i][-1], err_msg=f"agent {i}")
+        assert r["links"]["router"] == [f"router-site{(i - 1) // 3 + 1}"], (i, r["links"])
+        if mode == "peer":  # and linked directly to its two ring neighbours, across sites too
+            assert r["links"]["direct"] == sorted(f"agent-{j}" for j in ((i - 2) % 9 + 1, i % 9 + 1)), (i, r["links"])
+    policies = json.loads((folder / "secure" / "manifest.json").read_text())["access_control"]
+    assert sorted(policies) == ["router-site1", "router-site2", "router-site3"]
+    for k in (1, 2, 3):  # each router's own clients are its site's agents (and the monitor's and launcher's on site1)
+        subjects = {s for rule in policies[f"router-site{k}"]["subjects"] for s in rule.get("cert_common_names", ())}
+        agents = {s for s in subjects if s.startswith("agent-")}
+        assert agents == {f"agent-{i}" for i in range(3 * k - 2, 3 * k + 1)}, (k, sorted(subjects))
+        assert ({"monitor", "launcher"} <= subjects) == (k == 1), (k, sorted(subjects))
 
 
 def thread_names(pid: int) -> list[str]:

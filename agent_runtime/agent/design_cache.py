@@ -240,6 +240,8 @@ def read_entry(path: Path, key: str, plant: Plant, options: DesignOptions) -> tu
 
 def _for_agent(key: str, entry: DesignFile, agent_id: int, label: str, controller: str) -> CachedDesign:
     """The stored design given to this agent (its id, its name on the report); a stored refusal raises."""
+    if entry.error is not None and entry.origin == label:  # made for this agent (the designs ahead)
+        raise DesignRefused(f"{label}: design failed:\n{entry.error}", entry.error)
     if entry.error is not None:
         raise DesignRefused(f"{label}: design failed: the same plant and design options as {entry.origin}, whose "
                             f"design failed:\n{entry.error}", entry.error)

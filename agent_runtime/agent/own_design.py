@@ -56,6 +56,8 @@ def own_design(opts: RunOptions, agent_id: int, spec: ScenarioSpec) -> tuple[Loc
                         lambda: run_design_process(opts, agent_id, spec.digest), timeout=DESIGN_TIMEOUT)
     if got.computed:
         log.info("agent %d: design computed (design key %s)", agent.id, got.key[:16])
+    elif got.origin == agent.plant.label:  # made for this agent ahead of its start (the launcher's designs ahead)
+        log.info("agent %d: design made ahead for it, from the design cache (design key %s)", agent.id, got.key[:16])
     else:
         log.info("agent %d: design shared by %s (the same plant and design options, design key %s)", agent.id,
                  got.origin, got.key[:16])

@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     who = {"agent": f"agent {getattr(args, 'id', '')}", "monitor": "monitor"}.get(args.command, "consensus")
     logging.basicConfig(level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO, stream=sys.stderr,
-                        format=f"%(asctime)s {who} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+                        format=f"%(asctime)s.%(msecs)03d {who} %(levelname)s %(message)s", datefmt="%H:%M:%S")
     try:
         return args.func(args)
     except ConsensusError as err:

@@ -48,7 +48,7 @@ def cmd_run(args) -> int:
         opts = LaunchOptions(run=run_options(args, run_id), folder=folder, rrd=sinks.save,
                              viewer_args=tuple(viewer_argv(sinks)), own_router=not args.connect,
                              agent_mode=args.agent_mode, insecure=args.insecure, check_reference=not args.no_check,
-                             live_viewers=sinks.live(), start=args.start)
+                             live_viewers=sinks.live(), start=args.start, sites=args.sites)
         if args.insecure:
             print("warning: --insecure: plain TCP, no authentication: any process that reaches the router can read "
                   "and forge this run's messages", file=sys.stderr)
@@ -63,6 +63,14 @@ def cmd_run(args) -> int:
     finally:
         if server is not None:
             server.stop()
+
+
+def _site_count(text: str) -> int:
+    import argparse
+
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of sites, 1 or more; got {text!r}")
+    return int(text)
 
 
 def register(command, common) -> None:
@@ -95,6 +103,12 @@ def register(command, common) -> None:
                         "(before any certificate or session of the run exists; each child reseeded, its signals, "
                         "descriptors and logging its own), or each exec'd as a fresh `consensus agent` "
                         "(default %(default)s)")
+    p.add_argument("--sites", type=_site_count, default=1, metavar="K",
+                   help="rehearse a deployment on K sites on this machine: K routers on loopback, each with the "
+                        "access-control policy of its own site's agents and linked to the others, as `consensus "
+                        "secure init --site` lays them out; the agents split in id order into K blocks, each a "
+                        "client of its own site's router, the monitor and the launcher on the first site "
+                        "(secure mode only; default %(default)s: one router)")
     add_run_arguments(p, [n for n in AGENT_OPTIONS if n not in SCENARIO_OPTIONS
                           and n not in ("secure", "links", "direct_table")])
     add_viewer_arguments(p)

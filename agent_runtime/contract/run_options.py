@@ -241,6 +241,12 @@ def design_argv(opts: RunOptions, agent_id: int) -> list[str]:
             *option_argv(opts, SCENARIO_OPTIONS)]
 
 
+def designs_ahead_argv(opts: RunOptions, directory: str) -> list[str]:
+    """The command line of the launcher's designs-ahead process: every distinct design of the run into the cache."""
+    return [sys.executable, "-m", "agent_runtime.agent.design_process", opts.scenario, "--all-into", directory,
+            *option_argv(opts, SCENARIO_OPTIONS)]
+
+
 def faults_of(opts: Any, ids: Iterable[int] | None = None) -> FaultSpec:
     """The ``FaultSpec`` the fault options ask for (a ``RunOptions`` or parsed arguments), every problem at once
     (the silence grace, the other option only timing async reads, is checked here too)."""

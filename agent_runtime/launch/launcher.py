@@ -40,7 +40,7 @@ from agent_runtime.contract.presence import Presence
 from agent_runtime.contract.protocol import MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import AgentProcesses, RunFolder, ViewerReady
 from agent_runtime.contract.run_options import (DEFAULT_AGENT_MODE, DEFAULT_START, DIRECT, ROUTED, RunOptions,
-                                                agent_argv, consensus_argv, monitor_argv)
+                                                agent_argv, consensus_argv, designs_ahead_argv, monitor_argv)
 from agent_runtime.contract.zenoh_options import ZenohOptions
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.core.scenario import ScenarioSpec
@@ -86,6 +86,9 @@ class LaunchOptions:
     extra_agent_args: dict[int, tuple[str, ...]] = field(default_factory=dict)
     live_viewers: bool = False  # agents start once the monitor's live viewers took the recording (its ready file)
     start: str = DEFAULT_START  # "fork": agents forked by one fork server (launch/forks.py); "exec": one exec each
+    #: routers, one per site on loopback, linked to each other (the agents split in id order, each a client of its
+    #: site's router, the monitor and the launcher on the first): a layout of several sites rehearsed on one machine
+    sites: int = 1
 
 
 @dataclass(frozen=True)
@@ -194,14 +197,37 @@ def _interrupt(signum, frame):
 
 
 def _secure_bundle(opts: LaunchOptions, spec: ScenarioSpec, router_endpoint: str | None,
-                   direct: dict[int, str] | None):
+                   direct: dict[int, str] | None, sites: Sequence = ()):
     """The run's own CA, certificates and policies, in ``<run folder>/secure`` (mode 0700, keys 0600)."""
     from agent_runtime.transport.security import create_bundle
 
     in_neighbours = {i: [j for j, _ in spec.schedule.union().in_neighbours(i)] for i in spec.ids}
     return create_bundle(opts.folder.secure, opts.run.run_id, in_neighbours, force=True,
-                         router_endpoints=(router_endpoint,) if router_endpoint else None, direct=direct,
-                         direct_port=None)
+                         router_endpoints=(router_endpoint,) if router_endpoint and not sites else None,
+                         direct=direct, direct_port=None, sites=sites,
+                         hosts=() if sites else ("127.0.0.1", "localhost"))
+
+
+def _local_sites(opts: LaunchOptions, spec: ScenarioSpec) -> tuple:
+    """``opts.sites`` sites on loopback, each on a router port of its own; () for the one-router run."""
+    if opts.sites == 1:
+        return ()
+    problems = []
+    if opts.insecure:
+        problems.append("--sites needs the secure mode: each site's router enforces the policy of its site's "
+                        "agents (drop --insecure)")
+    if not opts.own_router:
+        problems.append("--sites starts a router per site: it cannot be combined with --connect")
+    if not 1 <= opts.sites <= len(spec.ids):
+        problems.append(f"--sites {opts.sites}: expected 1 to {len(spec.ids)} (the scenario's agents)")
+    if problems:
+        raise ConsensusError("cannot lay out the sites:\n  " + "\n  ".join(problems))
+    from agent_runtime.transport.layout import local_sites
+
+    ports: set[int] = set()
+    while len(ports) < opts.sites:
+        ports.add(free_port())
+    return local_sites(spec.ids, sorted(ports))
 
 
 def _direct_endpoints(spec: ScenarioSpec, scheme: str, folder: RunFolder, insecure: bool) -> dict[int, str]:
@@ -232,6 +258,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     # handlers explicitly so that Ctrl-C (or a SIGTERM from a supervisor) always stops the run.
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
+    sites = _local_sites(opts, spec)  # refused before anything is written; ports only, no key or session yet
     folder = opts.folder
     folder.path.mkdir(parents=True, exist_ok=True)
     run = opts.run
@@ -239,17 +266,32 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         run = run.with_(zenoh=zenoh)
         log.info("%d agents: a zenoh lease of %g s on the links to the router (--zenoh-cfg %s=MS to change it)",
                  len(spec.agents), LARGE_LEASE / 1000, LEASE_KEY)
+    # the designs first, in one process of their own (scipy imported once, not once per agent): by the time an
+    # agent asks the design cache, its design is there or being made (design_process.designs_ahead)
+    designs = run.design_cache or str(_fresh_design_cache(folder))
+    ahead = spawn(designs_ahead_argv(run, designs), folder.path / "designs-ahead.log")
     # first, before any certificate, key or session of the run exists: nothing of those can reach a forked agent
     forks = (ForkServer(folder.path / "fork-server.log", scenario=run.scenario, controller=run.controller,
                         t_final=run.t_final) if opts.start == "fork" else None)
     scheme = "tcp" if opts.insecure else "tls"
-    endpoint = f"{scheme}/127.0.0.1:{free_port()}" if opts.own_router else None
+    endpoint = f"{scheme}/127.0.0.1:{free_port()}" if opts.own_router and not sites else None
     peers = opts.agent_mode == "peer"  # direct links between neighbours: every agent's direct endpoint, fixed now
     direct = _direct_endpoints(spec, scheme, folder, opts.insecure) if peers else None
-    bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint, direct)
+    bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint, direct, sites)
     own = None
-    procs: dict[str, subprocess.Popen] = {}
-    if opts.own_router:
+    procs: dict[str, subprocess.Popen] = {"designs ahead": ahead}
+    if sites:
+        # each router takes its endpoints, its links to the other sites' routers and its site's policy from
+        # the bundle, as on real sites; so does every client (the launcher too: its site is the first)
+        for site in sites:
+            name = f"router {site.name}"
+            procs[name] = spawn(consensus_argv("router", "--secure", str(bundle.directory), "--site", site.name,
+                                               *run.zenoh.override(mode="router", connect=(), listen=()).to_args()),
+                                folder.path / f"router-{site.name}.log")
+            log.info("zenoh router of %s on %s (agents %d-%d), pid %d", site.name, site.endpoint(), site.agents[0],
+                     site.agents[-1], procs[name].pid)
+        child_z = own_z = run.zenoh.override(mode="client", connect=None, listen=None)  # the bundle's endpoints
+    elif opts.own_router:
         # The router is a process of its own: in the launcher's process its threads also ran the progress
         # callbacks (Python, under the GIL), and at 256 agents it accepted the agents' TLS links too slowly
         # for their connect timeout.
@@ -266,6 +308,19 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     else:
         child_z = run.zenoh
         own_z = run.zenoh.override(mode="client", listen=())
+    child_run = run.with_(secure=str(bundle.directory) if bundle is not None else None, zenoh=child_z,
+                          design_cache=designs,
+                          links=DIRECT if peers else ROUTED,
+                          direct_table=str(folder.direct_table.resolve()) if peers and bundle is None else None)
+    if run.monitor and run.telemetry:  # before the launcher's own session: the monitor's imports are the longest
+        viewer_args = list(opts.viewer_args)
+        if "--out" in viewer_args:  # whoever launched the run decided about an existing file already
+            viewer_args.append("--force")
+        if opts.live_viewers:
+            folder.viewer_ready.unlink(missing_ok=True)
+            viewer_args += ["--ready-file", str(folder.viewer_ready)]
+        procs["monitor"] = spawn(monitor_argv(child_run, summary=str(folder.monitor_summary),
+                                              viewer_args=viewer_args), folder.monitor_log)
     own_entries = ()
     if bundle is not None:
         from agent_runtime.transport.security import LAUNCHER
@@ -278,27 +333,14 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         if forks is not None:
             forks.close()
         raise
-    child_run = run.with_(secure=str(bundle.directory) if bundle is not None else None, zenoh=child_z,
-                          design_cache=run.design_cache or str(_fresh_design_cache(folder)),
-                          links=DIRECT if peers else ROUTED,
-                          direct_table=str(folder.direct_table.resolve()) if peers and bundle is None else None)
     t0 = time.monotonic()
     env = protocol.Envelope(run.run_id, spec.digest)
     try:
         # the tokens tell the staggered start who is up; shown only with opts.progress
         watch = Progress(own, spec, env, run.telemetry and opts.progress)
         progress = watch if opts.progress else None
-        if run.monitor and run.telemetry:
-            viewer_args = list(opts.viewer_args)
-            if "--out" in viewer_args:  # whoever launched the run decided about an existing file already
-                viewer_args.append("--force")
-            if opts.live_viewers:
-                folder.viewer_ready.unlink(missing_ok=True)
-                viewer_args += ["--ready-file", str(folder.viewer_ready)]
-            procs["monitor"] = spawn(monitor_argv(child_run, summary=str(folder.monitor_summary),
-                                                  viewer_args=viewer_args), folder.monitor_log)
-            if opts.live_viewers:
-                wait_for_viewer(procs["monitor"], folder)
+        if "monitor" in procs and opts.live_viewers:
+            wait_for_viewer(procs["monitor"], folder)
         starting: set[int] = set()  # started, not yet at the barrier (no alive token), still running
         for a in spec.agents:
             while True:
@@ -319,6 +361,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
                                shown=forks.argv if forks else None).write(folder.agents)
         security = "plain TCP (--insecure: no authentication)" if bundle is None else "mutual TLS + access control"
         security += ", agents linked directly to their neighbours" if peers else ", stage values through the router"
+        if sites:
+            security += f"; {len(sites)} sites, a router each: " + ", ".join(
+                f"{s.name} agents {s.agents[0]}-{s.agents[-1]}" for s in sites)
         print(f"run {run.run_id}: {len(spec.agents)} agent processes + "
               f"{'monitor' if 'monitor' in procs else 'no monitor'}, {_steps_text(spec, run)} "
               f"(t_final = {spec.t_final:g}), {security}; logs in {folder.path}", file=sys.stderr, flush=True)
@@ -330,7 +375,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         print(f"the partial recording is kept: {kept}" if kept else "no recording was written", file=sys.stderr)
         return Launched(ExitCode.INTERRUPTED, None)
     finally:
-        stop_all({name: p for name, p in procs.items() if name != "router"})
+        stop_all({name: p for name, p in procs.items() if not name.startswith("router")})
         folder.agents.unlink(missing_ok=True)  # its pids mean nothing now: `consensus leave` must not signal them
         if own is not None:
             try:
@@ -340,6 +385,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         stop_all(procs)  # the router last: the launcher's session closes over a live link
         if forks is not None:
             forks.close()
+    if (ahead.returncode or 0) > 0:  # it only saves time: the agents designed what it did not
+        log.warning("the designs ahead stopped with status %d (the agents designed their own; see %s)",
+                    ahead.returncode, folder.path / "designs-ahead.log")
     exit_codes = {a.id: procs[f"agent {a.id}"].returncode for a in spec.agents}
     verdict = judge(spec, folder, read_run(folder, spec, monitor="monitor" in procs, exit_codes=exit_codes),
                     wall=time.monotonic() - t0, controller=run.controller, recording=opts.rrd,

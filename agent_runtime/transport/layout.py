@@ -150,6 +150,20 @@ def parse_site(text: str) -> Site:
     return Site(name.strip(), hosts, agents, port)
 
 
+def local_sites(agents: Sequence[int], ports: Sequence[int], *,
+                hosts: Sequence[str] = ("127.0.0.1", "localhost")) -> tuple[Site, ...]:
+    """One site per port on these hosts (``site1``, ``site2``, ...), the agents split in id order into blocks
+    whose sizes differ by at most one: a layout of several sites rehearsed on one machine (``consensus run
+    --sites K``)."""
+    agents = sorted(agents)
+    k = len(ports)
+    if not 1 <= k <= len(agents):
+        raise SecurityError(f"cannot split {len(agents)} agents into {k} sites: expected 1 to {len(agents)} sites")
+    cuts = [len(agents) * m // k for m in range(k + 1)]
+    return tuple(Site(f"site{m + 1}", tuple(hosts), tuple(agents[cuts[m]:cuts[m + 1]]), port)
+                 for m, port in enumerate(ports))
+
+
 def make_layout(agents: Sequence[int], *, sites: Sequence[Site] = (), hosts: Sequence[str] = ("127.0.0.1", "localhost"),
                 router_endpoints: Sequence[str] | None = None, monitor_site: str | None = None,
                 direct: Mapping[int, str] | None = None, direct_port: int | None = DEFAULT_DIRECT_PORT) -> Layout:
