@@ -184,6 +184,28 @@ def test_a_run_on_three_sites_of_one_machine_is_exact_each_agent_on_its_own_site
         assert ({"monitor", "launcher"} <= subjects) == (k == 1), (k, sorted(subjects))
 
 
+def test_a_monitor_whose_barrier_times_out_still_leaves_its_recording_and_says_why(tmp_path):
+    """A file-only monitor makes its recording once the agents step (``MonitorConfig.recording_first``); one
+    that never gets there still writes the file, readable, with no rows, and names the agents it missed."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs = Procs(tmp_path)
+    try:
+        procs.start_router(endpoint)
+        procs.start("monitor", monitor_cmd(PAPER, "lonely", endpoint, "lonely.rrd", barrier_timeout=2.0))
+        code = procs.wait("monitor", 60)
+    finally:
+        procs.kill_all()
+    assert code != 0, procs.log("monitor")
+    summary = json.loads(RunFolder.at(tmp_path).monitor_summary.read_text())
+    assert summary["status"] == "failed" and not summary["complete"], summary
+    assert "start barrier timed out after 2 s" in summary["error"] and "[1, 2, 3, 4]" in summary["error"], summary
+    rrd = tmp_path / "lonely.rrd"
+    assert rrd.exists() and entity_row_counts(str(rrd)) == {"/events": 1}, procs.log("monitor")  # no agent's row
+    [(_, level, text)] = read_events(str(rrd))
+    assert level == "WARN" and text == "recording incomplete: rows per agent {'1': 0, '2': 0, '3': 0, '4': 0}", text
+    assert has_blueprint(str(rrd))
+
+
 def thread_names(pid: int) -> list[str]:
     return sorted(Path(f"/proc/{pid}/task/{t}/comm").read_text().strip() for t in os.listdir(f"/proc/{pid}/task"))
 

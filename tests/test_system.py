@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from agent_runtime.system.files import replacing, write_atomic, write_json_atomic
-from agent_runtime.system.processes import stop_process_groups
+from agent_runtime.system.processes import free_port, stop_process_groups, tcp_listening, wait_listening
 
 
 def test_an_atomic_write_replaces_the_whole_file_and_leaves_no_temporary(tmp_path: Path) -> None:
@@ -117,3 +117,24 @@ def test_listen_ports_come_from_the_range_given_and_a_malformed_range_is_named(m
         with pytest.raises(ValueError) as err:
             listen_port_range({LISTEN_PORTS_ENV: bad})
         assert f"{LISTEN_PORTS_ENV}={bad!r}" in str(err.value) and "expected LO-HI" in str(err.value)
+
+
+@pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="reads /proc/net/tcp (Linux)")
+def test_a_port_is_seen_listening_once_a_child_listens_and_a_child_that_exits_is_no_wait() -> None:
+    import socket
+
+    port = free_port()
+    assert tcp_listening(port) is False
+    child = subprocess.Popen([sys.executable, "-c", f"""
+import socket, sys
+s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1); s.bind(("127.0.0.1", {port}))
+s.listen(); print("up", flush=True); sys.stdin.read()"""], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert wait_listening(port, child, timeout=30) is True
+        assert child.stdout.readline().strip() == "up" and tcp_listening(port) is True
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()  # and it really accepts
+    finally:
+        child.communicate("", timeout=30)
+    assert tcp_listening(port) is False
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    assert wait_listening(free_port(), gone, timeout=30) is False and gone.poll() is not None

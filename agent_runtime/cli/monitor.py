@@ -80,9 +80,10 @@ def _cmd_monitor(args, run_id: str) -> int:
 
 def _monitor(args, spec, run_id, sinks, opts, role_entries, mlog, server) -> int:
     from agent_runtime.monitor.process import Monitor, MonitorConfig
-    from viewer.recording import AgentInfo, Recording
 
     def factory(target, reports):
+        from viewer.recording import AgentInfo, Recording  # Rerun: imported when the recording is made
+
         infos = [AgentInfo(id=a.id, name=a.name, m=a.plant.m, controller=a.controller,
                            report=reports.get(a.id, "(design report not received yet)")) for a in spec.agents]
         rec = Recording(run_id=run_id, scenario_name=spec.name, agents=infos, average=target,
@@ -94,7 +95,10 @@ def _monitor(args, spec, run_id, sinks, opts, role_entries, mlog, server) -> int
             ViewerReady(urls=rec.urls).write(args.ready_file)
         return rec
 
-    mon = Monitor(spec, MonitorConfig.of(opts, summary_path=args.summary, role_entries=tuple(role_entries)), factory)
+    # a live viewer, or a launcher waiting for the ready file, takes the recording before any agent starts
+    first = sinks.live() or bool(args.ready_file)
+    mon = Monitor(spec, MonitorConfig.of(opts, summary_path=args.summary, role_entries=tuple(role_entries),
+                                         recording_first=first), factory)
     mlog.info("monitor: run %r, waiting for %d agents", run_id, len(spec.agents))
     try:
         summary = mon.run()

@@ -47,7 +47,8 @@ from agent_runtime.core.scenario import ScenarioSpec
 from agent_runtime.launch.forks import ForkServer
 from agent_runtime.launch.verdict import Verdict, judge, read_run
 from agent_runtime.system.files import write_json_atomic
-from agent_runtime.system.processes import die_with_parent, free_listen_ports, free_port, stop_process_groups
+from agent_runtime.system.processes import (die_with_parent, free_listen_ports, free_port, stop_process_groups,
+                                            wait_listening)
 from agent_runtime.transport.zenoh_session import open_session, router_capacity
 
 log = logging.getLogger("consensus.run")
@@ -67,6 +68,8 @@ START_AT_ONCE = max(16, 8 * (os.cpu_count() or 1))
 #: starved of CPU missed the default 10 s lease of some agents' links, closed them, and their tokens and last
 #: telemetry batches were lost (20-70 of 256 agents incomplete in every run); with 30 s, complete
 LARGE_RUN, LARGE_LEASE = 64, 30000
+#: s the launcher waits for a router it started to listen before it dials it anyway (the dial then says what is wrong)
+ROUTER_LISTEN_TIMEOUT = 30.0
 LEASE_KEY = "transport/link/tx/lease"
 
 
@@ -280,6 +283,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint, direct, sites)
     own = None
     procs: dict[str, subprocess.Popen] = {"designs ahead": ahead}
+    router_ports: list[tuple[str, int]] = []  # (process name, port) of the routers this launcher started
     if sites:
         # each router takes its endpoints, its links to the other sites' routers and its site's policy from
         # the bundle, as on real sites; so does every client (the launcher too: its site is the first)
@@ -290,6 +294,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
                                 folder.path / f"router-{site.name}.log")
             log.info("zenoh router of %s on %s (agents %d-%d), pid %d", site.name, site.endpoint(), site.agents[0],
                      site.agents[-1], procs[name].pid)
+            router_ports.append((name, site.port))
         child_z = own_z = run.zenoh.override(mode="client", connect=None, listen=None)  # the bundle's endpoints
     elif opts.own_router:
         # The router is a process of its own: in the launcher's process its threads also ran the progress
@@ -305,6 +310,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         own_z = child_z.override(listen=())
         log.info("zenoh router on %s (loopback only, multicast scouting off), pid %d", endpoint,
                  procs["router"].pid)
+        router_ports.append(("router", int(endpoint.rsplit(":", 1)[1])))
     else:
         child_z = run.zenoh
         own_z = run.zenoh.override(mode="client", listen=())
@@ -321,6 +327,8 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
             viewer_args += ["--ready-file", str(folder.viewer_ready)]
         procs["monitor"] = spawn(monitor_argv(child_run, summary=str(folder.monitor_summary),
                                               viewer_args=viewer_args), folder.monitor_log)
+    for name, port in router_ports:  # the launcher's first dial then finds them (a refused one waits 250 ms+)
+        wait_listening(port, procs[name], timeout=ROUTER_LISTEN_TIMEOUT)
     own_entries = ()
     if bundle is not None:
         from agent_runtime.transport.security import LAUNCHER

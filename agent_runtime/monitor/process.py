@@ -87,14 +87,18 @@ class MonitorConfig:
     role_entries: tuple[tuple[str, str], ...] = ()  # TLS entries of a secure bundle
     #: open membership: a new process on a departed agent's keys is its rejoin (secure, or --allow-insecure-rejoin)
     rejoin: bool = False
+    #: the recording made before the start barrier: a live viewer (and the launcher, waiting for its ready file)
+    #: must have it before any agent starts.  A file alone is made once the agents step instead, taking the
+    #: Rerun import (~0.8 s) off the start's path; it holds the same rows either way (the inbox keeps them).
+    recording_first: bool = True
 
     @classmethod
     def of(cls, opts: RunOptions, *, summary_path: str | None = None,
-           role_entries: tuple[tuple[str, str], ...] = ()) -> "MonitorConfig":
+           role_entries: tuple[tuple[str, str], ...] = (), recording_first: bool = True) -> "MonitorConfig":
         """The monitor's part of a run's shared options."""
         return cls(run_id=opts.run_id, zenoh=opts.zenoh, barrier_timeout=opts.barrier_timeout,
                    stage_timeout=opts.stage_timeout, summary_path=summary_path, role_entries=tuple(role_entries),
-                   rejoin=bool(opts.secure) or opts.insecure_rejoin)
+                   rejoin=bool(opts.secure) or opts.insecure_rejoin, recording_first=recording_first)
 
 
 class Monitor:
@@ -230,7 +234,7 @@ class Monitor:
 
     def _event(self, t: float, level: str, text: str, kind: EventKind) -> None:
         self.summary.events.append(f"t={t:g} {kind}: {text.splitlines()[0] if text else ''}")
-        self.sink.log_event(t, level, text)
+        self._recording().log_event(t, level, text)
 
     # --- barrier ----------------------------------------------------------------------
     def _barrier(self) -> None:
@@ -254,7 +258,8 @@ class Monitor:
 
     # --- the recording ----------------------------------------------------------------
     def _make_sink(self) -> None:
-        """The recording first thing, before the barrier: a live viewer shows the run from its start."""
+        """The recording: before the barrier for a live viewer (it shows the run from its start), else once the
+        agents step (``MonitorConfig.recording_first``)."""
         try:
             self.sink = self.sink_factory(self.ledger.target, dict(self.reports))
         except ConsensusError as err:  # a viewer that cannot take the recording: no agent has started yet
@@ -262,17 +267,23 @@ class Monitor:
             raise
         self._forward_reports()
 
+    def _recording(self) -> Sink:
+        """The sink, made now if it is not yet (``MonitorConfig.recording_first``)."""
+        if self.sink is None:
+            self._make_sink()
+        return self.sink
+
     def _forward_reports(self) -> None:
         """Design reports arrive with the agents' start events, after the recording began: log each once."""
         for i in sorted(set(self.reports) - self._reported):
-            self.sink.log_report(i, self.reports[i])
+            self._recording().log_report(i, self.reports[i])
             self._reported.add(i)
 
     def _log_rows(self, i: int, steps: np.ndarray, targets: np.ndarray | None) -> None:
         led, a = self.ledger, self.ledger.index[i]
         V = led.V[steps, a]
         gv = led.gv[steps, a]
-        self.sink.log_steps(i, steps * led.h_of[i], led.y[steps, a], led.z[steps, a], led.u[steps, a],
+        self._recording().log_steps(i, steps * led.h_of[i], led.y[steps, a], led.z[steps, a], led.u[steps, a],
                             None if np.isnan(V).all() else V, None if np.isnan(gv).all() else gv, target=targets)
 
     def _log_network(self) -> None:
@@ -292,10 +303,10 @@ class Monitor:
         if not len(rows.t):  # timing async: agents' rows, no grid time every agent reached yet
             return
         if self.ledger.is_async:  # the sum differs from its entry value by the mass in flight (docs/async.md)
-            self.sink.log_network(rows.t, rows.max_abs_error, -rows.drift)
-            self.sink.log_in_flight(rows.t, rows.drift)
+            self._recording().log_network(rows.t, rows.max_abs_error, -rows.drift)
+            self._recording().log_in_flight(rows.t, rows.drift)
         else:
-            self.sink.log_network(rows.t, rows.max_abs_error, rows.drift)
+            self._recording().log_network(rows.t, rows.max_abs_error, rows.drift)
         self.summary.max_abs_error_final = float(rows.max_abs_error[-1])
         self.summary.sum_drift_max = max(float(rows.drift.max()), self.summary.sum_drift_max or 0.0)
 
@@ -311,17 +322,17 @@ class Monitor:
             edges = [(e.src, e.dst, e.weight) for e in g.edges if e.src in members and e.dst in members]
             comps = self.ledger.components_at(k)
             label = " | ".join("{" + ", ".join(map(str, c)) + "}" for c in comps)
-            self.sink.log_graph(k * self.spec.h, list(members), edges, f"members {label}")
+            self._recording().log_graph(k * self.spec.h, list(members), edges, f"members {label}")
 
     def _log_switch(self, k: int, mode: int) -> None:
         """The graph becomes ``mode`` at step k: logged when the run gets there, not before."""
         g = self.spec.schedule.modes[mode]
         name = g.name or f"mode {mode}"
         t = k * self.spec.h
-        self.sink.log_graph(t, g.nodes, [(e.src, e.dst, e.weight) for e in g.edges], name)
+        self._recording().log_graph(t, g.nodes, [(e.src, e.dst, e.weight) for e in g.edges], name)
         if self._next_switch > 0:
             previous = self.spec.schedule.modes[self._switches[self._next_switch - 1][1]]
-            self.sink.log_switch(t, name)
+            self._recording().log_switch(t, name)
             self._event(t, "info", f"switch at step {k}: {previous.name or 'previous'} -> {name}", EventKind.SWITCH)
 
     @property
@@ -356,9 +367,11 @@ class Monitor:
     def run(self) -> MonitorSummary:
         """Record the run; the summary file is written however it ends, with what stopped it (``error``)."""
         try:
-            self._make_sink()
+            if self.cfg.recording_first:
+                self._make_sink()
             self._open()
             self._barrier()
+            self._recording()
             quiet_since = time.monotonic()
             while not self._finished(quiet_since):
                 try:
@@ -400,6 +413,11 @@ class Monitor:
         if s.status is not MonitorStatus.FAILED:
             s.status = (MonitorStatus.COMPLETE if s.clean else
                         MonitorStatus.REJECTED if s.complete else MonitorStatus.INCOMPLETE)
+        if self.sink is None and not self.cfg.recording_first:  # stopped before it: the file exists all the same
+            try:
+                self._make_sink()
+            except ConsensusError:
+                pass
         if self.sink is not None:
             t_end = self.spec.n_steps * self.spec.h
             if s.clean:

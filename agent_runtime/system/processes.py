@@ -90,6 +90,35 @@ def free_listen_ports(n: int, *, host: str = "127.0.0.1", attempts: int = 20) ->
     return picked
 
 
+def tcp_listening(port: int) -> bool | None:
+    """Whether a TCP socket of this network namespace listens on ``port`` (``/proc/net/tcp``, ``tcp6``); None
+    where ``/proc`` cannot say (not Linux)."""
+    seen = False
+    for name in ("tcp", "tcp6"):
+        try:
+            lines = Path(f"/proc/net/{name}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        seen = True
+        for line in lines:
+            f = line.split()  # sl local_address rem_address st ...
+            if len(f) > 3 and f[3] == "0A" and int(f[1].rsplit(":", 1)[1], 16) == port:
+                return True
+    return False if seen else None
+
+
+def wait_listening(port: int, proc: subprocess.Popen, timeout: float, period: float = 0.005) -> bool:
+    """Until ``proc`` listens on ``port`` (True), or it exited or ``timeout`` s passed (False).  A client that
+    dials a port nobody listens on yet waits out zenoh's retry period (250 ms, doubling) before it tries again."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        up = tcp_listening(port)
+        if up is None or up:
+            return bool(up)
+        time.sleep(period)
+    return False
+
+
 def die_with_parent() -> None:
     """In a child between fork and exec: get SIGTERM when the parent dies, even by SIGKILL (Linux)."""
     try:
