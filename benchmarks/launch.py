@@ -84,7 +84,8 @@ def run_case(case: str, code: Path, workdir: Path, t_final: float, trial: int, t
         except (OSError, ValueError):
             ages.append(None)
     return {"case": case, "code": str(code), "trial": trial, "exit_code": code_, "wall_s": wall,
-            "command_to_stepping_s": stepping, "agent_age_at_first_step_max_s": max((a for a in ages if a), default=None),
+            "command_to_stepping_s": stepping,
+            "agent_age_at_first_step_max_s": max((a for a in ages if a), default=None),
             "load_before": load}
 
 
@@ -115,7 +116,8 @@ def main() -> None:
     for case in cases:
         for code in codes:
             mine = [r for r in runs if r["case"] == case and r["code"] == str(code)]
-            rows.append({"case": case, "code": str(code), "ok": f"{sum(r['exit_code'] == 0 for r in mine)}/{len(mine)}",
+            ok = sum(r["exit_code"] == 0 for r in mine)
+            rows.append({"case": case, "code": str(code), "ok": f"{ok}/{len(mine)}",
                          **{f"{what} {stat.__name__}": stat(vals) if vals else None
                             for what, key in (("to stepping s", "command_to_stepping_s"),
                                               ("agent age s", "agent_age_at_first_step_max_s"))

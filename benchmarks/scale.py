@@ -212,7 +212,8 @@ def main() -> None:
             for topology in topologies:
                 for trial in range(args.trials):  # the ways of one N interleaved, trial by trial
                     for mode, start, sites in variants:
-                        name = f"{topology}-{n} {way(mode, start, sites)}" + (f" #{trial + 1}" if args.trials > 1 else "")
+                        name = f"{topology}-{n} {way(mode, start, sites)}"
+                        name += f" #{trial + 1}" if args.trials > 1 else ""
                         print(f"{name}: running (load {os.getloadavg()[0]:.1f})", file=sys.stderr, flush=True)
                         case = run_case(topology, n, steps, args, Path(tmp), mode, start, sites, trial)
                         case.pop("output")

@@ -92,8 +92,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _ahead(args) -> int:
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s.%(msecs)03d designs ahead %(message)s",
-                        datefmt="%H:%M:%S")
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, datefmt="%H:%M:%S",
+                        format="%(asctime)s.%(msecs)03d designs ahead %(message)s")
     t0 = time.monotonic()
     try:
         from agent_runtime.core.scenario import load_scenario

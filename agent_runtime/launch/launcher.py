@@ -68,9 +68,9 @@ START_AT_ONCE = max(16, 8 * (os.cpu_count() or 1))
 #: starved of CPU missed the default 10 s lease of some agents' links, closed them, and their tokens and last
 #: telemetry batches were lost (20-70 of 256 agents incomplete in every run); with 30 s, complete
 LARGE_RUN, LARGE_LEASE = 64, 30000
+LEASE_KEY = "transport/link/tx/lease"
 #: s the launcher waits for a router it started to listen before it dials it anyway (the dial then says what is wrong)
 ROUTER_LISTEN_TIMEOUT = 30.0
-LEASE_KEY = "transport/link/tx/lease"
 
 
 @dataclass(frozen=True)

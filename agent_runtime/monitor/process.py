@@ -284,7 +284,8 @@ class Monitor:
         V = led.V[steps, a]
         gv = led.gv[steps, a]
         self._recording().log_steps(i, steps * led.h_of[i], led.y[steps, a], led.z[steps, a], led.u[steps, a],
-                            None if np.isnan(V).all() else V, None if np.isnan(gv).all() else gv, target=targets)
+                                    None if np.isnan(V).all() else V, None if np.isnan(gv).all() else gv,
+                                    target=targets)
 
     def _log_network(self) -> None:
         """Every step all expected members reported: their rows, the network figures, switches, membership."""
