@@ -72,6 +72,11 @@ class DesignRefused(ConsensusError):
         super().__init__(text)
         self.detail = detail
 
+    @classmethod
+    def said(cls, who: str, detail: str) -> "DesignRefused":
+        """The refusal of ``who``'s own design (``agent 3``), in the words its design process said."""
+        return cls(f"{who}: design failed:\n{detail}", detail)
+
 
 @dataclass(frozen=True)
 class CachedDesign:
@@ -240,9 +245,9 @@ def read_entry(path: Path, key: str, plant: Plant, options: DesignOptions) -> tu
 
 def _for_agent(key: str, entry: DesignFile, agent_id: int, label: str, controller: str) -> CachedDesign:
     """The stored design given to this agent (its id, its name on the report); a stored refusal raises."""
-    if entry.error is not None and entry.origin == label:  # made for this agent (the designs ahead)
-        raise DesignRefused(f"{label}: design failed:\n{entry.error}", entry.error)
     if entry.error is not None:
+        if entry.origin == label:  # made for this agent (the designs ahead)
+            raise DesignRefused.said(label, entry.error)
         raise DesignRefused(f"{label}: design failed: the same plant and design options as {entry.origin}, whose "
                             f"design failed:\n{entry.error}", entry.error)
     return CachedDesign(key=key, dynamics={**entry.dynamics, "agent_id": agent_id},

@@ -53,7 +53,7 @@ def designs_ahead(spec, directory: str) -> dict[str, int]:
             try:
                 dyn, body = design_one_body(agent)
             except ConsensusError as err:  # what the design process of this agent would say (exit status 2)
-                raise DesignRefused(f"agent {agent.id}: design failed:\n{err}", str(err)) from None
+                raise DesignRefused.said(f"agent {agent.id}", str(err)) from None
             return dyn.to_dict(), body
         try:
             got = cached_design(directory, agent.id, agent.plant, agent.options, compute, timeout=AHEAD_TIMEOUT)

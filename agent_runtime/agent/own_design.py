@@ -37,7 +37,7 @@ def run_design_process(opts: RunOptions, agent_id: int, digest: str) -> tuple[di
                              f"{DESIGN_TIMEOUT:g} s") from None
     said = proc.stderr.decode(errors="replace").strip()
     if proc.returncode == ExitCode.INVALID:  # the worker's own verdict on this plant and these options
-        raise DesignRefused(f"agent {agent_id}: design failed:\n{said}", said)
+        raise DesignRefused.said(f"agent {agent_id}", said)
     if proc.returncode != ExitCode.OK:
         raise ConsensusError(f"agent {agent_id}: design failed:\n{said}")
     try:
