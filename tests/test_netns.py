@@ -415,8 +415,13 @@ def test_an_async_run_survives_a_20_s_cut_and_reaches_the_exact_average(fabric, 
     wait_for(lambda: all(_steps_logged(folder, i) * spec.h_of(i) >= 3.0 for i in ASYNC_SIDE), "every agent at t = 3 s",
              120, alive=procs.procs)
     fabric.cut_for("B", ASYNC_CUT)
-    still = [i for i in ASYNC_SIDE if procs.procs[f"agent-{i}"].poll() is None]
-    assert len(still) == len(ASYNC_SIDE), f"an agent stopped during the cut: only {still} still run"
+    stopped = {i: procs.procs[f"agent-{i}"].poll() for i in ASYNC_SIDE}
+    stopped = {i: code for i, code in stopped.items() if code is not None}
+    assert not stopped, "agents stopped during the cut (exit codes " + ", ".join(
+        f"agent {i}: {code}" for i, code in stopped.items()) + "):\n" + "\n".join(
+        f"--- agent {i}, the end of its log:\n" + "\n".join(procs.log(f"agent-{i}").splitlines()[-25:])
+        for i in stopped) + "\n--- monitor:\n" + "\n".join(procs.log("monitor").splitlines()[-15:]) \
+        + "\n--- router:\n" + "\n".join(procs.log("router").splitlines()[-15:])
     for i in ASYNC_SIDE:
         assert procs.wait(f"agent-{i}", 150) == 0, procs.log(f"agent-{i}")
     monitor_exit = procs.wait("monitor", 60)
