@@ -9,6 +9,7 @@ the versions run in turn within each trial, so an A/B is like with like in one c
   it passed the start barrier (polled every 10 ms from outside, so any version is timed alike);
 * *agent age at its first step* (``launch_to_first_step`` of the results, max over agents): seconds
   from the agent process's own start (its fork) to its first step;
+* the agents' memory (``rss_mb`` and ``pss_mb`` of the results, median over agents);
 * the command's exit code (0: exact and complete) and its wall time, and the load average before.
 
     python benchmarks/launch.py                                  # paper, ring-4, ring-16, ring-64; 5 trials
@@ -77,16 +78,17 @@ def run_case(case: str, code: Path, workdir: Path, t_final: float, trial: int, t
             os.killpg(proc.pid, 15)
         code_ = proc.wait()
     wall = time.monotonic() - t0
-    ages = []
+    results = []
     for i in range(1, n + 1):
         try:
-            ages.append(json.loads((folder / f"agent-{i}.json").read_text()).get("launch_to_first_step"))
+            results.append(json.loads((folder / f"agent-{i}.json").read_text()))
         except (OSError, ValueError):
-            ages.append(None)
+            results.append({})
+    ages, rss, pss = ([r.get(k) for r in results if r.get(k)] for k in ("launch_to_first_step", "rss_mb", "pss_mb"))
     return {"case": case, "code": str(code), "trial": trial, "exit_code": code_, "wall_s": wall,
-            "command_to_stepping_s": stepping,
-            "agent_age_at_first_step_max_s": max((a for a in ages if a), default=None),
-            "load_before": load}
+            "command_to_stepping_s": stepping, "agent_age_at_first_step_max_s": max(ages, default=None),
+            "agent_rss_mb_median": statistics.median(rss) if rss else None,
+            "agent_pss_mb_median": statistics.median(pss) if pss else None, "load_before": load}
 
 
 def main() -> None:
@@ -120,7 +122,9 @@ def main() -> None:
             rows.append({"case": case, "code": str(code), "ok": f"{ok}/{len(mine)}",
                          **{f"{what} {stat.__name__}": stat(vals) if vals else None
                             for what, key in (("to stepping s", "command_to_stepping_s"),
-                                              ("agent age s", "agent_age_at_first_step_max_s"))
+                                              ("agent age s", "agent_age_at_first_step_max_s"),
+                                              ("agent RSS MB", "agent_rss_mb_median"),
+                                              ("agent PSS MB", "agent_pss_mb_median"))
                             for vals in [[r[key] for r in mine if r[key] is not None]]
                             for stat in (statistics.median, max)},
                          "load": f"{min(r['load_before'] for r in mine):.1f}-{max(r['load_before'] for r in mine):.1f}"})

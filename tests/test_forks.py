@@ -52,7 +52,8 @@ def probe(argv):
         "fds": fds, "threads": len(os.listdir("/proc/self/task")), "py_threads": threading.active_count(),
         "log_handlers": len(logging.root.handlers), "zenoh_loaded": "zenoh" in sys.modules,
         "argv": sys.argv, "age": age,
-        "crypto_loaded": "cryptography.x509" in sys.modules,
+        "ssl_loaded": "ssl" in sys.modules, "crypto_loaded": "cryptography" in sys.modules,
+        "ssl_random": __import__("ssl").RAND_bytes(16).hex(),
     }
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -102,7 +103,8 @@ def test_children_share_no_random_state_no_descriptor_no_signal_state(server, tm
         assert d["as_exec"] == [True, True, True]
         assert d["threads"] == 1 and d["py_threads"] == 1  # no zenoh runtime, no BLAS thread carried over
         assert d["zenoh_loaded"]  # imported once, in the server: the point of forking
-        assert d["crypto_loaded"]  # so is cryptography (0.1 s of CPU per agent when each child imported it)
+        assert d["ssl_loaded"]  # so is what checks its bundle (ssl)
+        assert not d["crypto_loaded"]  # and not cryptography: 8 MB in every agent's RSS (transport/certificates.py)
         assert d["log_handlers"] == 0  # logging is the child's own command's to set up
         assert d["argv"][1:] == [str(tmp_path / f"{name}.json"), "probe"]
         # exactly stdin, stdout, stderr: /dev/null and the child's own log, nothing of the server or a sibling
@@ -113,6 +115,7 @@ def test_children_share_no_random_state_no_descriptor_no_signal_state(server, tm
     assert a["np_random"] != b["np_random"]  # numpy's global generator reseeded in each child
     assert a["random"] != b["random"]
     assert a["ec_public"] != b["ec_public"]  # OpenSSL's generator reseeded in each child
+    assert a["ssl_random"] != b["ssl_random"]  # and the system OpenSSL's, which ssl (the bundle check) uses
     # launch_to_first_step counts from the child's own start (fork), not from the server's imports
     server_start = int(Path(f"/proc/{server_pid}/stat").read_bytes().rsplit(b") ", 1)[1].split()[19])
     server_age = time.clock_gettime(time.CLOCK_BOOTTIME) - server_start / os.sysconf("SC_CLK_TCK")

@@ -38,6 +38,7 @@ zenoh = pytest.importorskip("zenoh")
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.transport import policy as pol_mod
 from agent_runtime.transport import security as sec
+from agent_runtime.transport.certificates import PairProblem, check_pair, parse_certificate, read_certificate
 from agent_runtime.transport.policy import access_control_policy, client_policy, direct_policy
 from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, agent_role, create_bundle,
                                               load_bundle, secure_init)
@@ -327,13 +328,15 @@ def test_load_bundle_rejects_foreign_or_mismatched_certificates(bundle, tmp_path
     for p in bundle.directory.iterdir():
         (d / p.name).write_bytes(p.read_bytes())
         os.chmod(d / p.name, stat.S_IMODE(p.stat().st_mode))
-    (d / "agent-1.pem").write_bytes(other.cert("agent-1").read_bytes())   # another CA's certificate
+    (d / "agent-1.pem").write_bytes(other.cert("agent-1").read_bytes())   # another CA's certificate and key
+    (d / "agent-1.key").write_bytes(other.key("agent-1").read_bytes())
     (d / "agent-2.key").write_bytes(bundle.key("agent-3").read_bytes())   # agent 3's key for agent 2
     (d / "monitor.pem").write_bytes(bundle.cert("launcher").read_bytes())  # launcher's cert as monitor
     with pytest.raises(SecurityError) as e:
         load_bundle(d)
     text = str(e.value)
     assert "agent-1: " in text and "not issued by this bundle's CA" in text
+    assert "(unable to get local issuer certificate)" in text  # OpenSSL's words: our CA is not its key id
     assert "agent-2.key does not match" in text
     assert "common name ['launcher'], expected ['monitor']" in text
 
@@ -729,7 +732,9 @@ def test_every_valid_run_id_yields_valid_certificates(tmp_path, run_id):
         cert = x509.load_pem_x509_certificate(b.cert(role).read_bytes())
         cert.verify_directly_issued_by(ca)
         assert [a.value for a in cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)] == [role]
-        assert sec.run_id_of_certificate(cert) == run_id
+        assert [a.value for a in cert.subject.get_attributes_for_oid(x509.oid.NameOID.ORGANIZATIONAL_UNIT_NAME)] \
+            == [run_id]
+        assert sec.run_id_of_certificate(read_certificate(b.cert(role))) == run_id
 
 
 def test_a_certificate_of_another_run_is_named(bundle, tmp_path):

@@ -51,7 +51,7 @@ def _cmd_monitor(args, run_id: str) -> int:
     if opts.secure:
         from agent_runtime.transport.security import MONITOR, load_bundle
 
-        role_entries = load_bundle(Path(opts.secure)).config_entries(MONITOR)
+        role_entries = load_bundle(Path(opts.secure), roles=[MONITOR]).config_entries(MONITOR)
     mlog = logging.getLogger("consensus.monitor")
 
     def interrupt(signum, frame):  # the monitor's loop polls, so this runs at once; run() closes the file

@@ -21,12 +21,13 @@ def cmd_router(args) -> int:
     if args.secure:
         from agent_runtime.transport.security import load_bundle
 
-        bundle = load_bundle(Path(args.secure))
+        bundle = load_bundle(Path(args.secure), roles=())  # the layout first: which router this one is
         lay = bundle.layout
         if args.site is None and not lay.single:
             raise ConsensusError(f"the bundle {bundle.directory} has one router per site: say which with --site "
                                  f"({', '.join(s.name for s in lay.sites)})")
         role = lay.router(lay.site_named(args.site) if args.site else lay.sites[0])
+        bundle = load_bundle(bundle.directory, roles=[role])  # its own files: every other process checks its own
         role_entries = bundle.config_entries(role, listen=list(opts.listen or ()), connect=list(opts.connect or ()))
         role_entries = (*router_capacity(len(bundle.roles)), *role_entries)  # every role of the bundle may dial it
     else:

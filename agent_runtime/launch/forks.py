@@ -1,7 +1,7 @@
 """A start that forks: one fork server imports the agent's code once and forks every agent process.
 
 Starting an agent by exec costs each process its own interpreter start and
-imports (numpy, zenoh, cryptography, the agent package): about 0.5-1 s of CPU
+imports (numpy, zenoh, the agent package): about 0.5-1 s of CPU
 each, which 256 agents on two cores pay one after the other.  The fork server
 (``consensus fork-server``, started by the launcher before anything of the run
 exists) pays it once and forks a child per agent, which then parses its own
@@ -14,7 +14,7 @@ What a child must not inherit, and how it does not (tests/test_forks.py checks e
   server pins BLAS to one thread before numpy is imported);
 * a certificate, key or random state: the server is started before the
   launcher makes the run's security bundle and never reads it (it imports
-  cryptography's modules, ``security.preload_crypto``, and makes no key);
+  the modules that check one, ``ssl`` among them, and makes no key);
   each child reseeds numpy's global generator from the OS (``random``
   reseeds itself after a fork, OpenSSL's generator too), and the incarnation
   (``protocol.Origin.new``) reads ``os.urandom`` in the child, after the fork;
@@ -69,9 +69,7 @@ def preload(scenario: str | None = None, controller: str | None = None, t_final:
     import agent_runtime.agent.main  # noqa: F401
     from agent_runtime.core.errors import ConsensusError
     from agent_runtime.core.scenario import preload_scenario
-    from agent_runtime.transport.security import preload_crypto
-
-    preload_crypto()  # the modules only: the run's bundle does not exist yet
+    import agent_runtime.transport.security  # noqa: F401  (its checks use ssl: the modules only, no bundle yet)
     if scenario is not None:
         try:
             preload_scenario(scenario, controller=controller, t_final=t_final)

@@ -60,6 +60,7 @@ from pathlib import Path
 from agent_runtime.contract.keys import MAX_RUN_ID, check_run_id
 from agent_runtime.core.errors import raise_if
 from agent_runtime.system.files import write_atomic
+from agent_runtime.transport.certificates import CertificateFields, PairProblem, check_pair, read_certificate
 from agent_runtime.transport.layout import (DEFAULT_DIRECT_PORT, DEFAULT_PORT, DIRECT_RETRY, Layout, Site, dial,
                                             make_layout)
 from agent_runtime.transport.policy import (AGENT, LAUNCHER, MONITOR, ROUTER, SecurityError, agent_role, check_graph,
@@ -359,12 +360,10 @@ def _subject(common_name: str, run_id: str):
                       x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, run_id)])
 
 
-def run_id_of_certificate(cert) -> str | None:
+def run_id_of_certificate(fields: CertificateFields) -> str | None:
     """The run id a certificate of a bundle was issued for (its OU), or None."""
-    from cryptography.x509.oid import NameOID
-
-    ous = cert.subject.get_attributes_for_oid(NameOID.ORGANIZATIONAL_UNIT_NAME)
-    return ous[0].value if len(ous) == 1 else None
+    ous = fields.organizational_units
+    return ous[0] if len(ous) == 1 else None
 
 
 def _issue(subject_cn: str, key, issuer_cert, issuer_key, *, days: int, ca: bool = False,
@@ -513,36 +512,38 @@ def create_bundle(directory: Path, run_id: str, in_neighbours: Mapping[int, Sequ
     return bundle
 
 
-def _key_matches(cert, key_pem: bytes) -> bool:
-    from cryptography.hazmat.primitives import serialization
-
-    key = serialization.load_pem_private_key(key_pem, password=None)
-    pub = serialization.PublicFormat.SubjectPublicKeyInfo
-    enc = serialization.Encoding.DER
-    return key.public_key().public_bytes(enc, pub) == cert.public_key().public_bytes(enc, pub)
-
-
-def preload_crypto() -> None:
-    """Import what checking a bundle needs (``load_bundle``, ``_key_matches``), reading no file and drawing no
-    random number: a fork server does it once, before the bundle exists, instead of every forked agent
-    (about 0.1 s of CPU each, measured: 25 s for 256 agents on two cores)."""
-    from cryptography import exceptions, x509  # noqa: F401
-    from cryptography.hazmat.backends.openssl import backend  # noqa: F401  (a signature check imports it)
-    from cryptography.hazmat.primitives import serialization  # noqa: F401
+def _pair_problems(role: str, cert_path: Path, key_path: Path, ca_path: Path, *, expired: bool) -> list[str]:
+    """What the handshake of a role's certificate and key against the bundle's CA finds, in the bundle's words."""
+    try:
+        found = check_pair(cert_path, key_path, ca_path)
+    except OSError as exc:
+        return [f"{role}: cannot read {key_path} ({exc.strerror})"]
+    if found is None:
+        return []
+    kind, detail = found
+    if kind is PairProblem.KEY_MISMATCH:
+        return [f"{role}: {key_path} does not match {cert_path} (who issued the certificate is checked only "
+                "with its own key)"]
+    if kind is PairProblem.KEY_UNREADABLE:
+        return [f"{role}: {key_path} is not an unencrypted PEM private key ({detail})"]
+    if kind is PairProblem.CA_UNREADABLE:
+        return [f"{ca_path} is not a usable CA certificate ({detail})"]
+    if expired and detail == "certificate has expired":
+        return []  # said already, with its date
+    return [f"{role}: {cert_path} was not issued by this bundle's CA, or may not authenticate ({detail})"]
 
 
 def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> SecureBundle:
     """Open a bundle, checking everything first and reporting every problem at once.
 
-    Checks: the manifest, every file of every role (or only of ``roles``, for a
-    machine that got a partial copy), key files readable by their owner only,
-    the directory not writable by others, each certificate issued by the
-    bundle's CA for its role and not expired, each key matching its
-    certificate.  Rewrites stale ``.json5`` configs if the bundle was moved.
+    Checks: the manifest, every file of every role (or only of ``roles``: a
+    process checks its own, a machine may hold a partial copy), key files
+    readable by their owner only, the directory not writable by others, each
+    certificate issued for its role and run, and a TLS handshake of each role's
+    certificate and key against the bundle's CA (``certificates.check_pair``:
+    the key is the certificate's, the CA signed it, it is valid now, it may
+    authenticate a client).  Rewrites stale ``.json5`` configs if the bundle was moved.
     """
-    from cryptography import x509
-    from cryptography.exceptions import InvalidSignature
-
     directory = Path(directory).resolve()
     head = f"security bundle {directory} is not usable"
     if not directory.is_dir():
@@ -588,13 +589,15 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
     if mode & (stat.S_IWGRP | stat.S_IWOTH):
         problems.append(f"{directory} is writable by group or others (mode {stat.S_IMODE(mode):o}): "
                         "anyone could swap the CA; chmod 700 it")
-    ca_cert = None
+    ca_path = directory / "ca.pem"
+    ca_ok = False
     try:
-        ca_cert = x509.load_pem_x509_certificate((directory / "ca.pem").read_bytes())
+        read_certificate(ca_path)
+        ca_ok = True
     except FileNotFoundError:
-        problems.append(f"{directory / 'ca.pem'} is missing")
-    except ValueError:
-        problems.append(f"{directory / 'ca.pem'} is not a PEM certificate")
+        problems.append(f"{ca_path} is missing")
+    except (OSError, ValueError):
+        problems.append(f"{ca_path} is not a PEM certificate")
     now = _dt.datetime.now(_dt.UTC)
     direct_agents = set(layout.direct) if layout is not None else set()
     for role in (r for r in wanted if r in all_roles):
@@ -608,36 +611,23 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
         cert = None
         if cert_path.is_file():
             try:
-                cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
-            except ValueError:
+                cert = read_certificate(cert_path)
+            except (OSError, ValueError):
                 problems.append(f"{role}: {cert_path} is not a PEM certificate")
         if cert is not None:
-            cns = [a.value for a in cert.subject.get_attributes_for_oid(x509.oid.NameOID.COMMON_NAME)]
-            if cns != [role]:
-                problems.append(f"{role}: {cert_path} has common name {cns}, expected [{role!r}]")
+            if list(cert.common_names) != [role]:
+                problems.append(f"{role}: {cert_path} has common name {list(cert.common_names)}, expected [{role!r}]")
             if isinstance(run_id, str) and (found := run_id_of_certificate(cert)) != run_id:
                 problems.append(f"{role}: {cert_path} was issued for run {found!r}, the manifest says {run_id!r}")
-            if cert.not_valid_after_utc < now:
-                problems.append(f"{role}: {cert_path} expired on {cert.not_valid_after_utc:%Y-%m-%d}")
-            if ca_cert is not None:
-                try:
-                    cert.verify_directly_issued_by(ca_cert)
-                except (ValueError, TypeError, InvalidSignature) as exc:
-                    problems.append(f"{role}: {cert_path} was not issued by this bundle's CA "
-                                    f"({type(exc).__name__})")
+            if cert.not_after < now:
+                problems.append(f"{role}: {cert_path} expired on {cert.not_after:%Y-%m-%d}")
         if key_path.is_file():
             kmode = stat.S_IMODE(key_path.stat().st_mode)
             if kmode & 0o077:
                 problems.append(f"{role}: {key_path} has mode {kmode:o}, expected 600 "
                                 "(readable by its owner only)")
-            if cert is not None:
-                try:
-                    if not _key_matches(cert, key_path.read_bytes()):
-                        problems.append(f"{role}: {key_path} does not match {cert_path}")
-                except (ValueError, TypeError):
-                    problems.append(f"{role}: {key_path} is not an unencrypted PEM private key")
-                except OSError as exc:
-                    problems.append(f"{role}: cannot read {key_path} ({exc.strerror})")
+            if cert is not None and ca_ok:
+                problems += _pair_problems(role, cert_path, key_path, ca_path, expired=cert.not_after < now)
     raise_if(problems, SecurityError, header=head)
     assert layout is not None and graph is not None
 
