@@ -69,7 +69,10 @@ def run_case(case: str, code: Path, workdir: Path, t_final: float, trial: int, t
     t0 = time.monotonic()
     stepping = None
     with open(workdir / f"{run_id}.out", "wb") as out:
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        # cwd: the scratch folder, so no checkout's folder shadows the one under test in a child started
+        # with ``python -m`` (versions before ``run_options.module_argv``'s -P)
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                cwd=workdir)
         while proc.poll() is None and time.monotonic() - t0 < timeout:
             if stepping is None and all(_status(folder, i) in PAST_THE_BARRIER for i in range(1, n + 1)):
                 stepping = time.monotonic() - t0

@@ -41,7 +41,7 @@ POLL = 0.05  # s between two looks at a condition
 #: A step well into a run: a fault or an attack made once every agent has reported it comes mid-run, while the
 #: agents step (``Watch.wait_under_way``), not at the start barrier.
 UNDER_WAY = 100
-consensus = consensus_argv  # ``python -m agent_runtime.cli ARGS``, as the launcher starts its children
+consensus = consensus_argv  # ``python -P -m agent_runtime.cli ARGS``, as the launcher starts its children
 T = TypeVar("T")
 
 

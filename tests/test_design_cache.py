@@ -400,7 +400,7 @@ def test_the_cache_directory_reaches_the_agent_and_not_the_design_process():
     ap.add_argument("--run-id")
     add_run_arguments(ap, AGENT_OPTIONS)
     add_zenoh_arguments(ap)
-    args = ap.parse_args(agent_argv(opts, 2)[3:])
+    args = ap.parse_args(agent_argv(opts, 2)[4:])  # after python -P -m agent_runtime.cli
     back = from_args(args, scenario=args.scenario, run_id=args.run_id, zenoh=options_from_args(args))
     assert back.design_cache == "/tmp/run/designs"
     assert "--design-cache" not in design_argv(opts, 2)  # the worker designs; the agent shares

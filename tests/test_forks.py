@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from procs import wait_for
 
+from agent_runtime.contract.run_options import CLI_MODULE, module_argv
 from agent_runtime.launch.forks import ForkServer
 
 PROBE = r'''
@@ -71,7 +72,7 @@ sys.exit(serve(probe))
 
 
 def _cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "agent_runtime.cli", *args]
+    return module_argv(CLI_MODULE, *args)  # as the launcher builds a child's command line
 
 
 @pytest.fixture

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -182,6 +183,25 @@ def test_a_run_on_three_sites_of_one_machine_is_exact_each_agent_on_its_own_site
         agents = {s for s in subjects if s.startswith("agent-")}
         assert agents == {f"agent-{i}" for i in range(3 * k - 2, 3 * k + 1)}, (k, sorted(subjects))
         assert ({"monitor", "launcher"} <= subjects) == (k == 1), (k, sorted(subjects))
+
+
+def test_a_run_started_in_a_folder_holding_another_checkout_runs_this_code_in_every_process(tmp_path):
+    """Children start with ``python -P``: a folder with its own ``agent_runtime`` (another checkout, an old
+    copy) as the working directory shadows nothing, in the agents, the monitor, the router or the designs."""
+    decoy = tmp_path / "agent_runtime"
+    (decoy / "cli").mkdir(parents=True)
+    (decoy / "__init__.py").write_text('raise ImportError("the decoy agent_runtime in the working directory")\n')
+    (decoy / "cli" / "__init__.py").write_text("")
+    proc = subprocess.run(consensus("run", str(PAPER), "--t-final", "0.5", "--runs-dir", str(tmp_path / "runs"),
+                                    "--run-id", "decoy", "--out", str(tmp_path / "decoy.rrd")),
+                          capture_output=True, text=True, timeout=200, cwd=tmp_path)
+    logs = "".join(p.read_text(errors="replace") for p in sorted((tmp_path / "runs" / "decoy").glob("*.log")))
+    assert "the decoy agent_runtime" not in logs + proc.stderr, logs[-3000:]
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    # without -P the same child imports the decoy: the test can fail
+    shadowed = subprocess.run([sys.executable, "-m", "agent_runtime.cli", "--version"], capture_output=True,
+                              text=True, timeout=60, cwd=tmp_path)
+    assert shadowed.returncode != 0 and "the decoy agent_runtime" in shadowed.stderr, shadowed.stderr
 
 
 def test_a_monitor_whose_barrier_times_out_still_leaves_its_recording_and_says_why(tmp_path):

@@ -138,3 +138,24 @@ s.listen(); print("up", flush=True); sys.stdin.read()"""], stdin=subprocess.PIPE
     assert tcp_listening(port) is False
     gone = subprocess.Popen([sys.executable, "-c", "pass"])
     assert wait_listening(free_port(), gone, timeout=30) is False and gone.poll() is not None
+
+
+def test_pin_own_code_passes_on_the_folder_this_process_found_its_code_in(monkeypatch, tmp_path):
+    """Found through sys.path[0] (``python -m`` inside a checkout): that folder first on the children's
+    PYTHONPATH, once; found anywhere else: the environment is left alone (a -P child finds it the same way)."""
+    import sys as _sys
+
+    import agent_runtime
+    from agent_runtime.system.processes import pin_own_code
+
+    root = str(Path(agent_runtime.__file__).resolve().parents[1])
+    monkeypatch.setattr(_sys, "path", [root, *_sys.path[1:]])
+    env = {"PYTHONPATH": "/elsewhere"}
+    pin_own_code(env)
+    assert env["PYTHONPATH"].split(os.pathsep) == [root, "/elsewhere"]
+    pin_own_code(env)
+    assert env["PYTHONPATH"].split(os.pathsep) == [root, "/elsewhere"]  # not twice
+    monkeypatch.setattr(_sys, "path", [str(tmp_path), *_sys.path[1:]])
+    env = {}
+    pin_own_code(env)
+    assert env == {}

@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from agent_runtime.system.processes import pin_own_code
+
+    pin_own_code()  # before any child: every process of a run imports this code
     args = build_parser().parse_args(argv)
     who = {"agent": f"agent {getattr(args, 'id', '')}", "monitor": "monitor"}.get(args.command, "consensus")
     logging.basicConfig(level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO, stream=sys.stderr,

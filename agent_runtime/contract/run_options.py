@@ -214,9 +214,22 @@ def option_argv(opts: RunOptions, names: Iterable[str]) -> list[str]:
     return out
 
 
+def module_argv(module: str, *args: str) -> list[str]:
+    """``python -P -m MODULE ARGS``: how this runtime starts a process of its own.
+
+    ``-P``: the child's working directory is not put first on its ``sys.path``, so a run started in a
+    folder that holds another checkout of this project still runs this one's code in every process
+    (``system.processes.pin_own_code`` passes it on where this process found it there)."""
+    return [sys.executable, "-P", "-m", module, *args]
+
+
+#: how every child that runs a ``consensus`` command starts (the fork server forks what would follow it)
+CLI_MODULE = "agent_runtime.cli"
+
+
 def consensus_argv(command: str, *args: str) -> list[str]:
-    """``python -m agent_runtime.cli COMMAND ARGS``: how the launcher starts its children."""
-    return [sys.executable, "-m", "agent_runtime.cli", command, *args]
+    """``python -P -m agent_runtime.cli COMMAND ARGS``: how the launcher starts its children."""
+    return module_argv(CLI_MODULE, command, *args)
 
 
 def agent_argv(opts: RunOptions, agent_id: int, *, result: str | None = None, steps_log: str | None = None,
@@ -237,14 +250,14 @@ def monitor_argv(opts: RunOptions, *, summary: str | None = None, viewer_args: S
 
 def design_argv(opts: RunOptions, agent_id: int) -> list[str]:
     """The command line of the short-lived design process of one agent."""
-    return [sys.executable, "-m", "agent_runtime.agent.design_process", opts.scenario, "--id", str(agent_id),
-            *option_argv(opts, SCENARIO_OPTIONS)]
+    return module_argv("agent_runtime.agent.design_process", opts.scenario, "--id", str(agent_id),
+                       *option_argv(opts, SCENARIO_OPTIONS))
 
 
 def designs_ahead_argv(opts: RunOptions, directory: str) -> list[str]:
     """The command line of the launcher's designs-ahead process: every distinct design of the run into the cache."""
-    return [sys.executable, "-m", "agent_runtime.agent.design_process", opts.scenario, "--all-into", directory,
-            *option_argv(opts, SCENARIO_OPTIONS)]
+    return module_argv("agent_runtime.agent.design_process", opts.scenario, "--all-into", directory,
+                       *option_argv(opts, SCENARIO_OPTIONS))
 
 
 def faults_of(opts: Any, ids: Iterable[int] | None = None) -> FaultSpec:

@@ -248,10 +248,11 @@ class ForkServer:
 
     def __init__(self, log_path: Path, argv: Sequence[str] | None = None, *, scenario: str | None = None,
                  controller: str | None = None, t_final: float | None = None) -> None:
+        from agent_runtime.contract.run_options import module_argv
         from agent_runtime.system.processes import die_with_parent
 
         if argv is None:
-            argv = [sys.executable, "-m", SERVER_MODULE]
+            argv = module_argv(SERVER_MODULE)
             if scenario is not None:
                 argv += [scenario, controller or "-", repr(t_final) if t_final is not None else "-"]
         with open(log_path, "wb") as logf:
@@ -290,11 +291,15 @@ class ForkServer:
             return None
 
     def fork(self, name: str, cmd: Sequence[str], log_path: Path) -> ForkedChild:
-        """Fork the child that ``cmd`` (``python -m agent_runtime.cli COMMAND ...``) would exec, logging to a file."""
+        """Fork the child that ``cmd`` (``consensus_argv``: ``python -P -m agent_runtime.cli COMMAND ...``) would
+        exec, logging to a file."""
+        from agent_runtime.contract.run_options import CLI_MODULE, module_argv
+
         assert self.proc.stdin is not None
-        if list(cmd[1:3]) != ["-m", "agent_runtime.cli"]:
-            raise ValueError(f"the fork server runs consensus commands only, not {list(cmd[:3])}")
-        line = json.dumps({"name": name, "argv": list(cmd[3:]), "log": str(log_path)}) + "\n"
+        head = module_argv(CLI_MODULE)
+        if list(cmd[1:len(head)]) != head[1:]:
+            raise ValueError(f"the fork server runs consensus commands only, not {list(cmd[:len(head)])}")
+        line = json.dumps({"name": name, "argv": list(cmd[len(head):]), "log": str(log_path)}) + "\n"
         try:
             self.proc.stdin.write(line.encode())
             self.proc.stdin.flush()

@@ -12,6 +12,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -305,3 +306,20 @@ def signal_process(expected: ProcessIdentity, sig: int) -> str | None:
 
 __all__ = ["ProcessIdentity", "die_with_parent", "free_port", "memory_mb", "process_age", "process_identity",
            "signal_process", "stop_process_groups"]
+
+
+def pin_own_code(environ=os.environ) -> None:
+    """Make this process's ``agent_runtime`` the one its children import.
+
+    Children start with ``python -P`` (``contract.run_options.module_argv``): their working directory is
+    not searched, so a folder holding another checkout cannot shadow this code.  If this process found
+    the package there itself (``python -m agent_runtime.cli`` inside an uninstalled checkout), that
+    folder goes first on the children's ``PYTHONPATH``: exactly this code, no other.
+    """
+    root = Path(__file__).resolve().parents[2]
+    first = sys.path[0] if sys.path else None
+    if first is None or Path(first or os.getcwd()).resolve() != root:
+        return  # found through PYTHONPATH or the installed package: a -P child finds it the same way
+    current = [p for p in environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    if not current or Path(current[0]).resolve() != root:
+        environ["PYTHONPATH"] = os.pathsep.join([str(root), *current])
