@@ -38,7 +38,7 @@ zenoh = pytest.importorskip("zenoh")
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.transport import policy as pol_mod
 from agent_runtime.transport import security as sec
-from agent_runtime.transport.certificates import PairProblem, check_pair, parse_certificate, read_certificate
+from agent_runtime.transport.certificates import read_certificate
 from agent_runtime.transport.policy import access_control_policy, client_policy, direct_policy
 from agent_runtime.transport.security import (LAUNCHER, MONITOR, ROUTER, SecurityError, agent_role, create_bundle,
                                               load_bundle, secure_init)

@@ -67,9 +67,10 @@ def preload(scenario: str | None = None, controller: str | None = None, t_final:
     import zenoh  # noqa: F401
 
     import agent_runtime.agent.main  # noqa: F401
+    import agent_runtime.transport.security  # noqa: F401  (its checks use ssl: the modules only, no bundle yet)
     from agent_runtime.core.errors import ConsensusError
     from agent_runtime.core.scenario import preload_scenario
-    import agent_runtime.transport.security  # noqa: F401  (its checks use ssl: the modules only, no bundle yet)
+
     if scenario is not None:
         try:
             preload_scenario(scenario, controller=controller, t_final=t_final)
