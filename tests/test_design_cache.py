@@ -388,8 +388,8 @@ def test_a_full_semaphore_admits_no_one_until_a_slot_is_free(tmp_path):
 def test_the_cache_directory_reaches_the_agent_and_not_the_design_process():
     import argparse
 
-    from agent_runtime.contract.run_options import (AGENT_OPTIONS, RunOptions, add_run_arguments, agent_argv,
-                                                    design_argv, from_args)
+    from agent_runtime.contract.run_options import (AGENT_OPTIONS, CLI_MODULE, RunOptions, add_run_arguments,
+                                                    agent_argv, design_argv, from_args, module_argv)
     from agent_runtime.contract.zenoh_options import ZenohOptions, add_zenoh_arguments, options_from_args
 
     opts = RunOptions(scenario="s.toml", run_id="r1", design_cache="/tmp/run/designs", zenoh=ZenohOptions())
@@ -400,7 +400,7 @@ def test_the_cache_directory_reaches_the_agent_and_not_the_design_process():
     ap.add_argument("--run-id")
     add_run_arguments(ap, AGENT_OPTIONS)
     add_zenoh_arguments(ap)
-    args = ap.parse_args(agent_argv(opts, 2)[4:])  # after python -P -m agent_runtime.cli
+    args = ap.parse_args(agent_argv(opts, 2)[len(module_argv(CLI_MODULE)):])  # after python -P -m agent_runtime.cli
     back = from_args(args, scenario=args.scenario, run_id=args.run_id, zenoh=options_from_args(args))
     assert back.design_cache == "/tmp/run/designs"
     assert "--design-cache" not in design_argv(opts, 2)  # the worker designs; the agent shares

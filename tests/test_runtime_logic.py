@@ -15,8 +15,8 @@ from agent_runtime.agent.streams import KeyStreams, Seen
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.presence import Change, Presence
 from agent_runtime.contract.protocol import Reject, StageMessage, TelemetryBatch
-from agent_runtime.contract.run_options import (AGENT_OPTIONS, MONITOR_OPTIONS, RunOptions, add_run_arguments,
-                                                agent_argv, from_args, monitor_argv)
+from agent_runtime.contract.run_options import (AGENT_OPTIONS, CLI_MODULE, MONITOR_OPTIONS, RunOptions,
+                                                add_run_arguments, agent_argv, from_args, module_argv, monitor_argv)
 from agent_runtime.contract.zenoh_options import ZenohOptions, add_zenoh_arguments, options_from_args
 from agent_runtime.core import lockstep, network
 from agent_runtime.core.agent_designs import dynamics_of
@@ -271,6 +271,9 @@ def parser_for(command_options):
     return ap
 
 
+CLI_HEAD = module_argv(CLI_MODULE)  # how a child's command line starts, before its command
+
+
 @settings(max_examples=60, deadline=None)
 @given(stage=st.floats(0.01, 100), barrier=st.floats(0.01, 1000), realtime=st.none() | st.floats(0.1, 10),
        telemetry=st.booleans(), monitor=st.booleans(), express=st.booleans(),
@@ -283,11 +286,11 @@ def test_options_survive_the_trip_to_a_child_argv(stage, barrier, realtime, tele
     opts = RunOptions(scenario="s.toml", run_id="r1", controller=controller, t_final=t_final, stage_timeout=stage,
                       barrier_timeout=barrier, realtime=realtime, telemetry=telemetry, monitor=monitor,
                       express=express, secure=secure, zenoh=z)
-    argv = agent_argv(opts, 3, result="r.json")[3:]  # drop python -m agent_runtime.cli
+    argv = agent_argv(opts, 3, result="r.json")[len(CLI_HEAD):]  # drop python -P -m agent_runtime.cli
     args = parser_for(AGENT_OPTIONS).parse_args(argv)
     assert args.id == 3 and args.result == "r.json"
     assert from_args(args, scenario=args.scenario, run_id=args.run_id, zenoh=options_from_args(args)) == opts
-    margv = monitor_argv(opts, summary="m.json")[3:]
+    margv = monitor_argv(opts, summary="m.json")[len(CLI_HEAD):]
     margs = parser_for(MONITOR_OPTIONS).parse_args(margv)
     back = from_args(margs, scenario=margs.scenario, run_id=margs.run_id, zenoh=options_from_args(margs))
     for name in MONITOR_OPTIONS:
