@@ -304,10 +304,6 @@ def signal_process(expected: ProcessIdentity, sig: int) -> str | None:
             os.close(fd)
 
 
-__all__ = ["ProcessIdentity", "die_with_parent", "free_port", "memory_mb", "process_age", "process_identity",
-           "signal_process", "stop_process_groups"]
-
-
 def pin_own_code(environ=os.environ) -> None:
     """Make this process's ``agent_runtime`` the one its children import.
 
@@ -323,3 +319,8 @@ def pin_own_code(environ=os.environ) -> None:
     current = [p for p in environ.get("PYTHONPATH", "").split(os.pathsep) if p]
     if not current or Path(current[0]).resolve() != root:
         environ["PYTHONPATH"] = os.pathsep.join([str(root), *current])
+
+
+__all__ = ["ProcessIdentity", "die_with_parent", "free_port", "memory_mb", "pin_own_code", "process_age",
+           "process_identity", "signal_process", "stop_process_groups"]
+
