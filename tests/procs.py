@@ -30,7 +30,7 @@ from agent_runtime.contract.run_options import RunOptions, agent_argv, consensus
 from agent_runtime.contract.zenoh_options import LOOPBACK_ANY_PORT, ZenohOptions
 from agent_runtime.core.errors import WireError
 from agent_runtime.system.processes import free_port  # noqa: F401  (re-exported for the tests)
-from agent_runtime.system.processes import stop_process_groups
+from agent_runtime.system.processes import stop_process_groups, tcp_listeners
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
@@ -90,17 +90,7 @@ def _text(what: str | Callable[[], str]) -> str:
 
 def _listening_inodes(port: int, pid: int | str) -> set[str]:
     """Inodes of the TCP sockets in LISTEN state on ``port`` in the network namespace of ``pid``."""
-    found = set()
-    for name in ("tcp", "tcp6"):
-        try:
-            lines = Path(f"/proc/{pid}/net/{name}").read_text().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            f = line.split()  # sl local_address rem_address st ... inode
-            if f[3] == "0A" and int(f[1].rsplit(":", 1)[1], 16) == port:
-                found.add(f[9])
-    return found
+    return tcp_listeners(port, f"/proc/{pid}/net") or set()
 
 
 def _family(pid: int) -> list[int]:

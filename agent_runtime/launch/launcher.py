@@ -277,7 +277,8 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
     forks = (ForkServer(folder.path / "fork-server.log", scenario=run.scenario, controller=run.controller,
                         t_final=run.t_final) if opts.start == "fork" else None)
     scheme = "tcp" if opts.insecure else "tls"
-    endpoint = f"{scheme}/127.0.0.1:{free_port()}" if opts.own_router and not sites else None
+    router_port = free_port() if opts.own_router and not sites else None
+    endpoint = f"{scheme}/127.0.0.1:{router_port}" if router_port is not None else None
     peers = opts.agent_mode == "peer"  # direct links between neighbours: every agent's direct endpoint, fixed now
     direct = _direct_endpoints(spec, scheme, folder, opts.insecure) if peers else None
     bundle = None if opts.insecure else _secure_bundle(opts, spec, endpoint, direct, sites)
@@ -310,7 +311,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         own_z = child_z.override(listen=())
         log.info("zenoh router on %s (loopback only, multicast scouting off), pid %d", endpoint,
                  procs["router"].pid)
-        router_ports.append(("router", int(endpoint.rsplit(":", 1)[1])))
+        router_ports.append(("router", router_port))
     else:
         child_z = run.zenoh
         own_z = run.zenoh.override(mode="client", listen=())

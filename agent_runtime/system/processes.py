@@ -91,21 +91,28 @@ def free_listen_ports(n: int, *, host: str = "127.0.0.1", attempts: int = 20) ->
     return picked
 
 
+def tcp_listeners(port: int, net: str = "/proc/net") -> set[str] | None:
+    """Inodes of the TCP sockets (v4 and v6) in LISTEN state on ``port``, from the tables in ``net`` (this
+    network namespace's, or another process's as ``/proc/<pid>/net``); None where ``/proc`` cannot say."""
+    found: set[str] | None = None
+    for name in ("tcp", "tcp6"):
+        try:
+            lines = Path(net, name).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        found = found or set()
+        for line in lines:
+            f = line.split()  # sl local_address rem_address st tx:rx tr:when retrnsmt uid timeout inode
+            if len(f) > 9 and f[3] == "0A" and int(f[1].rsplit(":", 1)[1], 16) == port:
+                found.add(f[9])
+    return found
+
+
 def tcp_listening(port: int) -> bool | None:
     """Whether a TCP socket of this network namespace listens on ``port`` (``/proc/net/tcp``, ``tcp6``); None
     where ``/proc`` cannot say (not Linux)."""
-    seen = False
-    for name in ("tcp", "tcp6"):
-        try:
-            lines = Path(f"/proc/net/{name}").read_text().splitlines()[1:]
-        except OSError:
-            continue
-        seen = True
-        for line in lines:
-            f = line.split()  # sl local_address rem_address st ...
-            if len(f) > 3 and f[3] == "0A" and int(f[1].rsplit(":", 1)[1], 16) == port:
-                return True
-    return False if seen else None
+    found = tcp_listeners(port)
+    return None if found is None else bool(found)
 
 
 def wait_listening(port: int, proc: subprocess.Popen, timeout: float, period: float = 0.005) -> bool:
