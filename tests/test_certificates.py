@@ -44,12 +44,12 @@ def _cert(cn: str, key, issuer: x509.Name, issuer_key, *, start: dt.datetime, en
 class OwnCA:
     """A CA of the test's own (a bundle never writes its CA's key), issuing leaves on demand."""
 
-    def __init__(self, folder: Path) -> None:
+    def __init__(self, folder: Path, *, start: dt.timedelta = dt.timedelta(days=-1),
+                 end: dt.timedelta = dt.timedelta(days=30)) -> None:
         self.folder = folder
         self.key = ec.generate_private_key(ec.SECP256R1())
         self.name = _name("consensus CA")
-        self.cert = _cert("consensus CA", self.key, self.name, self.key, start=NOW - dt.timedelta(days=1),
-                          end=NOW + dt.timedelta(days=30), ca=True)
+        self.cert = _cert("consensus CA", self.key, self.name, self.key, start=NOW + start, end=NOW + end, ca=True)
         self.path = self._write("ca.pem", self.cert.public_bytes(serialization.Encoding.PEM))
 
     def _write(self, name: str, data: bytes, mode: int = 0o644) -> Path:
@@ -117,13 +117,16 @@ def test_a_good_pair_passes_the_handshake(ca):
     assert check_pair(*ca.leaf("agent-2", usages=both), ca.path) is None
 
 
-@pytest.mark.parametrize("kind, leaf, words", [
-    ("expired", dict(start=dt.timedelta(days=-10), end=dt.timedelta(days=-1)), "certificate has expired"),
-    ("not yet valid", dict(start=dt.timedelta(days=1), end=dt.timedelta(days=10)), "certificate is not yet valid"),
-    ("a server's only", dict(usages=(ExtendedKeyUsageOID.SERVER_AUTH,)), "unsuitable certificate purpose"),
+@pytest.mark.parametrize("kind, leaf, problem, words", [
+    ("expired", dict(start=dt.timedelta(days=-10), end=dt.timedelta(days=-1)), PairProblem.EXPIRED,
+     "certificate has expired"),
+    ("not yet valid", dict(start=dt.timedelta(days=1), end=dt.timedelta(days=10)), PairProblem.NOT_TRUSTED,
+     "certificate is not yet valid"),
+    ("a server's only", dict(usages=(ExtendedKeyUsageOID.SERVER_AUTH,)), PairProblem.NOT_TRUSTED,
+     "unsuitable certificate purpose"),
 ])
-def test_the_handshake_refuses_a_certificate_of_the_ca_it_may_not_use(ca, kind, leaf, words):
-    assert check_pair(*ca.leaf("agent-1", **leaf), ca.path) == (PairProblem.NOT_TRUSTED, words), kind
+def test_the_handshake_refuses_a_certificate_of_the_ca_it_may_not_use(ca, kind, leaf, problem, words):
+    assert check_pair(*ca.leaf("agent-1", **leaf), ca.path) == (problem, words), kind
 
 
 def test_the_handshake_names_a_foreign_ca_a_wrong_key_and_an_unreadable_key(ca, tmp_path):
@@ -144,17 +147,38 @@ def test_the_handshake_names_a_foreign_ca_a_wrong_key_and_an_unreadable_key(ca, 
     assert check_pair(good_cert, good_key, junk)[0] is PairProblem.CA_UNREADABLE
 
 
-def test_a_bundle_with_an_expired_certificate_says_so_once_with_its_date(ca, tmp_path):
-    """An agent's certificate of its CA, expired: one line with the date, not a second from the handshake."""
-    bundle = create_bundle(tmp_path / "b", RUN, {1: [2], 2: [1]})
-    d = tmp_path / "expired"
+def _bundle_signed_by(ca: OwnCA, tmp_path: Path, name: str, **leaf) -> Path:
+    """A bundle whose CA is ``ca`` and whose agent-1 has a leaf of it (the other roles keep theirs)."""
+    bundle = create_bundle(tmp_path / f"{name}-made", RUN, {1: [2], 2: [1]})
+    d = tmp_path / name
     shutil.copytree(bundle.directory, d)
     os.chmod(d, 0o700)
-    cert, key = ca.leaf("agent-1", start=dt.timedelta(days=-10), end=dt.timedelta(days=-2))
+    cert, key = ca.leaf("agent-1", **leaf)
     shutil.copy(ca.path, d / "ca.pem")
     shutil.copy(cert, d / "agent-1.pem")
     shutil.copy(key, d / "agent-1.key")
     os.chmod(d / "agent-1.key", stat.S_IRUSR | stat.S_IWUSR)
+    return d
+
+
+def test_a_bundle_whose_ca_expired_says_so_once_with_its_date(tmp_path):
+    """The CA itself expired (its leaf still valid): one line naming the CA and its date, no second line
+    from the handshake (OpenSSL's "certificate has expired" for the chain), and a way out."""
+    (tmp_path / "ca").mkdir()
+    old_ca = OwnCA(tmp_path / "ca", start=dt.timedelta(days=-20), end=dt.timedelta(days=-3))
+    d = _bundle_signed_by(old_ca, tmp_path, "old-ca", start=dt.timedelta(days=-10), end=dt.timedelta(days=30))
+    assert check_pair(d / "agent-1.pem", d / "agent-1.key", d / "ca.pem")[0] is PairProblem.EXPIRED
+    with pytest.raises(SecurityError) as e:
+        load_bundle(d, roles=["agent-1"])
+    lines = [line for line in str(e.value).splitlines() if line.strip().startswith("- ")]
+    day = f"{NOW - dt.timedelta(days=3):%Y-%m-%d}"
+    assert lines == [f"  - {d / 'ca.pem'} (the bundle's CA) expired on {day}: no certificate it issued is trusted "
+                     "any more; make a new bundle (consensus secure init)"], lines
+
+
+def test_a_bundle_with_an_expired_certificate_says_so_once_with_its_date(ca, tmp_path):
+    """An agent's certificate of its CA, expired: one line with the date, not a second from the handshake."""
+    d = _bundle_signed_by(ca, tmp_path, "expired", start=dt.timedelta(days=-10), end=dt.timedelta(days=-2))
     with pytest.raises(SecurityError) as e:
         load_bundle(d, roles=["agent-1"])
     lines = [line for line in str(e.value).splitlines() if line.strip().startswith("- ")]

@@ -135,7 +135,12 @@ class PairProblem(Enum):
     KEY_UNREADABLE = "key unreadable"
     KEY_MISMATCH = "key mismatch"
     NOT_TRUSTED = "not trusted"
+    EXPIRED = "expired"  # of the CA, otherwise good: the bundle names the date itself
     CA_UNREADABLE = "CA unreadable"
+
+
+#: OpenSSL's X509_V_ERR_CERT_HAS_EXPIRED: an expiry is told by this code, not by its words (which may change)
+_CERT_HAS_EXPIRED = 10
 
 
 def _no_password() -> bytes:
@@ -177,7 +182,8 @@ def check_pair(cert: Path, key: Path, ca: Path) -> tuple[PairProblem, str] | Non
             except ssl.SSLWantReadError:
                 continue
             except ssl.SSLCertVerificationError as exc:
-                return PairProblem.NOT_TRUSTED, exc.verify_message or str(exc)
+                kind = PairProblem.EXPIRED if exc.verify_code == _CERT_HAS_EXPIRED else PairProblem.NOT_TRUSTED
+                return kind, exc.verify_message or str(exc)
             except ssl.SSLError as exc:
                 if end is theirs:
                     return PairProblem.NOT_TRUSTED, str(exc.reason or exc)

@@ -513,7 +513,10 @@ def create_bundle(directory: Path, run_id: str, in_neighbours: Mapping[int, Sequ
 
 
 def _pair_problems(role: str, cert_path: Path, key_path: Path, ca_path: Path, *, expired: bool) -> list[str]:
-    """What the handshake of a role's certificate and key against the bundle's CA finds, in the bundle's words."""
+    """What the handshake of a role's certificate and key against the bundle's CA finds, in the bundle's words.
+
+    ``expired``: the certificate's or the CA's expiry is said already, with its date (OpenSSL's
+    refusal for it is then not said again)."""
     try:
         found = check_pair(cert_path, key_path, ca_path)
     except OSError as exc:
@@ -528,7 +531,7 @@ def _pair_problems(role: str, cert_path: Path, key_path: Path, ca_path: Path, *,
         return [f"{role}: {key_path} is not an unencrypted PEM private key ({detail})"]
     if kind is PairProblem.CA_UNREADABLE:
         return [f"{ca_path} is not a usable CA certificate ({detail})"]
-    if expired and detail == "certificate has expired":
+    if kind is PairProblem.EXPIRED and expired:
         return []  # said already, with its date
     return [f"{role}: {cert_path} was not issued by this bundle's CA, or may not authenticate ({detail})"]
 
@@ -590,15 +593,18 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
         problems.append(f"{directory} is writable by group or others (mode {stat.S_IMODE(mode):o}): "
                         "anyone could swap the CA; chmod 700 it")
     ca_path = directory / "ca.pem"
-    ca_ok = False
+    ca_ok = ca_expired = False
+    now = _dt.datetime.now(_dt.UTC)
     try:
-        read_certificate(ca_path)
+        ca_expired = read_certificate(ca_path).not_after < now
         ca_ok = True
     except FileNotFoundError:
         problems.append(f"{ca_path} is missing")
     except (OSError, ValueError):
         problems.append(f"{ca_path} is not a PEM certificate")
-    now = _dt.datetime.now(_dt.UTC)
+    if ca_expired:
+        problems.append(f"{ca_path} (the bundle's CA) expired on {read_certificate(ca_path).not_after:%Y-%m-%d}: "
+                        "no certificate it issued is trusted any more; make a new bundle (consensus secure init)")
     direct_agents = set(layout.direct) if layout is not None else set()
     for role in (r for r in wanted if r in all_roles):
         cert_path, key_path, conf_path = (directory / f"{role}{s}" for s in (".pem", ".key", ".json5"))
@@ -627,7 +633,8 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
                 problems.append(f"{role}: {key_path} has mode {kmode:o}, expected 600 "
                                 "(readable by its owner only)")
             if cert is not None and ca_ok:
-                problems += _pair_problems(role, cert_path, key_path, ca_path, expired=cert.not_after < now)
+                problems += _pair_problems(role, cert_path, key_path, ca_path,
+                                           expired=ca_expired or cert.not_after < now)
     raise_if(problems, SecurityError, header=head)
     assert layout is not None and graph is not None
 
