@@ -22,7 +22,7 @@ the end it stamps again, then declares ``consensus/<run>/done/<i>`` and waits
 for the ``done`` token of each out-neighbour before closing (so its last
 message is not cut off).
 
-``--secure`` (connectivity ``router`` only): the runtime's secure mode, made
+``--secure`` (connectivity ``router`` or ``direct``): the runtime's secure mode, made
 by ``agent_runtime.transport.security.create_bundle`` for this run and graph -- mutual
 TLS on every link (``tls/`` endpoints, a fresh CA, one certificate per
 process) and the router's default-deny access-control policy, exactly what
@@ -43,6 +43,12 @@ Connectivity (zenoh >= 1.9 peers do not relay for other peers):
              what ``consensus run`` does by default
   gossip     one router; agents are peers with gossip scouting on, so they
              discover each other through the router and link directly
+  direct     what ``consensus run`` does by default: each agent a client of the
+             router for its tokens, plus a peer session of its own linked to its
+             graph neighbours only for the stage values (with ``--secure``: mutual
+             TLS and that session's own default-deny policy); before the ready token an
+             agent puts hellos (step -1) until each in-neighbour's came, as the
+             runtime's barrier does, so no round-0 message meets a link still opening
 
     python benchmarks/lockstep_zenoh.py --quick
     python benchmarks/lockstep_zenoh.py                       # N = 2..64
@@ -66,7 +72,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 NAME = "lockstep_zenoh"
-CONNECTIVITIES = ("mesh", "neighbors", "router", "gossip")
+CONNECTIVITIES = ("mesh", "neighbors", "router", "gossip", "direct")
+SECURE_CONNECTIVITIES = ("router", "direct")
+HELLO_PERIOD = 0.01  # s between a direct agent's start hellos
 CPU_TICK = 0.1  # s between /proc samples of the workers' CPU (run_case(sample_cpu=True)), N <= 16; 0.25 above
 PREFIX = "consensus"  # agent_runtime.contract.keys.PREFIX: the runtime's layout, consensus/<run>/<kind>/<id>
 
@@ -140,6 +148,8 @@ def _agent_config(cfg: dict):
         import zenoh
 
         return zenoh.Config.from_file(cfg["zenoh_config_file"])
+    if conn == "direct":  # the session with the router (tokens); the stage values go on _direct_config's
+        return common.zenoh_config("client", connect=[ep(cfg["router_port"])])
     if conn == "mesh":
         return common.zenoh_config("peer", listen=[ep(ports[i])],
                                    connect=[ep(ports[j]) for j in range(i)])
@@ -155,15 +165,35 @@ def _agent_config(cfg: dict):
     raise ValueError(conn)
 
 
+def _direct_config(cfg: dict):
+    """The direct session (connectivity ``direct``): the bundle's (secure), or a plain peer linked to the
+    graph neighbours (each link dialled by the higher index, as ``neighbors``)."""
+    import zenoh
+
+    if cfg.get("direct_config_file"):
+        return zenoh.Config.from_file(cfg["direct_config_file"])
+    i, ports, ep = cfg["i"], cfg["ports"], common.zenoh_endpoint
+    nb = set(cfg["in"]) | set(cfg["out"])
+    return common.zenoh_config("peer", listen=[ep(ports[i])], connect=[ep(ports[j]) for j in sorted(nb) if j < i])
+
+
 def _wait_tokens(lsub, run: str, kind: str, need: set[int], seen: dict[str, set[int]], timeout: float,
-                 what: str) -> None:
+                 what: str, keep_saying=None) -> None:
     """Collect liveliness PUTs ``consensus/<run>/<kind>/<id>`` (any kind: one subscriber on
-    ``consensus/<run>/**``, sorted into ``seen[kind]``) until ``need`` <= ``seen[kind]``."""
+    ``consensus/<run>/**``, sorted into ``seen[kind]``) until ``need`` <= ``seen[kind]``.
+
+    keep_saying  (publisher, payload) put every HELLO_PERIOD meanwhile: a direct agent's hello, which an
+                 out-neighbour that has not heard it yet waits for before its ready token
+    """
     import zenoh
 
     head = f"{PREFIX}/{run}/"
     end = time.monotonic() + timeout
+    next_hello = 0.0
     while not need <= seen.setdefault(kind, set()):
+        if keep_saying is not None and time.monotonic() >= next_hello:
+            keep_saying[0].put(keep_saying[1])
+            next_hello = time.monotonic() + HELLO_PERIOD
         s = lsub.try_recv()
         if s is None:
             if time.monotonic() > end:
@@ -177,6 +207,24 @@ def _wait_tokens(lsub, run: str, kind: str, need: set[int], seen: dict[str, set[
             parts = key[len(head):].split("/")
             if len(parts) == 2 and parts[1].isdigit():
                 seen.setdefault(parts[0], set()).add(int(parts[1]))
+
+
+def _hellos_until_heard(pub, subs, hello: bytes, in_nbrs: list[int], timeout: float, me: int) -> None:
+    """Put ``hello`` every HELLO_PERIOD until one came from each in-neighbour on its direct link (as the
+    runtime's barrier): its subscription and its link are up, so its round-0 message cannot be lost."""
+    heard = [False] * len(subs)
+    end = time.monotonic() + timeout
+    while not all(heard):
+        if time.monotonic() > end:
+            missing = [agent_id(j) for j, h in zip(in_nbrs, heard) if not h]
+            raise SystemExit(f"agent {me} start: no hello from in-neighbours {missing} over the direct links "
+                             f"after {timeout:.0f}s")
+        pub.put(hello)
+        t_next = time.monotonic() + HELLO_PERIOD
+        for k, sub in enumerate(subs):
+            while sub.try_recv() is not None:
+                heard[k] = True
+        time.sleep(max(0.0, t_next - time.monotonic()))
 
 
 def router_worker(cfg: dict) -> None:
@@ -205,26 +253,34 @@ def agent_worker(cfg: dict) -> None:
     me = agent_id(i)
     in_nbrs, out_nbrs = cfg["in"], cfg["out"]
     session = zenoh.open(_agent_config(cfg))
+    # the stage values' session: the direct one (a peer of the neighbours only), or the same
+    zsession = zenoh.open(_direct_config(cfg)) if cfg["connectivity"] == "direct" else session
     t_open = time.monotonic()
 
     base = f"{PREFIX}/{run}"
-    subs = [session.declare_subscriber(f"{base}/z/{agent_id(j)}", zenoh.handlers.FifoChannel(cfg["fifo"]))
+    subs = [zsession.declare_subscriber(f"{base}/z/{agent_id(j)}", zenoh.handlers.FifoChannel(cfg["fifo"]))
             for j in in_nbrs]
-    pub = session.declare_publisher(f"{base}/z/{me}", express=cfg["express"],
-                                    congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = zsession.declare_publisher(f"{base}/z/{me}", express=cfg["express"],
+                                     congestion_control=zenoh.CongestionControl.BLOCK)
     liv = session.liveliness()
     tok_sub = liv.declare_subscriber(f"{base}/**", zenoh.handlers.FifoChannel(8 * n + 16), history=True)
     seen: dict[str, set[int]] = {}
+    packb, unpackb = msgpack.packb, msgpack.unpackb
+    hello = packb({"step": -1, "stage": 0, "value": 0.0, "pad": b""})
+    if zsession is not session:
+        _hellos_until_heard(pub, subs, hello, in_nbrs, cfg["barrier_timeout"], me)
     ready_token = liv.declare_token(f"{base}/ready/{me}")
     if cfg["barrier"] == "all":
         need = set(range(n))
     else:
         need = set(in_nbrs) | set(out_nbrs) | {i}
+    if zsession is not session:  # hellos until each out-neighbour heard one (its ready token): then no more
+        _wait_tokens(tok_sub, run, "ready", {agent_id(k) for k in out_nbrs}, seen, cfg["barrier_timeout"],
+                     f"agent {me} start", keep_saying=(pub, hello))
     _wait_tokens(tok_sub, run, "ready", {agent_id(j) for j in need}, seen, cfg["barrier_timeout"],
                  f"agent {me} start")
     t_ready = time.monotonic()
 
-    packb, unpackb = msgpack.packb, msgpack.unpackb
     pad = b"x" * max(0, cfg.get("payload", 0) - len(packb({"step": 0, "stage": 0, "value": 0.5, "pad": b""})))
     warm, rounds = cfg["warmup"], cfg["rounds"]
     value = float(i)
@@ -241,6 +297,8 @@ def agent_worker(cfg: dict) -> None:
         acc = 0.0
         for sub in subs:
             m = unpackb(sub.recv().payload.to_bytes())
+            while m["step"] < 0 <= step:  # a start hello still queued (direct): not a round's value
+                m = unpackb(sub.recv().payload.to_bytes())
             if m["stage"] != stage or m["step"] != step:
                 raise SystemExit(f"agent {me}: round {r} expected ({step},{stage}), got {m}")
             acc += m["value"]
@@ -261,6 +319,8 @@ def agent_worker(cfg: dict) -> None:
     }
     done_token.undeclare()
     ready_token.undeclare()
+    if zsession is not session:
+        zsession.close()
     session.close()
     common.emit_result(res)
 
@@ -268,6 +328,13 @@ def agent_worker(cfg: dict) -> None:
 # --------------------------------------------------------------------------
 # driver
 # --------------------------------------------------------------------------
+
+def agent_zenoh_runtime() -> str:
+    """The ``ZENOH_RUNTIME`` the runtime gives its lockstep agents (one zenoh thread)."""
+    from agent_runtime.transport.zenoh_session import AGENT_ZENOH_RUNTIME
+
+    return AGENT_ZENOH_RUNTIME
+
 
 def default_rounds(n: int, quick: bool) -> int:
     r = max(200, 4000 // n) if quick else max(400, 40000 // n)
@@ -283,16 +350,19 @@ def barrier_kind(barrier: str, connectivity: str) -> str:
 
 def run_case(n: int, topology: str, connectivity: str, rounds: int, express: bool, degree: int,
              seed: int, timeout: float | None, barrier: str = "auto", secure: bool = False,
-             payload: int = 0, sample_cpu: bool = False) -> dict:
-    """One trial: fresh router (for router/gossip) and N agent processes; the measured figures.
+             payload: int = 0, sample_cpu: bool = False, zenoh_runtime: str | None = None) -> dict:
+    """One trial: fresh router (for router/gossip/direct) and N agent processes; the measured figures.
 
-    secure      the runtime's secure mode (connectivity "router" only): mutual TLS + default-deny ACL
-    payload     pad every message to about this many bytes (0: the bare {step, stage, value})
-    sample_cpu  also sample each worker's CPU from /proc/<pid>/stat over its measured rounds
-                (and the router's over the same span): ``cpu_proc``
+    secure         the runtime's secure mode (connectivity "router" or "direct"): mutual TLS + default-deny ACL
+    payload        pad every message to about this many bytes (0: the bare {step, stage, value})
+    sample_cpu     also sample each worker's CPU from /proc/<pid>/stat over its measured rounds
+                   (and the router's over the same span): ``cpu_proc``
+    zenoh_runtime  ``ZENOH_RUNTIME`` for the agent workers only (the runtime gives its lockstep agents one
+                   zenoh thread, ``transport.zenoh_session.AGENT_ZENOH_RUNTIME``; its router keeps zenoh's
+                   pools, and so does this router); None: inherited
     """
-    if secure and connectivity != "router":
-        raise ValueError("secure mode is the runtime's: clients of one router (connectivity 'router')")
+    if secure and connectivity not in SECURE_CONNECTIVITIES:
+        raise ValueError(f"secure mode is the runtime's: connectivity {' or '.join(SECURE_CONNECTIVITIES)}")
     in_nbrs = make_graph(topology, n, degree, seed)
     outs = out_neighbours(in_nbrs)
     run = uuid.uuid4().hex[:8]
@@ -308,11 +378,17 @@ def run_case(n: int, topology: str, connectivity: str, rounds: int, express: boo
     if secure:  # the bundle consensus run makes: a CA, one certificate + zenoh config per role, the router's ACL
         from agent_runtime.transport.security import ROUTER, agent_role, create_bundle
 
+        direct = ({agent_id(i): f"tls/127.0.0.1:{ports[i]}" for i in range(n)} if connectivity == "direct"
+                  else None)
         bundle = create_bundle(tmp / "secure", run, {agent_id(i): [agent_id(j) for j in js]
                                                      for i, js in enumerate(in_nbrs)},
-                               router_endpoints=(f"tls/127.0.0.1:{router_port}",))
+                               router_endpoints=(f"tls/127.0.0.1:{router_port}",), direct=direct,
+                               direct_port=None)
         conf_files = {"router": str(bundle.config_file(ROUTER)),
                       **{i: str(bundle.config_file(agent_role(agent_id(i)))) for i in range(n)}}
+        if direct:
+            conf_files |= {("direct", i): str(bundle.direct_config_file(agent_role(agent_id(i))))
+                           for i in range(n)}
     base = {"run": run, "n": n, "connectivity": connectivity, "ports": ports,
             "router_port": router_port, "rounds": rounds, "warmup": warmup,
             "express": express, "fifo": 256, "payload": payload, "mark_dir": str(mark_dir),
@@ -322,13 +398,16 @@ def run_case(n: int, topology: str, connectivity: str, rounds: int, express: boo
     try:
         with common.WorkerPool() as pool:
             router = None
-            if connectivity in ("router", "gossip"):
+            if connectivity in ("router", "gossip", "direct"):
                 router = pool.spawn_worker(__file__, {**base, "role": "router",
                                                       "zenoh_config_file": conf_files.get("router")}, name="router")
                 common.wait_port(router_port, timeout=30, proc=router)  # clients fail fast otherwise
             t_spawn = time.monotonic()
+            agent_env = None if zenoh_runtime is None else {"ZENOH_RUNTIME": zenoh_runtime}
             agents = [pool.spawn_worker(__file__, {**base, "role": "agent", "i": i, "in": in_nbrs[i], "out": outs[i],
-                                                   "zenoh_config_file": conf_files.get(i)}, name=f"agent{i}")
+                                                   "zenoh_config_file": conf_files.get(i),
+                                                   "direct_config_file": conf_files.get(("direct", i))},
+                                        name=f"agent{i}", env=agent_env)
                       for i in range(n)]
 
             def tick() -> None:
@@ -355,7 +434,7 @@ def run_case(n: int, topology: str, connectivity: str, rounds: int, express: boo
     cpu_total = sum(r["cpu_s"] for r in results)
     out = {
         "run": run, "n": n, "topology": topology, "connectivity": connectivity, "express": express,
-        "secure": secure, "barrier": base["barrier"], "message_bytes": results[0].get("message_bytes"),
+        "secure": secure, "zenoh_runtime": zenoh_runtime, "barrier": base["barrier"], "message_bytes": results[0].get("message_bytes"),
         "degree": max(len(x) for x in in_nbrs), "rounds": rounds, "warmup_rounds": warmup,
         "wall_s": wall,
         "rounds_per_s": rounds / wall,
@@ -406,7 +485,10 @@ def main() -> None:
                    help="trials per case, the median is reported (default 1 quick, 3 full)")
     p.add_argument("--keep-going", action="store_true", help="record a failed case and continue")
     p.add_argument("--secure", action="store_true",
-                   help="the runtime's secure mode: mutual TLS + default-deny ACL (connectivity router only)")
+                   help="the runtime's secure mode: mutual TLS + default-deny ACL (connectivity router or direct)")
+    p.add_argument("--agent-threads", choices=("pools", "runtime"), default="pools",
+                   help="zenoh's threads in the agent workers: its default pools, or the runtime's lockstep "
+                        "agents' one thread (ZENOH_RUNTIME = AGENT_ZENOH_RUNTIME): like with like")
     p.add_argument("--payload", type=int, default=0, metavar="BYTES",
                    help="pad each message to about BYTES (the runtime's stage message is about 95 B)")
     args = p.parse_args()
@@ -420,8 +502,9 @@ def main() -> None:
     for c in conns:
         if c not in CONNECTIVITIES:
             p.error(f"unknown connectivity {c!r}")
-    if args.secure and conns != ["router"]:
-        p.error("--secure needs --connectivity router (the runtime's secure mode: clients of one router)")
+    if args.secure and not set(conns) <= set(SECURE_CONNECTIVITIES):
+        p.error(f"--secure needs --connectivity among {','.join(SECURE_CONNECTIVITIES)} (the runtime's secure modes)")
+    zenoh_runtime = agent_zenoh_runtime() if args.agent_threads == "runtime" else None
     repeat = args.repeat or (1 if args.quick else 3)
     expresses = {"off": [False], "on": [True], "both": [False, True]}[args.express]
     cases, rows = [], []
@@ -435,7 +518,8 @@ def main() -> None:
                     label = f"N={n:3d} {topo:6s} {conn:9s} express={ex!s:5s}"
                     try:
                         trials = [run_case(n, topo, conn, rounds, ex, args.degree, args.seed,
-                                           args.timeout, args.barrier, args.secure, args.payload)
+                                           args.timeout, args.barrier, args.secure, args.payload,
+                                           zenoh_runtime=zenoh_runtime)
                                   for _ in range(repeat)]
                         c = common.median_trial(trials)
                     except common.WorkerError as e:

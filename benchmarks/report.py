@@ -193,8 +193,8 @@ def render(doc: dict, old: dict | None = None) -> str:
                  f"{_old(old, 'paper_tel_on')} / {_old(old, 'paper_tel_off')}"])
     for v in f["runtime_vs_bare"]:
         rows.append([f"runtime / bare Zenoh lockstep, rounds/s, ring-{v['n']}, {v['security']}",
-                     f"ring, telemetry off, {p['ring_steps'][str(v['n'])]} steps; bare: same rounds, clients of a "
-                     f"router, {'mutual TLS + ACL' if v['security'] == 'tls' else 'plain TCP'}",
+                     f"ring, telemetry off, {p['ring_steps'][str(v['n'])]} steps; bare: same rounds, same links "
+                     f"(direct), one zenoh thread, {'mutual TLS + ACL' if v['security'] == 'tls' else 'plain TCP'}",
                      f"{fr(v['ratio'])}; runtime {fs(v['runtime'])}, bare {fs(v['bare'])}",
                      _old(old, f"vs_bare_{v['n']}") + (" (plain)" if old.get(f"vs_bare_{v['n']}") else "")])
     for v in f["runtime_vs_helics"]:

@@ -22,8 +22,10 @@ Cases (every trial of every case is a fresh set of processes on 127.0.0.1):
   ring-N             consensus run ring-N --no-telemetry (secure default), N in --ns (4, 16, 64)
   ring-N-insecure    ... --insecure, N in --insecure-ns (4, 16)
   bare-N-tls         lockstep_zenoh.run_case: the runtime's exchange with no math, same transport
-                     (clients of one router, the runtime's key layout, stage-message-sized payloads,
-                     the runtime's secure mode: mutual TLS + the same default-deny policy)
+                     (the runtime's default links: a client of one router for the tokens and a peer
+                     session linked to the neighbours for the stage values; the runtime's key layout,
+                     stage-message-sized payloads, the runtime's secure mode: mutual TLS + the same
+                     default-deny policies; one zenoh thread per agent, as the runtime's agents)
   bare-N-plain       ... plain TCP, no policy
   helics-N           lockstep_helics.run_case, ring, N in --helics-ns (4, 16)
   mosaik-N           lockstep_mosaik.run_case: mosaik 3, one simulator process per agent, time-shifted
@@ -117,13 +119,13 @@ def build_plan(args) -> list[dict]:
                      "what": f"consensus run ring-{n} --no-telemetry ({steps} steps, secure)"})
         # the bare lockstep runs twice the runtime's rounds: about 5x faster, it needs them for a /proc window
         plan.append({"key": f"bare-{n}-tls", "kind": "bare", "n": n, "secure": True, "rounds": 8 * steps,
-                     "what": f"bare Zenoh lockstep, ring-{n}, clients of a router, mutual TLS + ACL"})
+                     "what": f"bare Zenoh lockstep, ring-{n}, direct links, mutual TLS + ACL, one zenoh thread"})
         if n in args.insecure_ns:
             plan.append({"key": f"ring-{n}-insecure", "kind": "runtime", "n": n, "scenario": f"ring-{n}",
                          "telemetry": False, "mode": "default", "extra": ["--insecure"], "n_steps": steps,
                          "sample_cpu": True, "what": f"consensus run ring-{n} --no-telemetry --insecure"})
         plan.append({"key": f"bare-{n}-plain", "kind": "bare", "n": n, "secure": False, "rounds": 8 * steps,
-                     "what": f"bare Zenoh lockstep, ring-{n}, clients of a router, plain TCP"})
+                     "what": f"bare Zenoh lockstep, ring-{n}, direct links, plain TCP, one zenoh thread"})
         if n in args.helics_ns:
             for peer in args.peers:
                 plan.append({"key": f"{peer}-{n}", "kind": peer, "n": n, "rounds": 4 * steps,
@@ -200,8 +202,9 @@ def run_trial(case: dict, trial: int, ctx: dict) -> dict:
     try:
         if kind == "bare":
             import lockstep_zenoh
-            row = lockstep_zenoh.run_case(case["n"], "ring", "router", case["rounds"], False, 2, 1, None,
-                                          secure=case["secure"], payload=ctx["message_bytes"], sample_cpu=True)
+            row = lockstep_zenoh.run_case(case["n"], "ring", "direct", case["rounds"], False, 2, 1, None,
+                                          secure=case["secure"], payload=ctx["message_bytes"], sample_cpu=True,
+                                          zenoh_runtime=lockstep_zenoh.agent_zenoh_runtime())
             self_cpu = row["cpu_s_per_round_per_agent"]
             proc = (row.get("cpu_proc") or {}).get("per_agent_s_per_round") or []
             procv = [x for x in proc if x is not None]

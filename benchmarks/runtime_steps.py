@@ -29,9 +29,10 @@ machine:
     scenario (designs not timed), in a worker process -> reference steps/s;
   * the Zenoh round trip (``zenoh_latency.run_variant``, the runtime's stage
     message size, express off, blocking recv) at the start and at the end;
-  * the pure Zenoh lockstep (``lockstep_zenoh.run_case``, ring, with the
-    connectivity matching the runtime's default agent mode: ``router``
-    (clients of one router) for client agents, ``gossip`` for peers);
+  * the pure Zenoh lockstep (``lockstep_zenoh.run_case``, ring) on the runtime's own transport:
+    secure (mutual TLS, the same default-deny policies), the links of the runtime's default agent
+    mode (``direct``: a peer session linked to the neighbours, for peers; ``router``: clients of
+    one router, for clients) and the runtime's agents' zenoh threads (one, ``AGENT_ZENOH_RUNTIME``);
   * the peers' ring lockstep at N = 4 and 16 (``--peer-ns``; ``--peers``, default all three):
     HELICS (``lockstep_helics.run_case``), mosaik 3 (``lockstep_mosaik.run_case``: one
     simulator process per agent, time-shifted connections) and dora-rs (``lockstep_dora.run_case``:
@@ -105,8 +106,8 @@ def effective_mode(n: int, mode: str) -> str:
 
 
 def lockstep_connectivity(mode: str) -> str:
-    """lockstep_zenoh's connectivity that matches an agent mode of the runtime."""
-    return "gossip" if mode == "peer" else "router"
+    """lockstep_zenoh's connectivity that matches a secure agent mode of the runtime."""
+    return "direct" if mode == "peer" else "router"
 
 # The paper's four agents (sys:agent), agent 3 corrected to C = [0, 0, 1].
 PLANTS = [
@@ -422,12 +423,14 @@ def measure_latency(payload: int, quick: bool) -> dict:
     return v
 
 
-def measure_lockstep(n: int, connectivity: str, quick: bool) -> dict:
+def measure_lockstep(n: int, connectivity: str, quick: bool, payload: int) -> dict:
     import lockstep_zenoh
     rounds = lockstep_zenoh.default_rounds(n, True)  # quick rounds: a few seconds per case
     if not quick:
         rounds *= 2
-    c = lockstep_zenoh.run_case(n, "ring", connectivity, rounds, False, 2, 1, None)
+    # like with like: the runtime's security, links and zenoh threads (its router keeps zenoh's pools, as here)
+    c = lockstep_zenoh.run_case(n, "ring", connectivity, rounds, False, 2, 1, None, secure=True,
+                                payload=payload, zenoh_runtime=lockstep_zenoh.agent_zenoh_runtime())
     c["loadavg_before"] = os.getloadavg()[0]
     return c
 
@@ -949,7 +952,7 @@ def main() -> None:
                 conn = lockstep_connectivity(effective_mode(n, "default"))
                 if not over_budget(f"lockstep_zenoh N={n}"):
                     try:
-                        lockstep[n] = measure_lockstep(n, conn, args.quick)
+                        lockstep[n] = measure_lockstep(n, conn, args.quick, msg_bytes)
                         print(f"  lockstep_zenoh N={n:3d} ring {conn}: {lockstep[n]['rounds_per_s']:8.1f} rounds/s",
                               flush=True)
                     except common.WorkerError as e:
