@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from agent_runtime.contract.protocol import SCHEMA_VERSION, MonitorStatus, MonitorSummary
+from agent_runtime.contract.protocol import EVENTS_KEPT, SCHEMA_VERSION, MonitorStatus, MonitorSummary
 from agent_runtime.contract.run_folder import DEFAULT_RUNS_DIR, AgentProcesses, RunFolder, ViewerReady
 from agent_runtime.core.errors import ConsensusError
 from agent_runtime.system.processes import ProcessIdentity
@@ -88,6 +88,19 @@ def test_a_malformed_ready_file_and_monitor_summary_are_refused(tmp_path: Path) 
     with pytest.raises(ConsensusError) as err:
         MonitorSummary.read(tmp_path / "m.json")
     assert "status 'fine' is not one of" in str(err.value) and "field 'error' must be a text" in str(err.value)
+
+
+def test_a_monitor_summary_keeps_the_first_events_and_counts_the_rest(tmp_path: Path) -> None:
+    """A long run's warnings must not grow the monitor without bound: EVENTS_KEPT lines, then a count."""
+    summary = MonitorSummary(run="r")
+    for k in range(EVENTS_KEPT + 25):
+        summary.add_event(f"t={k} warning: number {k}")
+    assert len(summary.events) == EVENTS_KEPT and summary.events_not_kept == 25
+    assert summary.events[0] == "t=0 warning: number 0" and summary.events[-1] == f"t={EVENTS_KEPT - 1} warning: " \
+        f"number {EVENTS_KEPT - 1}"
+    summary.write(tmp_path / "m.json")
+    back = MonitorSummary.read(tmp_path / "m.json")
+    assert back.events == summary.events and back.events_not_kept == 25
 
 
 # --------------------------------------------------------------------------- the monitor's failure, from its summary

@@ -685,6 +685,10 @@ class AgentResult:
         return res
 
 
+#: events a monitor summary keeps as lines (the recording's text log holds every one)
+EVENTS_KEPT = 1000
+
+
 @dataclass
 class MonitorSummary:
     """What the monitor leaves behind: is the recording complete, and what did it refuse."""
@@ -698,7 +702,8 @@ class MonitorSummary:
     target: list[float] = field(default_factory=list)
     max_abs_error_final: float | None = None
     sum_drift_max: float | None = None
-    events: list[str] = field(default_factory=list)
+    events: list[str] = field(default_factory=list)  # the first EVENTS_KEPT, one line each
+    events_not_kept: int = 0  # events past EVENTS_KEPT: counted, in the recording's log, not in this file
     rejected: dict[str, int] = field(default_factory=dict)  # Reject value -> count
     conflicts: list[str] = field(default_factory=list)
     viewer_error: str | None = None  # a live viewer sink that failed
@@ -706,6 +711,14 @@ class MonitorSummary:
     error: str | None = None  # what stopped the monitor (status FAILED), in its own words
     membership: list[str] = field(default_factory=list)  # open membership: who left and joined, when
     components: list[dict] = field(default_factory=list)  # at the end: members, target, largest |e|
+
+    def add_event(self, line: str) -> None:
+        """One event's line, kept while fewer than EVENTS_KEPT are (a long run's warnings must not grow the
+        monitor without bound), counted after."""
+        if len(self.events) < EVENTS_KEPT:
+            self.events.append(line)
+        else:
+            self.events_not_kept += 1
 
     def write(self, path: str | Path | None) -> None:
         if path:

@@ -233,7 +233,7 @@ class Monitor:
         self._event(ev.t, _LEVEL.get(ev.kind, "info"), ev.text, ev.kind)
 
     def _event(self, t: float, level: str, text: str, kind: EventKind) -> None:
-        self.summary.events.append(f"t={t:g} {kind}: {text.splitlines()[0] if text else ''}")
+        self.summary.add_event(f"t={t:g} {kind}: {text.splitlines()[0] if text else ''}")
         self._recording().log_event(t, level, text)
 
     # --- barrier ----------------------------------------------------------------------
