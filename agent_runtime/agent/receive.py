@@ -178,7 +178,8 @@ class Receiver:
                                f"{left}: two processes claim id {j}, or an injector")
             if membership is not None and not membership.expects(j, msg):
                 return  # a neighbour outside its edge's life: expected around leaves and joins, not junk
-        verdict = self.slots.offer(msg, self.position.step, newer, self.streams.last_seq(j))
+        # a newer message just became its key's last number
+        verdict = self.slots.offer(msg, self.position.step, newer, msg.seq if newer else self.streams.last_seq(j))
         if verdict is Offer.ACCEPTED:
             return
         if verdict is Offer.CONFLICT:

@@ -74,7 +74,8 @@ class KeyStreams:
             return Seen.EARLIER if msg.incarnation in self.earlier.get(j, ()) else Seen.OTHER
         if msg.seq > s.last_seq:
             s.last_seq = msg.seq
-            self._remember(s, msg)
+            if type(msg) is not StageMessage:  # stage values are not kept: the common case makes no call
+                self._remember(s, msg)
             return Seen.NEXT
         return Seen.AGAIN
 

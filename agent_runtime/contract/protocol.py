@@ -62,7 +62,7 @@ from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 
@@ -259,8 +259,12 @@ class Origin:
 # ---------------------------------------------------------------------------- messages
 
 
-@dataclass(frozen=True, slots=True)
-class StageMessage:
+class StageMessage(NamedTuple):
+    """A stage value (or, at ``HELLO_STEP``, the barrier hello) as it came off the wire, checked.
+
+    Immutable like the other messages, but a named tuple: one is built for every stage of every
+    step of every in-neighbour, and a frozen dataclass's ``__init__`` costs three times as much."""
+
     sender: int
     incarnation: int
     seq: int

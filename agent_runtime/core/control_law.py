@@ -118,10 +118,13 @@ class LocalDynamics:
 
     # --- the right-hand side and read-outs --------------------------------
     def rhs(self, s: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """ds/dt = M s + N v (N v as one column times a number when m = 1: the same products)."""
+        """ds/dt = M s + N v (N v as one column times a number when m = 1: the same products).
+
+        ``M.dot(s)``, not ``M @ s``: the same product (the same bits) without the matmul ufunc's
+        dispatch, which costs more than the product itself at these sizes (it runs once per stage)."""
         if self._N1 is not None:
-            return self.M @ s + self._N1 * v[0]
-        return self.M @ s + self.N @ v
+            return self.M.dot(s) + self._N1 * v[0]
+        return self.M.dot(s) + self.N.dot(v)
 
     def initial_state(self, x0: np.ndarray, xi0: np.ndarray | None = None) -> np.ndarray:
         """(x(0), xi(0), z(0)) with z(0) = y(0) = C x(0), the paper's initialisation."""
