@@ -121,7 +121,8 @@ class LocalDynamics:
         """ds/dt = M s + N v (N v as one column times a number when m = 1: the same products).
 
         ``M.dot(s)``, not ``M @ s``: the same product (the same bits) without the matmul ufunc's
-        dispatch, which costs more than the product itself at these sizes (it runs once per stage)."""
+        dispatch, which costs more than the product itself at these sizes (it runs once per stage; the
+        read-outs below, once per step for the telemetry, likewise)."""
         if self._N1 is not None:
             return self.M.dot(s) + self._N1 * v[0]
         return self.M.dot(s) + self.N.dot(v)
@@ -136,13 +137,13 @@ class LocalDynamics:
         return np.concatenate(parts)
 
     def output(self, s: np.ndarray) -> np.ndarray:
-        return self.C @ s[: self.n]
+        return self.C.dot(s[: self.n])
 
     def abstraction(self, s: np.ndarray) -> np.ndarray:
         return s[self._z]
 
     def control(self, s: np.ndarray, v: np.ndarray) -> np.ndarray:
-        return self.Cu @ s + self.Du @ v
+        return self.Cu.dot(s) + self.Du.dot(v)
 
     def simulation_value(self, s: np.ndarray) -> float:
         """V of lem:ab:integrator at the local state s (see :func:`simulation_value`)."""
@@ -175,13 +176,13 @@ def simulation_value(c_hat: float, P: np.ndarray, X: np.ndarray, x: np.ndarray, 
 
     V >= |y - z|^2 with y = C x: the abstraction z_i bounds the tracking error.
     """
-    xbar = x - X @ z
-    return c_hat * float(xbar @ P @ xbar)
+    xbar = x - X.dot(z)
+    return c_hat * float(xbar.dot(P).dot(xbar))
 
 
 def iss_gain(gamma: float, v: np.ndarray) -> float:
     """gamma(|v|) = gamma |v|^2 of lem:ab:integrator: V is pushed below this level."""
-    return gamma * float(v @ v)
+    return gamma * float(v.dot(v))
 
 
 def edge_terms(z_self: np.ndarray, neighbours: Sequence[tuple[float, Any]]) -> list:
