@@ -212,6 +212,51 @@ def test_the_ledger_keeps_every_step_exactly_once():
     assert len(rows.t) == 6 and rows.drift.max() == 0.0
 
 
+@pytest.mark.parametrize("scenario", ["weighted.toml", "paper.toml", "mimo.toml"])
+def test_the_ledgers_rows_of_a_fixed_network_are_the_loops_figures(scenario):
+    """The array path of a fixed network against the general per-row loop (the same ledger fed the same rows,
+    batch by batch, with agents out of step): the same steps, errors and targets, drifts to round-off."""
+    spec = load_scenario(SCENARIOS / scenario, t_final=0.3)
+    rng = np.random.default_rng(7)
+    ledgers = [TelemetryLedger(spec), TelemetryLedger(spec)]
+    ledgers[1]._fixed_network = lambda: False  # the general loop
+    n = spec.n_steps + 1
+    sizes = {j: rng.integers(1, 7, size=n) for j in spec.ids}  # each agent's own batch sizes
+    next_row = {j: 0 for j in spec.ids}
+    seq = {j: 0 for j in spec.ids}
+    out: list[list] = [[], []]
+    while any(next_row[j] < n for j in spec.ids):
+        j = spec.ids[int(rng.integers(len(spec.ids)))]
+        k0 = next_row[j]
+        if k0 >= n:
+            continue
+        rows = int(min(sizes[j][k0], n - k0))
+        m = ledgers[0].m
+        vals = rng.standard_normal(rows * m).tolist()
+        zs = rng.standard_normal(rows * m).tolist()
+        b = TelemetryBatch(j, 1, seq[j], k0, [(k0 + r) * spec.h for r in range(rows)], vals, zs, [0.0] * rows * m,
+                           None, None)
+        seq[j] += 1
+        next_row[j] += rows
+        for led, got in zip(ledgers, out):
+            led.add(b)
+            got.append(led.complete_rows())
+    assert ledgers[0]._fixed_network() and all(led.complete for led in ledgers)
+    handed = 0
+    for fast, loop in zip(*out):
+        assert (fast is None) == (loop is None)
+        if fast is None:
+            continue
+        handed += len(fast.t)
+        assert np.array_equal(fast.t, loop.t) and np.array_equal(fast.max_abs_error, loop.max_abs_error)
+        np.testing.assert_allclose(fast.drift, loop.drift, rtol=1e-12, atol=1e-15)
+        assert fast.agents.keys() == loop.agents.keys()
+        for i in fast.agents:
+            assert np.array_equal(fast.agents[i][0], loop.agents[i][0])
+            assert np.array_equal(fast.agents[i][1], loop.agents[i][1])
+    assert handed == n
+
+
 def event(j=1, inc=1, seq=0, kind=protocol.EventKind.WARNING, text="w"):
     return protocol.Event(j, inc, seq, kind, 0, 0.0, text)
 

@@ -284,6 +284,8 @@ class TelemetryLedger:
         """The steps every expected member has reported since the last call, with their figures, or None."""
         if self.is_async:
             return self._async_rows()
+        if self._fixed_network():
+            return self._fixed_rows()
         upto = self.done_upto
         n = self.have.shape[0]
         while upto < n and all(self.have[upto, self.index[i]] for i in self.ids if self._expected(i, upto)):
@@ -312,6 +314,29 @@ class TelemetryLedger:
                 ts.append(targets[i])
         return Rows(t=np.asarray(steps, dtype=float) * self.spec.h, max_abs_error=err, drift=drift,
                     agents={i: (np.asarray(ks), np.asarray(ts)) for i, (ks, ts) in per_agent.items()})
+
+    def _fixed_network(self) -> bool:
+        """The lockstep with every agent in one life over every step (no membership): each row is expected of all."""
+        last = self.have.shape[0] - 1
+        return not self.open and all(len(lives) == 1 and lives[0].first == 0 and lives[0].last == last
+                                     and not lives[0].open_end for lives in self.lives.values())
+
+    def _fixed_rows(self) -> Rows | None:
+        """``complete_rows`` of a fixed network, as array operations over the new rows (the loop of the general
+        case cost the monitor a core's tenth at 2000 rows/s): the same figures, every agent present in each."""
+        a = self.done_upto
+        full = self.have[a:].all(axis=1)
+        b = a + (len(full) if full.all() else int(np.argmin(full)))
+        if b == a:
+            return None
+        self.done_upto = b
+        cols = [self.index[i] for i in self.ids]  # members_at's order: the agents in id order
+        err = np.abs(self.y[a:b][:, cols] - self.target).max(axis=(1, 2))
+        drift = invariant.drift(self.q[cols], self.z[a:b][:, cols], self.z0[cols])
+        steps = np.arange(a, b)
+        targets = np.tile(self.target, (b - a, 1))
+        return Rows(t=steps.astype(float) * self.spec.h, max_abs_error=err, drift=drift,
+                    agents={i: (steps, targets) for i in self.ids})
 
     def _row_at(self, i: int, t: float) -> int:
         """Agent i's row at time t of the grid: its step at t, or the last before it."""
