@@ -135,7 +135,7 @@ class PairProblem(Enum):
     KEY_UNREADABLE = "key unreadable"
     KEY_MISMATCH = "key mismatch"
     NOT_TRUSTED = "not trusted"
-    EXPIRED = "expired"  # of the CA, otherwise good: the bundle names the date itself
+    EXPIRED = "expired"  # the certificate or its CA is past its notAfter (the bundle says which, with the date)
     CA_UNREADABLE = "CA unreadable"
 
 

@@ -596,14 +596,14 @@ def load_bundle(directory: Path, *, roles: Iterable[str] | None = None) -> Secur
     ca_ok = ca_expired = False
     now = _dt.datetime.now(_dt.UTC)
     try:
-        ca_expired = read_certificate(ca_path).not_after < now
-        ca_ok = True
+        ca_until = read_certificate(ca_path).not_after
+        ca_ok, ca_expired = True, ca_until < now
     except FileNotFoundError:
         problems.append(f"{ca_path} is missing")
     except (OSError, ValueError):
         problems.append(f"{ca_path} is not a PEM certificate")
     if ca_expired:
-        problems.append(f"{ca_path} (the bundle's CA) expired on {read_certificate(ca_path).not_after:%Y-%m-%d}: "
+        problems.append(f"{ca_path} (the bundle's CA) expired on {ca_until:%Y-%m-%d}: "
                         "no certificate it issued is trusted any more; make a new bundle (consensus secure init)")
     direct_agents = set(layout.direct) if layout is not None else set()
     for role in (r for r in wanted if r in all_roles):
