@@ -398,6 +398,11 @@ def rss_kb(pid: int | None = None) -> dict[str, int]:
     return out
 
 
+def env_running(code: Path) -> dict[str, str]:
+    """This process's environment with the checkout ``code`` first on ``PYTHONPATH`` (an A/B of versions)."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(code), os.environ.get("PYTHONPATH")) if p)}
+
+
 def consensus_argv() -> list[str]:
     """The ``consensus`` command next to this interpreter (the venv's script), else ``python -m``."""
     exe = Path(sys.executable).with_name("consensus")

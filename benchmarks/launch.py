@@ -31,7 +31,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import consensus_argv, make_parser, print_table, run_main, write_results  # noqa: E402
+from common import consensus_argv, env_running, make_parser, print_table, run_main, write_results  # noqa: E402
 from runtime_steps import scenario_toml  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -64,7 +64,7 @@ def run_case(case: str, code: Path, workdir: Path, t_final: float, trial: int, t
     folder = workdir / run_id
     cmd = consensus_argv() + ["run", str(scenario), "--runs-dir", str(workdir), "--run-id", run_id,
                               "--t-final", str(t_final), "--allow-large"]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(code), os.environ.get("PYTHONPATH")) if p)}
+    env = env_running(code)
     load = os.getloadavg()[0]
     t0 = time.monotonic()
     stepping = None

@@ -36,7 +36,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import consensus_argv, make_parser, print_table, run_main, write_results  # noqa: E402
+from common import consensus_argv, env_running, make_parser, print_table, run_main, write_results  # noqa: E402
 from runtime_steps import scenario_toml  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -110,7 +110,7 @@ def agent_python_worker(steps: int, repeats: int = 3) -> dict:
 
 
 def measure_python(code: Path, steps: int, timeout: float) -> dict:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(code), os.environ.get("PYTHONPATH")) if p)}
+    env = env_running(code)
     load = os.getloadavg()[0]
     out = subprocess.run([sys.executable, "-P", __file__, "--worker", json.dumps({"steps": steps})], env=env,
                          capture_output=True, text=True, timeout=timeout, cwd=tempfile.gettempdir())
@@ -128,7 +128,7 @@ def measure_run(code: Path, n: int, steps: int, workdir: Path, tag: str, timeout
     folder = workdir / tag
     cmd = consensus_argv() + ["run", str(scenario), "--t-final", repr(steps * 0.01), "--no-telemetry",
                               "--runs-dir", str(folder), "--allow-large"]
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(code), os.environ.get("PYTHONPATH")) if p)}
+    env = env_running(code)
     load = os.getloadavg()[0]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, cwd=workdir)
     results = [json.loads(p.read_text()) for p in folder.glob("*/agent-*.json")]

@@ -330,9 +330,9 @@ class TelemetryLedger:
         if b == a:
             return None
         self.done_upto = b
-        cols = [self.index[i] for i in self.ids]  # members_at's order: the agents in id order
-        err = np.abs(self.y[a:b][:, cols] - self.target).max(axis=(1, 2))
-        drift = invariant.drift(self.q[cols], self.z[a:b][:, cols], self.z0[cols])
+        # the columns are the agents in id order (``index``), the order members_at gives the loop
+        err = np.abs(self.y[a:b] - self.target).max(axis=(1, 2))
+        drift = invariant.drift(self.q, self.z[a:b], self.z0)
         steps = np.arange(a, b)
         targets = np.tile(self.target, (b - a, 1))
         return Rows(t=steps.astype(float) * self.spec.h, max_abs_error=err, drift=drift,
