@@ -163,35 +163,42 @@ def test_a_liveliness_query_answered_by_more_tokens_than_zenohs_reply_fifo_ends_
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_session(ZenohOptions(mode="router", connect=(), listen=(endpoint,)))
     owner = open_session(ZenohOptions(connect=(endpoint,)))
-    asker = open_session(ZenohOptions(connect=(endpoint,)))
-    try:
-        wanted = {keys.alive_key("big", i, "d1") for i in range(1, 601)}
-        tokens = [owner.liveliness().declare_token(k) for k in sorted(wanted)]
+    askers = []
+    wanted = {keys.alive_key("big", i, "d1") for i in range(1, 601)}
+
+    def new_asker():
+        """Like an agent: a session whose liveliness subscriber (with history) has every token."""
+        asker = open_session(ZenohOptions(connect=(endpoint,)))
+        askers.append(asker)
         seen: set[str] = set()
-        # like an agent: a liveliness subscriber with history, whose copy of the tokens also answers queries
-        sub = asker.liveliness().declare_subscriber(keys.tokens_all("big"), lambda s: seen.add(str(s.key_expr)),
-                                                    history=True)
+        asker.liveliness().declare_subscriber(keys.tokens_all("big"), lambda s: seen.add(str(s.key_expr)),
+                                              history=True)
         wait_for(lambda: seen >= wanted, "the asker's subscriber has every token", 60)
+        return asker
+    try:
+        tokens = [owner.liveliness().declare_token(k) for k in sorted(wanted)]
+        asker = new_asker()
         answers: dict[int, list[list[str]]] = {2000: [], 100: []}
 
         def ask(room: int) -> None:  # in a thread: a regression blocks here, and the test says so instead of hanging
             answers[room].append([str(s.key_expr) for s in ask_liveliness(asker, keys.tokens_all("big"), 2.0, room)])
         for room in (2000, 100):
-            for _ in range(5):  # zenoh answers a query with fewer tokens now and then (once none): a few tries
+            for _ in range(5):  # zenoh answers a query with fewer tokens now and then: a few tries
                 caller = threading.Thread(target=ask, args=(room,), daemon=True)
                 caller.start()
                 caller.join(60)
                 assert not caller.is_alive(), f"ask_liveliness with room for {room} blocked its caller"
                 if len(answers[room][-1]) == min(room, 600):
                     break
+                if not answers[room][-1]:  # a session whose every query zenoh 1.10 answered with nothing (1 run in
+                    asker = new_asker()  # 20 here, five tries in a row): the next try asks from a new one
         for room, tries in answers.items():
             assert all(len(a) <= room and len(set(a)) == len(a) and set(a) <= wanted for a in tries), room
             assert max(map(len, tries)) == min(room, 600), (room, [len(a) for a in tries])
-        sub.undeclare()
         for t in tokens:
             t.undeclare()
     finally:
-        for s in (asker, owner, router):
+        for s in (*askers, owner, router):
             s.close()
 
 

@@ -24,9 +24,9 @@ import time
 from collections import Counter
 from typing import TYPE_CHECKING, Protocol
 
-from agent_runtime.agent.slots import Offer, StageSlots
+from agent_runtime.agent.slots import ACCEPTED, CONFLICT, Offer, StageSlots
 from agent_runtime.agent.state import Position
-from agent_runtime.agent.streams import KeyStreams, Message, Seen
+from agent_runtime.agent.streams import AGAIN, EARLIER, NEXT, OTHER, KeyStreams, Message
 from agent_runtime.agent.telemetry import Events
 from agent_runtime.contract import keys, protocol
 from agent_runtime.contract.presence import Change, Presence
@@ -116,6 +116,7 @@ class Receiver:
         self.events = events
         self.rejections = rejections
         self.rings = link.rings
+        self.wake = link.wake  # the watchdog's poke: not a message
         self.streams = KeyStreams()
         #: open membership: may a new process on a departed neighbour's key rejoin? (secure, or --allow-insecure-rejoin)
         self.rejoin = rejoin
@@ -132,7 +133,7 @@ class Receiver:
     def take(self, j: int, sample) -> None:
         """One sample from j's ring: decoded and checked here, then applied (or counted as refused)."""
         payload = sample.payload.to_bytes()
-        if payload == self.link.wake:
+        if payload == self.wake:
             return
         try:
             msg = protocol.decode_z(payload, self.env, key_sender=j, m=self.m)
@@ -144,19 +145,19 @@ class Receiver:
     def take_msg(self, j: int, msg: Message) -> None:
         """A checked message from j's key: its incarnation and number first, then by type."""
         seen = self.streams.see(msg)
-        if seen is Seen.OTHER:
+        if seen is OTHER:
             if not self._new_life(j, msg):
                 return
-        elif seen is Seen.EARLIER:
+        elif seen is EARLIER:
             self.rejections.count(j, Reject.INCARNATION, f"a message of an earlier life of agent {j} (incarnation "
                                   f"{msg.incarnation:x}) after a new one began")
             return
-        elif seen is Seen.NEXT and j in self.successor:
+        elif seen is NEXT and j in self.successor:
             self._conflict(j, self._two_incarnations(j, msg) + " (its token vanished and came back)")
         typ = type(msg)
         if typ is StageMessage:
-            self._stage(j, msg, seen is not Seen.AGAIN)
-        elif seen is Seen.AGAIN:
+            self._stage(j, msg, seen is not AGAIN)
+        elif seen is AGAIN:
             if self.streams.replayed(msg):
                 self.rejections.count(j, Reject.DUPLICATE, f"{Reject.DUPLICATE}: {_what(msg)} number {msg.seq} again")
                 return
@@ -180,9 +181,9 @@ class Receiver:
                 return  # a neighbour outside its edge's life: expected around leaves and joins, not junk
         # a newer message just became its key's last number
         verdict = self.slots.offer(msg, self.position.step, newer, msg.seq if newer else self.streams.last_seq(j))
-        if verdict is Offer.ACCEPTED:
+        if verdict is ACCEPTED:
             return
-        if verdict is Offer.CONFLICT:
+        if verdict is CONFLICT:
             self._conflict(j, self.slots.conflict)
         reason = _REASON_OF[verdict]
         self.rejections.count(j, reason, f"{reason}: step {msg.step} stage {msg.stage} while at step "

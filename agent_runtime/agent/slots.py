@@ -8,7 +8,7 @@ from __future__ import annotations
 import enum
 from collections.abc import Iterable
 
-from agent_runtime.contract.protocol import StageMessage
+from agent_runtime.contract.protocol import HELLO_STEP, StageMessage
 
 
 class Offer(enum.Enum):
@@ -19,6 +19,10 @@ class Offer(enum.Enum):
     CONFLICT = "conflict"
     STALE = "stale"
     AHEAD = "ahead"
+
+
+# Read per message (an enum member through its class costs about 100 ns on Python 3.11, a global 20 ns).
+ACCEPTED, DUPLICATE, CONFLICT, STALE, AHEAD = Offer.ACCEPTED, Offer.DUPLICATE, Offer.CONFLICT, Offer.STALE, Offer.AHEAD
 
 
 class StageSlots:
@@ -44,30 +48,30 @@ class StageSlots:
     def offer(self, msg: StageMessage, current_step: int, newer: bool, last_seq: int = -1) -> Offer:
         """``newer``: its number is above every one before on its key (``last_seq``, for the text)."""
         j = msg.sender
-        if msg.is_hello:
+        if msg.step == HELLO_STEP:  # the barrier's hello (``is_hello`` without a property's call)
             if newer:
                 self.hello.add(j)
-            return Offer.ACCEPTED if newer else Offer.DUPLICATE
+            return ACCEPTED if newer else DUPLICATE
         slot = (msg.step, msg.stage)
         held = self.values[j].get(slot)
         if held is not None:
             if held == msg.z:
                 if newer and self.repeats:  # its sender repeating itself while it waits: harmless
-                    return Offer.ACCEPTED
-                return Offer.DUPLICATE  # the same message again, or a replay
+                    return ACCEPTED
+                return DUPLICATE  # the same message again, or a replay
             self.conflict = (f"conflicting values for agent {j} at step {msg.step} stage {msg.stage}: "
                              f"two processes claim id {j}, or an injector")
-            return Offer.CONFLICT
+            return CONFLICT
         if msg.step < current_step - self.window:
-            return Offer.STALE
+            return STALE
         if not newer:  # an older sequence number for a slot never seen: a second writer
             self.conflict = (f"agent {j} sent step {msg.step} stage {msg.stage} with sequence number {msg.seq} after "
                              f"{last_seq}: two processes claim id {j}, or an injector")
-            return Offer.CONFLICT
+            return CONFLICT
         if msg.step > current_step + self.window:
-            return Offer.AHEAD
+            return AHEAD
         self.values[j][slot] = msg.z
-        return Offer.ACCEPTED
+        return ACCEPTED
 
     def get(self, j: int, step: int, stage: int) -> tuple[float, ...] | None:
         return self.values[j].get((step, stage))

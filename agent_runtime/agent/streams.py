@@ -46,6 +46,11 @@ class Seen(enum.Enum):
     OTHER = "other"
 
 
+# Read per message: an enum member looked up through its class costs 100-180 ns on Python 3.11, a module
+# global about 20 ns.
+FIRST, NEXT, AGAIN, EARLIER, OTHER = Seen.FIRST, Seen.NEXT, Seen.AGAIN, Seen.EARLIER, Seen.OTHER
+
+
 @dataclass
 class Stream:
     """One life of one key: its incarnation, its highest number so far, its recent non-stage messages."""
@@ -69,15 +74,15 @@ class KeyStreams:
         if s is None:
             self.streams[j] = s = Stream(msg.incarnation, msg.seq)
             self._remember(s, msg)
-            return Seen.FIRST
+            return FIRST
         if msg.incarnation != s.incarnation:
-            return Seen.EARLIER if msg.incarnation in self.earlier.get(j, ()) else Seen.OTHER
+            return EARLIER if msg.incarnation in self.earlier.get(j, ()) else OTHER
         if msg.seq > s.last_seq:
             s.last_seq = msg.seq
             if type(msg) is not StageMessage:  # stage values are not kept: the common case makes no call
                 self._remember(s, msg)
-            return Seen.NEXT
-        return Seen.AGAIN
+            return NEXT
+        return AGAIN
 
     def _remember(self, s: Stream, msg: Message) -> None:
         if type(msg) is not StageMessage:

@@ -148,6 +148,8 @@ STAGE_HEADER = struct.Struct("<2sBB8s8sIQQqBB")
 STAGE_HEADER_SIZE = STAGE_HEADER.size
 _CULPRIT = struct.Struct("<q")
 _FLOATS = [struct.Struct(f"<{m}d") for m in range(256)]
+#: a whole stage message of m values (header and values in one pack: it is sent four times per step)
+_STAGE_OF = [struct.Struct(STAGE_HEADER.format + f"{m}d") for m in range(256)]
 
 
 class EventKind(enum.StrEnum):
@@ -367,9 +369,8 @@ class Writer:
         seq = self.seq
         self.seq += 1
         m = len(z)
-        return self._stage_head.pack(STAGE_MAGIC, SCHEMA_VERSION, STAGE_TYPE, self._run_hash, self._digest,
-                                     self.origin.sender, self.origin.incarnation, seq, step, stage,
-                                     m) + _FLOATS[m].pack(*z)
+        return _STAGE_OF[m].pack(STAGE_MAGIC, SCHEMA_VERSION, STAGE_TYPE, self._run_hash, self._digest,
+                                 self.origin.sender, self.origin.incarnation, seq, step, stage, m, *z)
 
     def hello(self) -> bytes:
         return self.stage(HELLO_STEP, 0, ())

@@ -95,6 +95,9 @@ def step_once(members: Sequence[Member], states: Mapping[int, np.ndarray], step:
     With ``links``, only live edges count; with ``flows`` (member -> neighbour -> flow, updated in
     place) each edge's flow is integrated with the step's own terms and subtracted when it ends.
     """
+    if len(members) == 1 and links is None and flows is None:
+        m = members[0]
+        return {m.id: _step_alone(m, states[m.id], step, mode, h, exchange, last, record)}
     slopes: dict[int, list[np.ndarray]] = {m.id: [] for m in members}
     stage_terms: dict[int, dict[int, list]] | None = {m.id: {} for m in members} if flows is not None else None
     for stage in range(N_STAGES):
@@ -123,6 +126,26 @@ def step_once(members: Sequence[Member], states: Mapping[int, np.ndarray], step:
             new[m.id] = _settle_flows(m, new[m.id], flows.setdefault(m.id, {}), stage_terms[m.id],
                                       links.ended(m.id, step) if links is not None else (), h)
     return new
+
+
+def _step_alone(m: Member, s: np.ndarray, step: int, mode: int, h: float, exchange: Exchange, last: bool,
+                record: Recorder | None) -> np.ndarray:
+    """:func:`step_once` for one member on a fixed network (an agent process): the very same operations
+    in the same order, without the per-member dictionaries (they cost more than the arithmetic here)."""
+    i, dyn, weight = m.id, m.dynamics, m.weight
+    pairs = m.heard_in(mode)
+    slopes: list[np.ndarray] = []
+    for stage in range(N_STAGES):
+        point = stage_point(s, slopes[-1] if stage else None, stage, h)
+        own = dyn.abstraction(point)
+        heard = exchange.exchange(step, stage, {i: own})
+        v = sum_terms(edge_terms(own, [(a, heard[j]) for j, a in pairs]), own, weight)
+        if stage == 0 and record is not None:
+            record(step, m, s, v)
+        if last:
+            return s  # the final point is exchanged and recorded, not stepped
+        slopes.append(dyn.rhs(point, v))
+    return combine(s, slopes, h)
 
 
 def _settle_flows(m: Member, s: np.ndarray, flows: dict[int, Any], terms: Mapping[int, list],
