@@ -91,11 +91,15 @@ PEER_AVAILABLE = {"helics": runtime_steps.helics_available, "mosaik": runtime_st
                   "dora": runtime_steps.dora_available}
 
 
-def ring_steps(n: int, quick: bool) -> int:
-    """RK4 steps of ring-N: fewer as N grows (start-up, not stepping, dominates a big run's wall time)."""
+def ring_steps(n: int, quick: bool, length: float = 1.0) -> int:
+    """RK4 steps of ring-N: fewer as N grows (start-up, not stepping, dominates a big run's wall time).
+
+    ``length`` scales them (and the bare and peer rounds, which follow): on a fast hour of the machine a
+    ring-4 trial of 1000 steps steps for under a second, and a longer one averages more of the noise.
+    """
     if quick:
-        return 200
-    return int(min(1000, max(200, 6400 // n)))
+        return max(1, round(200 * length))
+    return max(1, round(length * min(1000, max(200, 6400 // n))))
 
 
 # --------------------------------------------------------------------------
@@ -113,7 +117,7 @@ def build_plan(args) -> list[dict]:
                      "extra": list(extra) + (["--t-final", repr(args.paper_t_final)] if args.paper_t_final else []),
                      "n_steps": args.paper_steps, "sample_cpu": True})
     for n in args.ns:
-        steps = ring_steps(n, args.quick)
+        steps = ring_steps(n, args.quick, args.length)
         plan.append({"key": f"ring-{n}", "kind": "runtime", "n": n, "scenario": f"ring-{n}", "telemetry": False,
                      "mode": "default", "extra": [], "n_steps": steps, "sample_cpu": True,
                      "what": f"consensus run ring-{n} --no-telemetry ({steps} steps, secure)"})
@@ -415,6 +419,9 @@ def parse_args():
                    help="the ring of the in-process reference besides the paper (default 16; quick 4; must be in --ns)")
     p.add_argument("--paper-t-final", type=float, default=None,
                    help="--t-final of the paper cases (default: the file's 30 = 3000 steps; quick 3)")
+    p.add_argument("--length", type=float, default=1.0,
+                   help="scale the ring cases' RK4 steps, and the bare and peer rounds with them (default 1: "
+                        "ring-4 1000 steps; 3 suits a fast hour, when a trial otherwise steps for under a second)")
     p.add_argument("--load-max", type=float, default=1.5, help="hold a trial while the 1-minute load is above this")
     p.add_argument("--load-wait", type=float, default=None,
                    help="seconds a trial is held at most (default 90; quick 10)")
@@ -446,6 +453,8 @@ def parse_args():
         p.error(f"--ref-n {args.ref_n} must be one of --ns {args.ns}")
     if args.paper_t_final is None and q:
         args.paper_t_final = 3.0
+    if not args.length > 0:
+        p.error(f"--length must be a positive factor, got {args.length}")
     args.paper_steps = round((args.paper_t_final or 30.0) / 0.01)
     args.load_wait = args.load_wait if args.load_wait is not None else (10.0 if q else 90.0)
     args.wait_budget = args.wait_budget if args.wait_budget is not None else (60.0 if q else 1200.0)
@@ -487,7 +496,7 @@ def main() -> None:
     files_n: dict[str, int] = {"paper": 4}
     for n in args.ns:
         f = scen_dir / f"ring-{n}.toml"
-        f.write_text(runtime_steps.scenario_toml("ring", n, ring_steps(n, args.quick) * runtime_steps.H))
+        f.write_text(runtime_steps.scenario_toml("ring", n, ring_steps(n, args.quick, args.length) * runtime_steps.H))
         files[f"ring-{n}"], files_n[f"ring-{n}"] = f, n
     ref_files = dict(files)
     if args.paper_t_final:  # the paper cases run scenarios/paper.toml --t-final T: the reference simulates the same
@@ -502,7 +511,8 @@ def main() -> None:
     params = {"trials": args.trials, "ns": args.ns, "insecure_ns": args.insecure_ns, "helics_ns": args.helics_ns,
               "peers": args.peers,
               "ref_n": args.ref_n, "paper_steps": args.paper_steps, "paper_t_final": args.paper_t_final,
-              "ring_steps": {str(n): ring_steps(n, args.quick) for n in args.ns}, "load_max": args.load_max,
+              "ring_steps": {str(n): ring_steps(n, args.quick, args.length) for n in args.ns},
+              "length": args.length, "load_max": args.load_max,
               "load_wait_s": args.load_wait, "wait_budget_s": args.wait_budget, "budget_s": args.budget,
               "check": args.check, "h": runtime_steps.H, "scenario_generator": "runtime_steps.scenario_toml('ring', N)"}
     doc: dict = {"env": common.env_info(), "quick": args.quick, "params": params, "plan": plan, "notes": [],
