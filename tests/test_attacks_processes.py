@@ -27,8 +27,8 @@ from agent_runtime.core.network import simulate
 from agent_runtime.core.scenario import load_scenario
 from agent_runtime.transport.zenoh_session import open_session
 from tests.procs import (SCENARIOS, Procs, Watch, agent_cmd, client, consensus, direct_table, free_port,
-                         free_port_block, monitor_cmd, paper_variant, poll_until, result, wait_matching, wait_present,
-                         wait_routed, wait_running)
+                         free_port_block, monitor_cmd, paper_variant, poll_until, result, wait_for, wait_matching,
+                         wait_present, wait_routed, wait_running)
 
 pytestmark = [pytest.mark.processes, pytest.mark.timeout(240)]
 
@@ -319,6 +319,9 @@ def test_tokens_of_strangers_and_forged_departures_change_nothing(tmp_run):
     run.assert_identical_to_reference()
 
 
+NO_ROUTE = "agent {i}: no route to the monitor's telemetry subscriber at step"
+
+
 @MONITOR_PATH
 def test_a_fake_monitor_token_starts_the_run_unwatched_and_a_late_monitor_still_gets_every_row(tmp_run):
     # 20 s at the wall clock's pace: the real monitor, started late (seconds to start on a loaded machine), must
@@ -329,8 +332,9 @@ def test_a_fake_monitor_token_starts_the_run_unwatched_and_a_late_monitor_still_
         tok = session.liveliness().declare_token(keys.monitor_key(run.run_id, run.spec.digest))
         for i in IDS:
             run.agent(i)
-        with run.watch() as watch:
-            run.wait_under_way(watch)  # the rows of steps 0 to UNDER_WAY went out while nobody read them
+        for i in IDS:  # their first rows went out while nobody read them (no watch either: it reads telemetry)
+            wait_for(lambda i=i: NO_ROUTE.format(i=i) in run.procs.log(f"agent-{i}"),
+                     f"agent {i} saying that its rows have no reader", 120, alive=run.procs.procs)
         run.start_monitor()  # the real monitor, late
         codes = run.wait_agents()
         mcode = run.procs.wait("monitor", 60)
@@ -342,7 +346,7 @@ def test_a_fake_monitor_token_starts_the_run_unwatched_and_a_late_monitor_still_
     run.assert_identical_to_reference()
     # the token let every agent start, and every agent said that its rows had no reader ...
     for i, text in logs.items():
-        assert f"agent {i}: no route to the monitor's telemetry subscriber at step" in text, text[-1500:]
+        assert NO_ROUTE.format(i=i) in text, text[-1500:]
         assert f"agent {i}: the monitor's route is back" in text, text[-1500:]
     # ... and kept them: the late monitor's recording holds every row from step 0 on (TelemetryStream)
     summary = MonitorSummary.read(RunFolder.at(run.tmp).monitor_summary)

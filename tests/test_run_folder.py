@@ -117,6 +117,54 @@ MONITOR = textwrap.dedent("""
 """)
 
 
+@pytest.mark.parametrize("site2", ["exits", "never links"])
+def test_the_launcher_starts_no_agent_before_every_sites_router_is_linked_and_names_the_one_that_is_not(
+        tmp_path: Path, site2: str) -> None:
+    from agent_runtime.launch.launcher import spawn, wait_for_router_links
+
+    folder = RunFolder(tmp_path, "r")
+    folder.path.mkdir()
+    folder.router_linked("site1").write_text("2\n")
+    code = "import sys; sys.exit(3)" if site2 == "exits" else "import time; time.sleep(60)"
+    routers = {name: spawn([sys.executable, "-c", code], folder.path / f"router-{name}.log")
+               for name in ("site1", "site2")}
+    try:
+        with pytest.raises(ConsensusError) as err:
+            wait_for_router_links(routers, folder, timeout=120 if site2 == "exits" else 0.5)
+    finally:
+        for proc in routers.values():
+            proc.kill()
+            proc.wait()
+    text = str(err.value)
+    assert "site1" not in text.split(";")[0] and "no agent was started" in text, text
+    assert str(folder.path / "router-site2.log") in text, text
+    if site2 == "exits":
+        assert text.startswith("the router of site2 exited with code 3 before it was linked"), text
+    else:
+        assert text.startswith("the router of site2 was not linked to every other site's router within 0.5 s"), text
+
+
+def test_the_launcher_goes_on_once_every_sites_router_wrote_that_it_is_linked(tmp_path: Path) -> None:
+    from agent_runtime.launch.launcher import spawn, wait_for_router_links
+
+    folder = RunFolder(tmp_path, "r")
+    folder.path.mkdir()
+    linked = folder.router_linked("site2")
+    # site2's router says it is linked only after a moment; the launcher waits for the file, not for a time
+    routers = {"site1": spawn([sys.executable, "-c", "import time; time.sleep(60)"], folder.path / "router-site1.log"),
+               "site2": spawn([sys.executable, "-c", f"import pathlib, time; time.sleep(0.3); "
+                               f"pathlib.Path({str(linked)!r}).write_text('1'); time.sleep(60)"],
+                              folder.path / "router-site2.log")}
+    folder.router_linked("site1").write_text("1\n")
+    try:
+        wait_for_router_links(routers, folder, timeout=120)
+        assert linked.exists() and all(p.poll() is None for p in routers.values())
+    finally:
+        for proc in routers.values():
+            proc.kill()
+            proc.wait()
+
+
 @pytest.mark.parametrize("leaves", ["summary", "nothing"])
 def test_the_launcher_says_why_the_monitor_stopped_as_its_summary_says(tmp_path: Path, leaves: str) -> None:
     from agent_runtime.launch.launcher import spawn, wait_for_viewer

@@ -176,6 +176,9 @@ def test_a_run_on_three_sites_of_one_machine_is_exact_each_agent_on_its_own_site
         assert r["links"]["router"] == [f"router-site{(i - 1) // 3 + 1}"], (i, r["links"])
         if mode == "peer":  # and linked directly to its two ring neighbours, across sites too
             assert r["links"]["direct"] == sorted(f"agent-{j}" for j in ((i - 2) % 9 + 1, i % 9 + 1)), (i, r["links"])
+    for k in (1, 2, 3):  # the agents started on a complete router network (no route changed under the run)
+        assert "linked to the routers of every other site (2)" in (folder / f"router-site{k}.log").read_text(), k
+        assert (folder / f"router-site{k}.linked").read_text() == "2\n", k
     policies = json.loads((folder / "secure" / "manifest.json").read_text())["access_control"]
     assert sorted(policies) == ["router-site1", "router-site2", "router-site3"]
     for k in (1, 2, 3):  # each router's own clients are its site's agents (and the monitor's and launcher's on site1)

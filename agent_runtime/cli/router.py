@@ -10,6 +10,31 @@ from agent_runtime.contract.run_options import add_run_arguments
 from agent_runtime.contract.zenoh_options import add_zenoh_arguments, options_from_args
 from agent_runtime.core.errors import ConsensusError
 
+#: s between looks at the links to the other sites' routers while some are missing
+LINK_POLL = 0.02
+
+
+def await_other_routers(session, others: int, linked_file: str | None) -> None:
+    """Block until this router is linked to ``others`` other routers; then say so (and write ``linked_file``).
+
+    Each site's router dials the earlier sites' routers; one that was not listening yet is dialled again only
+    after zenoh's retry period (about 2 s). Until then the traffic between two sites goes round through a
+    third, and when the direct link comes up the routes change under it: stage values in flight arrived twice
+    or never (2026-12-24, three sites on loopback). So agents start on a router network that is complete.
+    """
+    import time
+
+    shown = -1
+    while (n := len(list(session.info.routers_zid()))) < others:
+        if n != shown:
+            print(f"linked to {n} of the {others} other sites' routers; waiting for the rest", file=sys.stderr,
+                  flush=True)
+            shown = n
+        time.sleep(LINK_POLL)
+    print(f"linked to the routers of every other site ({others})", file=sys.stderr, flush=True)
+    if linked_file:
+        Path(linked_file).write_text(f"{others}\n")
+
 
 def cmd_router(args) -> int:
     import time
@@ -18,6 +43,7 @@ def cmd_router(args) -> int:
 
     opts = options_from_args(args)
     role_entries = ()
+    others = 0  # the other sites' routers this one links to
     if args.secure:
         from agent_runtime.transport.security import load_bundle
 
@@ -27,6 +53,7 @@ def cmd_router(args) -> int:
             raise ConsensusError(f"the bundle {bundle.directory} has one router per site: say which with --site "
                                  f"({', '.join(s.name for s in lay.sites)})")
         role = lay.router(lay.site_named(args.site) if args.site else lay.sites[0])
+        others = len(lay.sites) - 1
         bundle = load_bundle(bundle.directory, roles=[role])  # its own files: every other process checks its own
         role_entries = bundle.config_entries(role, listen=list(opts.listen or ()), connect=list(opts.connect or ()))
         role_entries = (*router_capacity(len(bundle.roles)), *role_entries)  # every role of the bundle may dial it
@@ -37,6 +64,10 @@ def cmd_router(args) -> int:
     session = open_session(opts.override(listen=None, connect=None) if args.secure else opts, role_entries)
     print(f"zenoh router ({opts.describe()}) running; Ctrl-C to stop", file=sys.stderr, flush=True)
     try:
+        if others:
+            await_other_routers(session, others, args.linked_file)
+        elif args.linked_file:
+            Path(args.linked_file).write_text("0\n")  # one router: nothing to link to
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
@@ -54,5 +85,8 @@ def register(command, common) -> None:
                             "router per site, --site NAME says which (it links to the other sites' routers).")
     add_run_arguments(p, ["secure"])
     p.add_argument("--site", metavar="NAME", help="with a bundle of several sites: run this site's router")
+    p.add_argument("--linked-file", metavar="PATH",
+                   help="write this file once the router is linked to every other site's router (the launcher "
+                        "starts the agents after it; the log says so either way)")
     add_zenoh_arguments(p, default_mode="router")
     p.set_defaults(func=cmd_router)

@@ -106,6 +106,11 @@ class RunFolder:
     def scenario(self) -> Path:
         return self.path / "scenario.json"
 
+    def router_linked(self, site: str) -> Path:
+        """Written by a site's router once it is linked to every other site's router (``consensus router
+        --linked-file``): the launcher starts no agent before every site's is there."""
+        return self.path / f"router-{site}.linked"
+
     @property
     def viewer_ready(self) -> Path:
         return self.path / "viewer-ready.json"

@@ -71,6 +71,8 @@ LARGE_RUN, LARGE_LEASE = 64, 30000
 LEASE_KEY = "transport/link/tx/lease"
 #: s the launcher waits for a router it started to listen before it dials it anyway (the dial then says what is wrong)
 ROUTER_LISTEN_TIMEOUT = 30.0
+#: s the launcher waits for the sites' routers to link to each other (zenoh dials again about every 2 s)
+ROUTER_LINK_TIMEOUT = 30.0
 
 
 @dataclass(frozen=True)
@@ -290,7 +292,9 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
         # the bundle, as on real sites; so does every client (the launcher too: its site is the first)
         for site in sites:
             name = f"router {site.name}"
+            folder.router_linked(site.name).unlink(missing_ok=True)
             procs[name] = spawn(consensus_argv("router", "--secure", str(bundle.directory), "--site", site.name,
+                                               "--linked-file", str(folder.router_linked(site.name)),
                                                *run.zenoh.override(mode="router", connect=(), listen=()).to_args()),
                                 folder.path / f"router-{site.name}.log")
             log.info("zenoh router of %s on %s (agents %d-%d), pid %d", site.name, site.endpoint(), site.agents[0],
@@ -330,6 +334,14 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
                                               viewer_args=viewer_args), folder.monitor_log)
     for name, port in router_ports:  # the launcher's first dial then finds them (a refused one waits 250 ms+)
         wait_listening(port, procs[name], timeout=ROUTER_LISTEN_TIMEOUT)
+    if sites:
+        try:
+            wait_for_router_links({s.name: procs[f"router {s.name}"] for s in sites}, folder)
+        except ConsensusError:
+            stop_all(procs)
+            if forks is not None:
+                forks.close()
+            raise
     own_entries = ()
     if bundle is not None:
         from agent_runtime.transport.security import LAUNCHER
@@ -415,6 +427,28 @@ def _steps_text(spec: ScenarioSpec, run: RunOptions) -> str:
     hs = ", ".join(f"{h:g}" for h in sorted({spec.h_of(i) for i in spec.ids}))
     return (f"timing async: own clocks, own RK4 steps h in {{{hs}}} at {run.realtime or 1.0:g}x the wall clock, "
             f"injected faults: {faults_of(run, spec.ids).describe()}")
+
+
+def wait_for_router_links(routers: dict[str, subprocess.Popen], folder: RunFolder,
+                          timeout: float = ROUTER_LINK_TIMEOUT) -> None:
+    """Before any agent starts: every site's router is linked to every other's (its linked file), so that no
+    route changes under the run (``cli.router.await_other_routers``); or the run stops, naming the router."""
+    deadline = time.monotonic() + timeout
+    waiting = dict(routers)
+    while waiting:
+        for site, proc in list(waiting.items()):
+            if folder.router_linked(site).exists():
+                del waiting[site]
+            elif proc.poll() is not None:
+                raise ConsensusError(f"the router of {site} exited with code {proc.returncode} before it was linked "
+                                     f"to the other sites' routers; no agent was started (see "
+                                     f"{folder.path / f'router-{site}.log'})")
+        if waiting and time.monotonic() > deadline:
+            raise ConsensusError(f"the router of {', '.join(sorted(waiting))} was not linked to every other site's "
+                                 f"router within {timeout:g} s; no agent was started (see "
+                                 + ", ".join(str(folder.path / f"router-{s}.log") for s in sorted(waiting)) + ")")
+        if waiting:
+            time.sleep(0.02)
 
 
 def wait_for_viewer(monitor: subprocess.Popen, folder: RunFolder, timeout: float = MONITOR_READY_TIMEOUT) -> None:
