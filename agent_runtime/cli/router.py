@@ -17,10 +17,12 @@ LINK_POLL = 0.02
 def await_other_routers(session, others: int, linked_file: str | None) -> None:
     """Block until this router is linked to ``others`` other routers; then say so (and write ``linked_file``).
 
-    Each site's router dials the earlier sites' routers; one that was not listening yet is dialled again only
-    after zenoh's retry period (about 2 s). Until then the traffic between two sites goes round through a
-    third, and when the direct link comes up the routes change under it: stage values in flight arrived twice
-    or never (2026-12-24, three sites on loopback). So agents start on a router network that is complete.
+    Each site's router dials the earlier sites' routers, and one that was not listening yet again after a
+    retry period (zenoh's default about 2 s; ``layout.DIAL_RETRY`` 50 ms, doubling). Until then the traffic
+    between two sites goes round through a third, and when the direct link comes up the routes change under
+    it: stage values in flight arrived twice or never (2026-12-24, three sites on loopback, 9 of 30 runs).
+    So agents start on a router network that is complete.  (A router keeps zenoh's scouting delay: its open
+    returns 0.5 s after its links came up, so the routes between them have settled too.)
     """
     import time
 

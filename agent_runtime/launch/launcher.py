@@ -71,7 +71,7 @@ LARGE_RUN, LARGE_LEASE = 64, 30000
 LEASE_KEY = "transport/link/tx/lease"
 #: s the launcher waits for a router it started to listen before it dials it anyway (the dial then says what is wrong)
 ROUTER_LISTEN_TIMEOUT = 30.0
-#: s the launcher waits for the sites' routers to link to each other (zenoh dials again about every 2 s)
+#: s the launcher waits for the sites' routers to link to each other (they dial again within 1 s: DIAL_RETRY)
 ROUTER_LINK_TIMEOUT = 30.0
 
 

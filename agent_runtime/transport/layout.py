@@ -28,9 +28,10 @@ from agent_runtime.transport.policy import LAUNCHER, MONITOR, SecurityError, age
 
 DEFAULT_PORT = 7447          # a router's port
 DEFAULT_DIRECT_PORT = 7500   # the first agent's direct listener; the k-th listens on DEFAULT_DIRECT_PORT + k
-#: how a direct session retries a neighbour that does not listen yet (zenoh's default starts at 1 s); its
-#: ``scouting/delay`` is 0: zenoh.open would otherwise wait 0.5 s for neighbours that may not listen yet
-DIRECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
+#: how a direct session retries a neighbour, and a site's router another site's router, that does not listen
+#: yet (zenoh's default starts at 1 s); a direct session's ``scouting/delay`` is 0: zenoh.open would otherwise
+#: wait 0.5 s for neighbours that may not listen yet
+DIAL_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
 _SITE_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}$")
 
 
@@ -268,5 +269,5 @@ def plain_direct_entries(i: int, table: Mapping[int, str], dials: Sequence[int])
     entries = [("mode", "peer"), ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False),
                ("scouting/delay", 0),
                ("listen/endpoints", [table[i]]), ("connect/endpoints", [table[j] for j in dials]),
-               ("connect/retry", DIRECT_RETRY), ("transport/unicast/max_links", 1)]
+               ("connect/retry", DIAL_RETRY), ("transport/unicast/max_links", 1)]
     return tuple((k, json.dumps(v)) for k, v in entries)

@@ -61,7 +61,7 @@ from agent_runtime.contract.keys import MAX_RUN_ID, check_run_id
 from agent_runtime.core.errors import raise_if
 from agent_runtime.system.files import write_atomic
 from agent_runtime.transport.certificates import CertificateFields, PairProblem, check_pair, read_certificate
-from agent_runtime.transport.layout import (DEFAULT_DIRECT_PORT, DEFAULT_PORT, DIRECT_RETRY, Layout, Site, dial,
+from agent_runtime.transport.layout import (DEFAULT_DIRECT_PORT, DEFAULT_PORT, DIAL_RETRY, Layout, Site, dial,
                                             make_layout)
 from agent_runtime.transport.policy import (AGENT, LAUNCHER, MONITOR, ROUTER, SecurityError, agent_role, check_graph,
                                             client_policy, direct_policy, is_router, router_policy)
@@ -176,7 +176,7 @@ class SecureBundle:
             tls |= {"listen_certificate": str(self.cert(role)), "listen_private_key": str(self.key(role))}
             others = [e for s in lay.sites[:lay.sites.index(site)] for e in lay.endpoints(s)]
             entries += [("mode", "router"), ("listen/endpoints", list(tuple(listen) or lay.endpoints(site))),
-                        ("connect/endpoints", list(tuple(connect) or others)),
+                        ("connect/endpoints", list(tuple(connect) or others)), ("connect/retry", DIAL_RETRY),
                         ("access_control", self._router_policy(role))]
         elif direct:
             i = _agent_of(role)
@@ -186,7 +186,7 @@ class SecureBundle:
             dials = [self.direct_endpoint(j) for j in dial(self.in_neighbours, i)]
             entries += [("mode", "peer"), ("scouting/gossip/enabled", False), ("scouting/delay", 0),
                         ("listen/endpoints", list(tuple(listen) or (self.direct_endpoint(i),))),
-                        ("connect/endpoints", list(tuple(connect) or dials)), ("connect/retry", DIRECT_RETRY),
+                        ("connect/endpoints", list(tuple(connect) or dials)), ("connect/retry", DIAL_RETRY),
                         ("transport/unicast/max_links", 1),
                         ("access_control", direct_policy(self.run_id, self.in_neighbours, i))]
         else:
