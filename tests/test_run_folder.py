@@ -126,7 +126,7 @@ def test_the_launcher_starts_no_agent_before_every_sites_router_is_linked_and_na
     folder.path.mkdir()
     folder.router_linked("site1").write_text("2\n")
     code = "import sys; sys.exit(3)" if site2 == "exits" else "import time; time.sleep(60)"
-    routers = {name: spawn([sys.executable, "-c", code], folder.path / f"router-{name}.log")
+    routers = {name: spawn([sys.executable, "-c", code], folder.router_log(name))
                for name in ("site1", "site2")}
     try:
         with pytest.raises(ConsensusError) as err:

@@ -20,7 +20,7 @@ def await_other_routers(session, others: int, linked_file: str | None) -> None:
     Each site's router dials the earlier sites' routers, and one that was not listening yet again after a
     retry period (zenoh's default about 2 s; ``layout.DIAL_RETRY`` 50 ms, doubling). Until then the traffic
     between two sites goes round through a third, and when the direct link comes up the routes change under
-    it: stage values in flight arrived twice or never (2026-12-24, three sites on loopback, 9 of 30 runs).
+    it: stage values in flight arrived twice or never (2026-12-24, three sites on loopback, 14 of 38 runs).
     So agents start on a router network that is complete.  (A router keeps zenoh's scouting delay: its open
     returns 0.5 s after its links came up, so the routes between them have settled too.)
     """

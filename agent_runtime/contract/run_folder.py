@@ -106,6 +106,10 @@ class RunFolder:
     def scenario(self) -> Path:
         return self.path / "scenario.json"
 
+    def router_log(self, site: str) -> Path:
+        """The log of a site's router that the launcher started (``consensus run --sites K``)."""
+        return self.path / f"router-{site}.log"
+
     def router_linked(self, site: str) -> Path:
         """Written by a site's router once it is linked to every other site's router (``consensus router
         --linked-file``): the launcher starts no agent before every site's is there."""

@@ -296,7 +296,7 @@ def launch(opts: LaunchOptions, spec: ScenarioSpec) -> Launched:
             procs[name] = spawn(consensus_argv("router", "--secure", str(bundle.directory), "--site", site.name,
                                                "--linked-file", str(folder.router_linked(site.name)),
                                                *run.zenoh.override(mode="router", connect=(), listen=()).to_args()),
-                                folder.path / f"router-{site.name}.log")
+                                folder.router_log(site.name))
             log.info("zenoh router of %s on %s (agents %d-%d), pid %d", site.name, site.endpoint(), site.agents[0],
                      site.agents[-1], procs[name].pid)
             router_ports.append((name, site.port))
@@ -442,11 +442,11 @@ def wait_for_router_links(routers: dict[str, subprocess.Popen], folder: RunFolde
             elif proc.poll() is not None:
                 raise ConsensusError(f"the router of {site} exited with code {proc.returncode} before it was linked "
                                      f"to the other sites' routers; no agent was started (see "
-                                     f"{folder.path / f'router-{site}.log'})")
+                                     f"{folder.router_log(site)})")
         if waiting and time.monotonic() > deadline:
             raise ConsensusError(f"the router of {', '.join(sorted(waiting))} was not linked to every other site's "
                                  f"router within {timeout:g} s; no agent was started (see "
-                                 + ", ".join(str(folder.path / f"router-{s}.log") for s in sorted(waiting)) + ")")
+                                 + ", ".join(str(folder.router_log(s)) for s in sorted(waiting)) + ")")
         if waiting:
             time.sleep(0.02)
 
